@@ -1,0 +1,653 @@
+"""Video and image-sequence I/O for wristflow.
+
+Conventions used throughout:
+
+* Frames are ``numpy.uint8`` arrays of shape ``(H, W, 3)`` in sRGB **RGB** order (not BGR).
+* Frame *indices* in ``VideoInfo.indices`` count decoded source frames from 0; output frame
+  ``t`` is source frame ``info.indices[t]``.
+* Times are seconds (``float``), rates are frames per second.
+
+Decoding goes through OpenCV's FFmpeg backend (``cv2.VideoCapture(..., cv2.CAP_FFMPEG)``);
+container sanity checks and encoding go through imageio-ffmpeg's bundled ``ffmpeg`` binary
+(OpenCV's wheels cannot write H.264). ``cv2``, ``imageio_ffmpeg`` and ``PIL`` are imported
+inside functions so importing this module is cheap.
+
+Every problem a user can cause (missing/corrupt file, bad range, ffmpeg failure) raises
+:class:`VideoError` with one line naming the file and what is wrong.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import subprocess
+import tempfile
+import uuid
+from dataclasses import dataclass
+from fractions import Fraction
+from functools import lru_cache
+from pathlib import Path
+from typing import Iterable, Iterator, Sequence
+
+import numpy as np
+
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+FOLDER_FPS = 30.0          # frame rate assumed for a folder of images (it has none of its own)
+MP4_COPY_AUDIO = {"aac", "mp3", "alac", "ac3", "eac3"}   # codecs stream-copied into .mp4
+SCAN_TIMEOUT_S = 120.0     # limit for the demux-only ffmpeg sanity scan in probe()
+SHEET_GAP = 4              # contact sheet: pixels between tiles and around the border
+SHEET_LABEL_H = 18         # contact sheet: height of the label strip under each tile
+SHEET_BG = (22, 22, 22)    # contact sheet background, RGB
+SHEET_FG = (225, 225, 225)  # contact sheet label colour, RGB
+
+
+class VideoError(ValueError):
+    """A user-facing problem with a video/frames input or output (one line of text)."""
+
+
+@dataclass(frozen=True)
+class VideoInfo:
+    """What :func:`probe` found, plus the selection and output size to decode at.
+
+    ``width``/``height`` are the output size in pixels (always even). When they differ from the
+    source by at most one pixel per axis the frame is cropped at the right/bottom (pixel
+    coordinates unchanged); otherwise it is resized, so x scales by ``width / src_width`` and y
+    by ``height / src_height`` (equal up to rounding to even numbers).
+    """
+
+    path: str                  # absolute path of the file or folder
+    kind: str                  # "file" or "folder"
+    src_frames: int            # exact number of decodable frames in the source
+    src_fps: float             # source frame rate (FOLDER_FPS for folders)
+    src_width: int             # source frame width, pixels
+    src_height: int            # source frame height, pixels
+    indices: tuple[int, ...]   # selected source frame indices (start/end/stride)
+    width: int                 # output width, pixels, even
+    height: int                # output height, pixels, even
+    fps: float                 # output frame rate = src_fps / stride
+    has_audio: bool            # the file has at least one audio stream
+
+    @property
+    def frames(self) -> int:
+        """Number of output frames (``len(indices)``)."""
+        return len(self.indices)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _err(path, what: str) -> VideoError:
+    """Build a one-line VideoError ``"<path>: <what>"``."""
+    return VideoError(f"{path}: " + " ".join(str(what).split()))
+
+
+@lru_cache(maxsize=1)
+def _ffmpeg() -> str:
+    """Path of imageio-ffmpeg's bundled ffmpeg binary."""
+    import imageio_ffmpeg
+
+    return imageio_ffmpeg.get_ffmpeg_exe()
+
+
+def _run_ffmpeg(args: list[str], timeout: float) -> tuple[int, str]:
+    """Run ffmpeg with ``args``; return (exit code, stderr text). Never reads stdin."""
+    cmd = [_ffmpeg(), "-hide_banner", "-nostdin", *args]
+    try:
+        p = subprocess.run(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.PIPE, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return -1, f"[error] ffmpeg timed out after {timeout:.0f} s"
+    return p.returncode, p.stderr.decode("utf-8", "replace")
+
+
+def _natural_key(name: str) -> list:
+    """Sort key so that ``frame2`` sorts before ``frame10``."""
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
+
+
+def _even_size(src_w: int, src_h: int, max_side: int | None) -> tuple[int, int]:
+    """Output (width, height): fit in ``max_side`` keeping aspect, rounded to even numbers."""
+    s = 1.0 if max_side is None else min(1.0, max_side / max(src_w, src_h))
+
+    def even(x: float, cap: int) -> int:
+        v = 2 * int(round(x / 2.0))
+        return max(2, v - 2 if v > cap else v)
+
+    cap_w = src_w if max_side is None else min(src_w, max_side)
+    cap_h = src_h if max_side is None else min(src_h, max_side)
+    return even(src_w * s, cap_w), even(src_h * s, cap_h)
+
+
+def _select(path, n: int, start: int, end: int | None, stride: int) -> tuple[int, ...]:
+    """Validate start/end/stride against ``n`` source frames; return the selected indices."""
+    try:
+        start, stride = int(start), int(stride)
+        end = n if end is None else int(end)
+    except (TypeError, ValueError):
+        raise _err(path, f"start/end/stride must be integers (got {start!r}, {end!r}, {stride!r})")
+    if stride < 1:
+        raise _err(path, f"stride={stride} is invalid; it must be >= 1")
+    if start < 0:
+        raise _err(path, f"start={start} is invalid; it must be >= 0")
+    if start >= n:
+        raise _err(path, f"start={start} is past the last frame (the source has {n} frames, 0..{n - 1})")
+    if end <= start:
+        raise _err(path, f"end={end} must be greater than start={start}")
+    return tuple(range(start, min(end, n), stride))
+
+
+# --------------------------------------------------------------------------- probe: files
+
+
+def _input_section(log: str) -> list[str]:
+    """Lines of ffmpeg's log that describe the *input* (before 'Output #'/'Stream mapping')."""
+    out = []
+    for line in log.splitlines():
+        if "Output #" in line or "Stream mapping" in line:
+            break
+        out.append(line)
+    return out
+
+
+def _streams(log: str, kind: str) -> list[str]:
+    """Codec names of the input's streams of ``kind`` ('Video' or 'Audio') in an ffmpeg log."""
+    pat = re.compile(rf"Stream #\d+:\d+\S*: {kind}: (\w+)")
+    return [m.group(1) for ln in _input_section(log) if (m := pat.search(ln))]
+
+
+def _error_lines(log: str) -> list[str]:
+    """ffmpeg log lines at level error/fatal (log made with ``-loglevel level+info``)."""
+    lines = log.replace("\r", "\n").splitlines()
+    return [re.sub(r"^\[[^]]*@ 0x[0-9a-f]+\] ", "", ln).replace("[error] ", "").replace("[fatal] ", "")
+            for ln in lines if "[error]" in ln or "[fatal]" in ln]
+
+
+def _scan_file(path: str) -> tuple[bool, str]:
+    """Demux every video packet (no decoding) to catch unreadable/truncated files quickly.
+
+    Returns (has_audio, full log). Raises VideoError when ffmpeg reports any error.
+    """
+    rc, log = _run_ffmpeg(["-loglevel", "level+info", "-i", path,
+                           "-map", "0:v:0?", "-c", "copy", "-f", "null", "-"], SCAN_TIMEOUT_S)
+    errors = _error_lines(log)
+    if "Error opening input" in log or "Input #" not in log:
+        first = errors[0] if errors else f"ffmpeg exit code {rc}"
+        hint = ("; the file is truncated, still being written, or not a video"
+                if "moov atom not found" in first else "")
+        raise _err(path, f"not a readable video (ffmpeg: {first}){hint}")
+    if not _streams(log, "Video"):
+        raise _err(path, "has no video stream")
+    if errors:
+        raise _err(path, f"video data is truncated or corrupt (ffmpeg: {errors[-1]}); "
+                         "re-encode or re-download it")
+    return bool(_streams(log, "Audio")), log
+
+
+def _open_capture(path: str):
+    """Open ``path`` with OpenCV's FFmpeg backend or raise VideoError."""
+    import cv2
+
+    cap = cv2.VideoCapture(path, cv2.CAP_FFMPEG)
+    if not cap.isOpened():
+        cap.release()
+        raise _err(path, "OpenCV's FFmpeg backend cannot open this video")
+    return cap
+
+
+def _count_frames(path: str) -> tuple[int, int, int, float, tuple[float, ...]]:
+    """Decode the whole file (grab only, no colour conversion) to count frames exactly.
+
+    Returns (frames, width, height, fps, pts_ms) where pts_ms[i] is frame i's timestamp in ms.
+    Width/height come from the first decoded frame (after any rotation OpenCV applies).
+    """
+    import cv2
+
+    cap = _open_capture(path)
+    try:
+        fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+        if not cap.grab():
+            raise _err(path, "contains no decodable video frames")
+        ok, first = cap.retrieve()
+        if not ok or first is None:
+            raise _err(path, "the first video frame cannot be decoded")
+        pts = [cap.get(cv2.CAP_PROP_POS_MSEC)]
+        while cap.grab():
+            pts.append(cap.get(cv2.CAP_PROP_POS_MSEC))
+    finally:
+        cap.release()
+    n = len(pts)
+    if not (math.isfinite(fps) and fps > 0):
+        span = (pts[-1] - pts[0]) / 1000.0
+        fps = (n - 1) / span if n > 1 and span > 0 else FOLDER_FPS
+    return n, int(first.shape[1]), int(first.shape[0]), fps, tuple(pts)
+
+
+def _file_stamp(path: str) -> tuple[int, int]:
+    st = os.stat(path)
+    return st.st_size, st.st_mtime_ns
+
+
+# --------------------------------------------------------------------------- probe: folders
+
+
+def _list_images(folder: Path) -> list[Path]:
+    """Image files in ``folder`` (not hidden), natural order."""
+    files = [p for p in folder.iterdir()
+             if p.suffix.lower() in IMAGE_EXTS and not p.name.startswith(".") and p.is_file()]
+    return sorted(files, key=lambda p: _natural_key(p.name))
+
+
+def _image_size(p: Path) -> tuple[int, int]:
+    """(width, height) from the image header, or VideoError naming the file."""
+    from PIL import Image
+
+    try:
+        with Image.open(p) as im:
+            return int(im.size[0]), int(im.size[1])
+    except Exception as e:  # PIL raises many types for bad files
+        raise _err(p, f"cannot read image ({type(e).__name__}: {e})")
+
+
+def _read_image(p: Path) -> np.ndarray:
+    """Decode an image file to u8[H,W,3] **BGR** (EXIF orientation ignored, like its header)."""
+    import cv2
+
+    flags = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
+    img = cv2.imdecode(np.fromfile(str(p), dtype=np.uint8), flags)
+    if img is None:
+        raise _err(p, "cannot decode image")
+    return img
+
+
+def _probe_folder(folder: Path) -> tuple[int, int, int]:
+    """Check a folder of frames; return (frames, width, height)."""
+    files = _list_images(folder)
+    if not files:
+        raise _err(folder, f"folder has no image files ({' '.join(IMAGE_EXTS)})")
+    w, h = _image_size(files[0])
+    for p in files[1:]:
+        if _image_size(p) != (w, h):
+            ws, hs = _image_size(p)
+            raise _err(p, f"image is {ws}x{hs} but {files[0].name} (the first frame) is {w}x{h}; "
+                          "all frames in a folder must have the same size")
+    _read_image(files[0])
+    return len(files), w, h
+
+
+# --------------------------------------------------------------------------- probe
+
+
+def probe(path, *, start: int = 0, end: int | None = None, stride: int = 1,
+          max_side: int | None = None) -> VideoInfo:
+    """Inspect a video file or a folder of frames and fix the selection and output size.
+
+    Args:
+        path: a video file (anything FFmpeg reads: mp4, mov, avi, mkv, webm, ...) or a folder of
+            png/jpg/jpeg/bmp/tif images (natural order: frame2 before frame10; same size).
+        start, end, stride: select source frames ``range(start, min(end, src_frames), stride)``.
+        max_side: if set, the longer output side is at most this many pixels (keeps aspect).
+
+    The frame count is exact: the file is fully decoded once (grab only; ~0.15 s for
+    378 frames of 720x720 MPEG-4) after a fast demux-only FFmpeg scan that rejects truncated or
+    corrupt files. Raises VideoError for anything wrong.
+    """
+    p = Path(os.path.abspath(Path(os.fspath(path)).expanduser()))
+    if not p.exists():
+        raise _err(p, "no such file or folder")
+    p = p.resolve()
+    if max_side is not None and (int(max_side) != max_side or max_side < 2):
+        raise _err(p, f"max_side={max_side!r} is invalid; use None or an integer >= 2")
+    pts = None
+    if p.is_dir():
+        kind, has_audio, src_fps = "folder", False, FOLDER_FPS
+        n, sw, sh = _probe_folder(p)
+    elif p.is_file():
+        kind = "file"
+        if p.stat().st_size == 0:
+            raise _err(p, "file is empty (0 bytes)")
+        has_audio, _ = _scan_file(str(p))
+        n, sw, sh, src_fps, pts = _count_frames(str(p))
+    else:
+        raise _err(p, "is neither a regular file nor a folder")
+    indices = _select(p, n, start, end, stride)
+    w, h = _even_size(sw, sh, None if max_side is None else int(max_side))
+    info = VideoInfo(path=str(p), kind=kind, src_frames=n, src_fps=float(src_fps),
+                     src_width=sw, src_height=sh, indices=indices, width=w, height=h,
+                     fps=float(src_fps) / int(stride), has_audio=has_audio)
+    if pts is not None:
+        # Hidden (not a dataclass field: not in asdict/repr/eq) but kept by pickle. Lets
+        # iter_frames verify a seek landed on the right frame; without it, it decodes from 0.
+        object.__setattr__(info, "_pts_ms", (_file_stamp(str(p)), pts))
+    return info
+
+
+# --------------------------------------------------------------------------- decoding
+
+
+def _to_output(bgr: np.ndarray, info: VideoInfo) -> np.ndarray:
+    """Source BGR frame -> output u8[height, width, 3] RGB (crop to even or INTER_AREA resize)."""
+    import cv2
+
+    h, w = bgr.shape[:2]
+    if (w, h) != (info.src_width, info.src_height):
+        raise _err(info.path, f"frame size changed from {info.src_width}x{info.src_height} to {w}x{h}")
+    if (info.width, info.height) != (w, h):
+        if 0 <= w - info.width <= 1 and 0 <= h - info.height <= 1:
+            bgr = bgr[:info.height, :info.width]
+        else:
+            down = info.width <= w and info.height <= h
+            interp = cv2.INTER_AREA if down else cv2.INTER_LINEAR
+            bgr = cv2.resize(bgr, (info.width, info.height), interpolation=interp)
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def _seek_pts(info: VideoInfo) -> tuple[float, ...] | None:
+    """Per-frame timestamps recorded by probe, if still valid and strictly increasing."""
+    stamp_pts = getattr(info, "_pts_ms", None)
+    if stamp_pts is None:
+        return None
+    stamp, pts = stamp_pts
+    try:
+        if _file_stamp(info.path) != stamp or len(pts) != info.src_frames:
+            return None
+    except OSError:
+        return None
+    return pts if all(b > a for a, b in zip(pts, pts[1:])) else None
+
+
+def _iter_file(info: VideoInfo, sel: Sequence[int]) -> Iterator[np.ndarray]:
+    """Decode source frames ``sel`` (increasing) from a video file, sequentially.
+
+    Seeks to the first wanted frame when probe's timestamps let us verify the seek (the frame
+    after seeking must carry the timestamp frame ``sel[0]`` had in the full decode); otherwise,
+    or if the check fails, decodes from frame 0 and skips. Pixels are identical either way.
+    """
+    import cv2
+
+    wanted, first, last = set(sel), sel[0], sel[-1]
+    cap = _open_capture(info.path)
+    pos, grabbed = 0, False
+    try:
+        pts = _seek_pts(info) if first > 0 else None
+        if pts is not None:
+            cap.set(cv2.CAP_PROP_POS_FRAMES, first)
+            if cap.grab() and abs(cap.get(cv2.CAP_PROP_POS_MSEC) - pts[first]) < 0.5:
+                pos, grabbed = first, True
+            else:  # the backend landed elsewhere: start over from frame 0
+                cap.release()
+                cap = _open_capture(info.path)
+        while pos <= last:
+            if not grabbed and not cap.grab():
+                raise _err(info.path, f"decoding stopped at frame {pos} of {info.src_frames}")
+            grabbed = False
+            if pos in wanted:
+                ok, bgr = cap.retrieve()
+                if not ok or bgr is None:
+                    raise _err(info.path, f"frame {pos} cannot be decoded")
+                yield _to_output(bgr, info)
+            pos += 1
+    finally:
+        cap.release()
+
+
+def _iter_folder(info: VideoInfo, sel: Sequence[int]) -> Iterator[np.ndarray]:
+    """Read images ``sel`` of a folder (natural order) as output frames."""
+    files = _list_images(Path(info.path))
+    if len(files) != info.src_frames:
+        raise _err(info.path, f"folder now has {len(files)} images but had {info.src_frames} "
+                              "when probed; probe it again")
+    for i in sel:
+        bgr = _read_image(files[i])
+        if bgr.shape[:2] != (info.src_height, info.src_width):
+            raise _err(files[i], f"image is {bgr.shape[1]}x{bgr.shape[0]} but the frames "
+                                 f"are {info.src_width}x{info.src_height}")
+        yield _to_output(bgr, info)
+
+
+def iter_frames(info: VideoInfo, t0: int = 0, t1: int | None = None) -> Iterator[np.ndarray]:
+    """Yield output frames ``t0 .. t1-1`` (indices into ``info.indices``).
+
+    Each frame is u8[info.height, info.width, 3], RGB. ``t1=None`` means ``info.frames``;
+    ``t1`` past the end is clipped. Decoding is sequential and skips unselected frames.
+    """
+    t1 = info.frames if t1 is None else min(int(t1), info.frames)
+    t0 = int(t0)
+    if not 0 <= t0 < info.frames or t1 <= t0:
+        raise _err(info.path, f"frame range t0={t0}, t1={t1} is empty or outside "
+                              f"0..{info.frames} output frames")
+    sel = info.indices[t0:t1]
+    if info.kind == "folder":
+        return _iter_folder(info, sel)
+    return _iter_file(info, sel)
+
+
+# --------------------------------------------------------------------------- encoding
+
+
+def _fps_arg(fps: float) -> str:
+    """Frame rate as an exact ffmpeg rational: 29.97002997 -> '30000/1001', 20.0 -> '20/1'."""
+    for max_den in (1001, 1_000_000):
+        f = Fraction(fps).limit_denominator(max_den)
+        if abs(float(f) - fps) <= 1e-7 * fps:
+            break
+    return f"{f.numerator}/{f.denominator}"
+
+
+def _as_rgb_u8(frame, i: int, path) -> np.ndarray:
+    """Check one frame for encoding: u8 HxW (grey) or HxWx3 -> contiguous u8[H,W,3]."""
+    a = np.asarray(frame)
+    if a.dtype != np.uint8:
+        raise _err(path, f"frame {i} has dtype {a.dtype}; frames must be uint8 RGB")
+    if a.ndim == 2:
+        a = np.repeat(a[:, :, None], 3, axis=2)
+    if a.ndim != 3 or a.shape[2] != 3:
+        raise _err(path, f"frame {i} has shape {a.shape}; expected (H, W, 3) RGB")
+    return np.ascontiguousarray(a)
+
+
+def _pipe_video(frames: Iterable[np.ndarray], out: Path, fps: float, crf: int,
+                faststart: bool) -> int:
+    """Encode frames to H.264 mp4 ``out`` through ffmpeg's stdin; return the frame count."""
+    it = iter(frames)
+    try:
+        first = _as_rgb_u8(next(it), 0, out)
+    except StopIteration:
+        raise _err(out, "no frames to encode") from None
+    h, w = first.shape[:2]
+    if w % 2 or h % 2:
+        raise _err(out, f"frame size {w}x{h} is odd; H.264 yuv420p needs even width and height "
+                        "(use probe()'s width/height or crop a pixel)")
+    cmd = [_ffmpeg(), "-hide_banner", "-nostdin", "-loglevel", "error", "-y",
+           "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{w}x{h}", "-framerate", _fps_arg(fps),
+           "-i", "pipe:0", "-map", "0:v:0", "-c:v", "libx264", "-preset", "medium",
+           "-crf", str(int(crf)), "-pix_fmt", "yuv420p", "-colorspace", "smpte170m",
+           *(["-movflags", "+faststart"] if faststart else []), "-f", "mp4", str(out)]
+    with tempfile.TemporaryFile() as errf:
+        proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=errf)
+        n, frame = 0, first
+        try:
+            while frame is not None:
+                if frame.shape != first.shape:
+                    raise _err(out, f"frame {n} has shape {frame.shape} but frame 0 has {first.shape}")
+                proc.stdin.write(frame.data)
+                n += 1
+                nxt = next(it, None)
+                frame = None if nxt is None else _as_rgb_u8(nxt, n, out)
+            proc.stdin.close()
+            rc = proc.wait()
+        except BrokenPipeError:  # ffmpeg died; its stderr says why
+            rc = proc.wait() or -1
+        except BaseException:  # bad frame, producer error, Ctrl-C: stop ffmpeg, re-raise
+            proc.kill()
+            proc.wait()
+            raise
+        finally:
+            if not proc.stdin.closed:
+                try:
+                    proc.stdin.close()
+                except BrokenPipeError:
+                    pass
+        if rc != 0:
+            errf.seek(0)
+            tail = errf.read().decode("utf-8", "replace").strip().splitlines()[-3:]
+            raise _err(out, f"ffmpeg failed encoding H.264 (exit {rc}): {' | '.join(tail)}")
+    return n
+
+
+def _mux_audio(video: Path, audio_from: str, start_s: float, duration_s: float, out: Path) -> None:
+    """Copy ``video``'s H.264 stream plus ``audio_from``'s first audio stream into ``out``.
+
+    Audio starts at ``start_s`` of ``audio_from`` and is cut at the video's duration (the video
+    is never shortened). The audio is stream-copied when mp4 can hold its codec, else AAC.
+    """
+    rc, log = _run_ffmpeg(["-i", audio_from], 60)
+    codecs = _streams(log, "Audio")
+    if not codecs:
+        raise _err(audio_from, "has no audio stream")  # callers check first; defensive
+    modes = (["copy"] if codecs[0] in MP4_COPY_AUDIO else []) + ["aac"]
+    tail = ""
+    for mode in modes:
+        args = ["-loglevel", "error", "-y", "-i", str(video),
+                *(["-ss", f"{start_s:.6f}"] if start_s > 0 else []), "-i", audio_from,
+                "-map", "0:v:0", "-map", "1:a:0", "-c:v", "copy", "-c:a", mode,
+                *(["-b:a", "192k"] if mode == "aac" else []), "-t", f"{duration_s:.6f}",
+                "-movflags", "+faststart", "-f", "mp4", str(out)]
+        rc, log = _run_ffmpeg(args, 600)
+        if rc == 0:
+            return
+        tail = " | ".join(log.strip().splitlines()[-3:])
+    raise _err(out, f"ffmpeg failed adding audio from {audio_from}: {tail}")
+
+
+def encode_mp4(frames: Iterable[np.ndarray], path, *, fps: float, audio_from: str | None = None,
+               audio_start_s: float = 0.0, crf: int = 18) -> None:
+    """Encode u8[H,W,3] RGB frames to an H.264 (libx264, yuv420p, +faststart) mp4 at ``path``.
+
+    Args:
+        frames: any iterable (consumed once, streamed); all frames the same even size.
+        fps: output frame rate; kept exactly (e.g. 29.97002997 is written as 30000/1001).
+        audio_from: a media file whose first audio stream is added (if it has one),
+            starting at ``audio_start_s`` seconds of it and cut to the video's length.
+        crf: x264 quality, 0 (lossless) .. 51; 18 is visually near-transparent.
+
+    Writes to a hidden temporary file in the same folder and renames it into place, so
+    ``path`` is never left half-written. Raises VideoError on bad input or ffmpeg failure.
+    """
+    out = Path(os.fspath(path)).expanduser().resolve()
+    if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
+        raise _err(out, f"fps={fps!r} is invalid; it must be a positive number")
+    if not 0 <= int(crf) <= 51:
+        raise _err(out, f"crf={crf!r} is invalid; x264 accepts 0..51")
+    with_audio = False
+    if audio_from is not None:
+        a = Path(os.fspath(audio_from)).expanduser()
+        if not a.is_file():
+            raise _err(a, "audio source not found")
+        with_audio = bool(_streams(_run_ffmpeg(["-i", str(a)], 60)[1], "Audio"))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tag = f".{out.stem}.{uuid.uuid4().hex[:8]}"
+    tmp_v, tmp_av = out.with_name(tag + ".video.mp4"), out.with_name(tag + ".partial.mp4")
+    try:
+        n = _pipe_video(frames, tmp_v, float(fps), int(crf), faststart=not with_audio)
+        if with_audio:
+            _mux_audio(tmp_v, str(a), float(audio_start_s), (n + 0.5) / float(fps), tmp_av)
+            os.replace(tmp_av, out)
+        else:
+            os.replace(tmp_v, out)
+    finally:
+        for t in (tmp_v, tmp_av):
+            t.unlink(missing_ok=True)
+
+
+# --------------------------------------------------------------------------- images
+
+
+def write_png(img: np.ndarray, path) -> None:
+    """Write u8[H,W] (grey) or u8[H,W,3] (RGB) as a PNG, atomically (temp file + rename)."""
+    import cv2
+
+    a = np.asarray(img)
+    if a.dtype != np.uint8 or not (a.ndim == 2 or (a.ndim == 3 and a.shape[2] == 3)):
+        raise ValueError(f"write_png needs uint8 HxW or HxWx3 RGB, got {a.dtype} {a.shape}")
+    ok, buf = cv2.imencode(".png", a if a.ndim == 2 else cv2.cvtColor(a, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise _err(path, "PNG encoding failed")
+    out = Path(os.fspath(path)).expanduser()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        tmp.write_bytes(buf.tobytes())
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _fit_tile(frame: np.ndarray, tw: int, th: int) -> np.ndarray:
+    """Scale u8 RGB/grey ``frame`` to fit (th, tw), centred on the sheet background."""
+    import cv2
+
+    a = np.asarray(frame)
+    if a.dtype != np.uint8 or a.ndim not in (2, 3):
+        raise ValueError(f"contact_sheet frames must be uint8 HxW or HxWx3, got {a.dtype} {a.shape}")
+    if a.ndim == 2:
+        a = np.repeat(a[:, :, None], 3, axis=2)
+    h, w = a.shape[:2]
+    s = min(tw / w, th / h)
+    nw, nh = max(1, round(w * s)), max(1, round(h * s))
+    interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
+    small = cv2.resize(a[:, :, :3], (nw, nh), interpolation=interp)
+    tile = np.empty((th, tw, 3), np.uint8)
+    tile[:] = SHEET_BG
+    y, x = (th - nh) // 2, (tw - nw) // 2
+    tile[y:y + nh, x:x + nw] = small
+    return tile
+
+
+def _draw_label(canvas: np.ndarray, text: str, x: int, y: int, max_w: int) -> None:
+    """Draw ``text`` (ASCII) left-aligned in the label strip whose top-left is (x, y)."""
+    import cv2
+
+    font, scale = cv2.FONT_HERSHEY_SIMPLEX, 0.42
+    text = text.encode("ascii", "replace").decode()
+    while text and cv2.getTextSize(text, font, scale, 1)[0][0] > max_w - 4:
+        text = text[:-3] + ".." if len(text) > 3 else text[:-1]
+    (_, th), _ = cv2.getTextSize(text, font, scale, 1)
+    base = y + (SHEET_LABEL_H + th) // 2
+    cv2.putText(canvas, text, (x + 2, base), font, scale, SHEET_FG, 1, cv2.LINE_AA)
+
+
+def contact_sheet(frames, path, *, labels: Sequence[str] | None = None, cols: int | None = None,
+                  tile_width: int = 320) -> None:
+    """Write a PNG grid of ``frames`` with a small label under each tile.
+
+    Args:
+        frames: u8[N,H,W,3] array or a sequence of u8 HxWx3 / HxW frames (any sizes).
+        labels: one string per frame; default the frame's position ``"0", "1", ...``.
+        cols: tiles per row; default ``ceil(sqrt(N))``.
+        tile_width: tile width in pixels; tile height follows the first frame's aspect.
+
+    Sheet size: width ``cols*tile_width + (cols+1)*SHEET_GAP``, height
+    ``rows*(tile_h + SHEET_LABEL_H) + (rows+1)*SHEET_GAP``, ``rows = ceil(N / cols)``.
+    """
+    frames = list(frames)
+    n = len(frames)
+    if n == 0:
+        raise ValueError("contact_sheet needs at least one frame")
+    labels = [str(i) for i in range(n)] if labels is None else [str(s) for s in labels]
+    if len(labels) != n:
+        raise ValueError(f"contact_sheet got {len(labels)} labels for {n} frames")
+    cols = max(1, min(n, int(cols) if cols else math.ceil(math.sqrt(n))))
+    rows = math.ceil(n / cols)
+    h0, w0 = np.asarray(frames[0]).shape[:2]
+    tw = int(tile_width)
+    th = max(1, round(h0 * tw / w0))
+    g, cell_h = SHEET_GAP, th + SHEET_LABEL_H
+    sheet = np.empty((rows * cell_h + (rows + 1) * g, cols * tw + (cols + 1) * g, 3), np.uint8)
+    sheet[:] = SHEET_BG
+    for i, (f, lab) in enumerate(zip(frames, labels)):
+        r, c = divmod(i, cols)
+        x, y = g + c * (tw + g), g + r * (cell_h + g)
+        sheet[y:y + th, x:x + tw] = _fit_tile(f, tw, th)
+        _draw_label(sheet, lab, x, y + th, tw)
+    write_png(sheet, path)

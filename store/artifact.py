@@ -1,0 +1,268 @@
+"""The artifact store: one zarr v3 group per (stage, key), chunk completion markers, run manifests.
+
+Layout under the store root::
+
+    artifacts/<stage>/<key>/data/        zarr v3 group: one array per output, attrs
+    artifacts/<stage>/<key>/files/       opaque file outputs (mp4, png), each hashed
+    artifacts/<stage>/<key>/chunks/i.json  completion marker of frame chunk i (hashes, seconds)
+    artifacts/<stage>/<key>/done.json    written last: the artifact is complete
+    locks/<stage>-<key>.lock             per-artifact lock (store.lock)
+    runs/<time>-<run>.json               run manifests (config, keys, timings)
+    filehash.json                        content hashes of external files by path/size/mtime
+
+Markers and done.json are written to a temp file and renamed, and only after the data they
+vouch for is on disk, so an artifact that looks complete is complete.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .hashing import tokenize
+
+SCHEMA = 1
+
+
+def _atomic_json(path: Path, obj) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{time.monotonic_ns()}.partial")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1, sort_keys=True, default=str)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def array_digest(a: np.ndarray) -> str:
+    """sha256 of an array's dtype, shape and C-order bytes."""
+    a = np.ascontiguousarray(a)
+    h = hashlib.sha256(a.dtype.str.encode() + repr(a.shape).encode())
+    h.update(memoryview(a).cast("B"))
+    return h.hexdigest()
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    """Shape of one output array to create: dims are named axes, e.g. ('T','H','W','3')."""
+
+    name: str
+    dtype: str
+    shape: tuple[int, ...]
+    dims: tuple[str, ...]
+    units: str = ""
+    chunk_t: int | None = None  # frames per chunk along axis 0 (T outputs), else one chunk
+
+
+def _dir_size(p: Path) -> int:
+    total = 0
+    for root, _dirs, files in os.walk(p):
+        for f in files:
+            try:
+                total += os.lstat(os.path.join(root, f)).st_size
+            except OSError:
+                pass
+    return total
+
+
+class Artifact:
+    """One (stage, key) artifact in the store."""
+
+    def __init__(self, store: "Store", stage: str, key: str):
+        self.store = store
+        self.stage = stage
+        self.key = key
+        self.dir = store.root / "artifacts" / stage / key
+
+    # -- state --------------------------------------------------------------------------------
+    @property
+    def done_path(self) -> Path:
+        return self.dir / "done.json"
+
+    def is_done(self) -> bool:
+        return self.done_path.exists()
+
+    def done_info(self) -> dict:
+        return json.loads(self.done_path.read_text())
+
+    def exists(self) -> bool:
+        return self.dir.exists()
+
+    def chunks_done(self) -> dict[int, dict]:
+        d = self.dir / "chunks"
+        out = {}
+        if d.exists():
+            for f in d.glob("*.json"):
+                try:
+                    out[int(f.stem)] = json.loads(f.read_text())
+                except (ValueError, OSError):
+                    pass  # unreadable marker: the chunk is redone
+        return out
+
+    def plan_info(self) -> dict | None:
+        p = self.dir / "plan.json"
+        return json.loads(p.read_text()) if p.exists() else None
+
+    def size_bytes(self) -> int:
+        return _dir_size(self.dir) if self.dir.exists() else 0
+
+    def lock_path(self) -> Path:
+        return self.store.root / "locks" / f"{self.stage}-{self.key}.lock"
+
+    # -- writing ------------------------------------------------------------------------------
+    def reset(self) -> None:
+        if self.dir.exists():
+            shutil.rmtree(self.dir)
+
+    def prepare(self, specs: list[ArraySpec], attrs: dict, n_chunks: int) -> bool:
+        """Create the group and its arrays, or keep them for a resume if they match.
+
+        Returns True when an earlier partial write with the same layout is being resumed.
+        """
+        import zarr
+
+        plan = {"schema": SCHEMA, "n_chunks": n_chunks,
+                "arrays": [[s.name, s.dtype, list(s.shape), list(s.dims), s.units, s.chunk_t]
+                           for s in specs]}
+        old = self.plan_info()
+        if old == plan and (self.dir / "data" / "zarr.json").exists():
+            return True
+        self.reset()
+        self.dir.mkdir(parents=True)
+        g = zarr.open_group(self.dir / "data", mode="w", zarr_format=3)
+        g.attrs.update(attrs)
+        for s in specs:
+            self._create_array(g, s)
+        _atomic_json(self.dir / "plan.json", plan)
+        return False
+
+    def _create_array(self, g, s: ArraySpec):
+        import zarr.codecs
+
+        if s.chunk_t is not None and len(s.shape) > 0:
+            chunks = (max(1, min(s.chunk_t, s.shape[0])),) + tuple(max(1, n) for n in s.shape[1:])
+        else:
+            chunks = tuple(max(1, n) for n in s.shape)
+        a = g.create_array(s.name, shape=s.shape, dtype=s.dtype, chunks=chunks,
+                           compressors=zarr.codecs.ZstdCodec(level=1), fill_value=0,
+                           overwrite=True)
+        a.attrs.update({"dims": list(s.dims), "units": s.units})
+        return a
+
+    def group(self, mode: str = "r"):
+        import zarr
+
+        return zarr.open_group(self.dir / "data", mode=mode, zarr_format=3)
+
+    def files_dir(self) -> Path:
+        d = self.dir / "files"
+        d.mkdir(parents=True, exist_ok=True)
+        return d
+
+    def write_chunk(self, index: int, t0: int, t1: int, arrays: dict[str, np.ndarray],
+                    seconds: float, group=None) -> None:
+        """Write frames [t0, t1) of T outputs (and whole non-T outputs), then the marker."""
+        g = group if group is not None else self.group("r+")
+        hashes = {}
+        for name, data in arrays.items():
+            arr = g[name]
+            data = np.asarray(data, dtype=arr.dtype)
+            is_t = arr.attrs.get("dims", [None])[:1] == ["T"]
+            if is_t:
+                want = (t1 - t0,) + tuple(arr.shape[1:])
+                if data.shape != want:
+                    raise ValueError(f"{self.stage}.{name}: chunk {index} has shape {data.shape}, "
+                                     f"expected {want}")
+                arr[t0:t1] = data
+            else:
+                if data.shape != tuple(arr.shape):
+                    raise ValueError(f"{self.stage}.{name}: shape {data.shape}, expected "
+                                     f"{tuple(arr.shape)}")
+                arr[...] = data
+            hashes[name] = array_digest(data)
+        _atomic_json(self.dir / "chunks" / f"{index}.json",
+                     {"t0": t0, "t1": t1, "hashes": hashes, "seconds": seconds})
+
+    def write_files_hashes(self) -> dict[str, str]:
+        d = self.dir / "files"
+        out = {}
+        if d.exists():
+            for f in sorted(d.iterdir()):
+                if f.is_file() and not f.name.startswith("."):
+                    h = hashlib.sha256()
+                    with open(f, "rb") as fh:
+                        for block in iter(lambda: fh.read(1 << 20), b""):
+                            h.update(block)
+                    out[f.name] = h.hexdigest()
+        return out
+
+    def finalize(self, attrs: dict, seconds: float) -> dict:
+        """Compute each output's content hash from the chunk markers, write attrs, mark done."""
+        markers = self.chunks_done()
+        plan = self.plan_info() or {"arrays": []}
+        content = {}
+        for name, dtype, shape, dims, _units, _ct in plan["arrays"]:
+            parts = [markers[i]["hashes"][name] for i in sorted(markers)
+                     if name in markers[i]["hashes"]]
+            content[name] = tokenize([dtype, shape, parts])
+        files = self.write_files_hashes()
+        g = self.group("r+")
+        full = dict(attrs)
+        full.update({"content_hash": content, "file_hash": files, "seconds": seconds,
+                     "finished": time.time()})
+        g.attrs.update(full)
+        chunk_seconds = sum(m.get("seconds", 0.0) for m in markers.values())
+        info = {"stage": self.stage, "key": self.key, "content_hash": content,
+                "file_hash": files, "seconds": seconds, "chunk_seconds": chunk_seconds,
+                "finished": time.time(), "outputs": [a[0] for a in plan["arrays"]],
+                "files": sorted(files)}
+        _atomic_json(self.done_path, info)
+        return info
+
+
+class Store:
+    """Root folder of the artifact store."""
+
+    def __init__(self, root: str | os.PathLike):
+        self.root = Path(root).resolve()
+
+    def artifact(self, stage: str, key: str) -> Artifact:
+        return Artifact(self, stage, key)
+
+    def stage_keys(self, stage: str) -> list[str]:
+        d = self.root / "artifacts" / stage
+        return sorted(p.name for p in d.iterdir() if p.is_dir()) if d.exists() else []
+
+    def all_artifacts(self) -> list[Artifact]:
+        d = self.root / "artifacts"
+        if not d.exists():
+            return []
+        return [Artifact(self, s.name, k.name) for s in sorted(d.iterdir()) if s.is_dir()
+                for k in sorted(s.iterdir()) if k.is_dir()]
+
+    # -- run manifests ------------------------------------------------------------------------
+    def write_manifest(self, run_id: str, manifest: dict) -> Path:
+        stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime(manifest.get("started", time.time())))
+        path = self.root / "runs" / f"{stamp}-{run_id}.json"
+        _atomic_json(path, manifest)
+        return path
+
+    def manifests(self) -> list[dict]:
+        d = self.root / "runs"
+        out = []
+        if d.exists():
+            for p in sorted(d.glob("*.json")):
+                try:
+                    m = json.loads(p.read_text())
+                except (OSError, ValueError):
+                    continue
+                m["_path"] = str(p)
+                out.append(m)
+        return out

@@ -1,0 +1,102 @@
+"""Per-artifact locks: an flock'ed file holding who has it (pid, host, run, since).
+
+flock locks belong to an open file description, so two threads of one process that each open
+the lock file exclude each other too (sweep points sharing an upstream stage rely on this).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import socket
+import time
+from pathlib import Path
+
+
+class LockTimeout(RuntimeError):
+    """The artifact stayed locked by another run for longer than the timeout."""
+
+
+def _describe(path: Path) -> str:
+    try:
+        info = json.loads(path.read_text() or "{}")
+    except (OSError, ValueError):
+        return "another run"
+    since = info.get("since")
+    when = time.strftime("%H:%M:%S", time.localtime(since)) if since else "?"
+    return f"run {info.get('run', '?')} (pid {info.get('pid', '?')} on {info.get('host', '?')}, since {when})"
+
+
+class ArtifactLock:
+    """Exclusive lock on one artifact. Use as a context manager.
+
+    If another run holds it, `on_wait(message)` is called once and the lock is waited for, up to
+    `timeout` seconds (None: forever), after which LockTimeout says who holds it.
+    """
+
+    def __init__(self, path: Path, run_id: str, *, timeout: float | None = None, on_wait=None):
+        self.path = path
+        self.run_id = run_id
+        self.timeout = timeout
+        self.on_wait = on_wait
+        self._fd: int | None = None
+
+    def acquire(self) -> "ArtifactLock":
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _describe(self.path)
+            if self.on_wait is not None:
+                self.on_wait(f"waiting for {self.path.stem}: locked by {holder}")
+            deadline = None if self.timeout is None else time.monotonic() + self.timeout
+            while True:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except BlockingIOError:
+                    if deadline is not None and time.monotonic() > deadline:
+                        os.close(fd)
+                        raise LockTimeout(
+                            f"{self.path.stem} is locked by {holder}; wait for it to finish "
+                            "or stop that run"
+                        ) from None
+                    time.sleep(0.05)
+        info = {"pid": os.getpid(), "host": socket.gethostname(), "run": self.run_id,
+                "since": time.time()}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(info).encode(), 0)
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        if self._fd is not None:
+            try:
+                os.ftruncate(self._fd, 0)
+                fcntl.flock(self._fd, fcntl.LOCK_UN)
+            finally:
+                os.close(self._fd)
+                self._fd = None
+
+    def __enter__(self) -> "ArtifactLock":
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+def is_locked(path: Path) -> bool:
+    """True when some process holds the lock at `path` right now."""
+    if not path.exists():
+        return False
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return False
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)
