@@ -666,7 +666,7 @@ def run(p: Plan, *, force: str | None = None, workers: int | None = None,
     manifest = {"run": run_id, "started": time.time(), "config_source": p.config.source,
                 "config": p.config.resolved(), "argv": argv or [], "targets": p.targets,
                 "force": force, "workers": workers, "scheduler": scheduler or "threads",
-                "stages": {}}
+                "order": list(p.nodes), "stages": {}}
     ran, cached = [], []
     client = None
     try:
@@ -688,7 +688,7 @@ def run(p: Plan, *, force: str | None = None, workers: int | None = None,
 
 def _run_node(p: Plan, node: Node, forced: bool, workers: int, scheduler: str | None,
               prog: _Progress, run_id: str, lock_timeout, nested: bool, client_box) -> dict:
-    from store import ArtifactLock
+    from store import ArtifactLock, LockTimeout
 
     art = p.store.artifact(node.name, node.key)
     base = {"impl": node.impl.impl, "key": node.key,
@@ -696,7 +696,12 @@ def _run_node(p: Plan, node: Node, forced: bool, workers: int, scheduler: str | 
             "external": node.external_hashes}
     if art.is_done() and not forced:
         return {**base, "status": "cached", "seconds": 0.0}
-    with ArtifactLock(art.lock_path(), run_id, timeout=lock_timeout, on_wait=prog.log):
+    lock = ArtifactLock(art.lock_path(), run_id, timeout=lock_timeout, on_wait=prog.log)
+    try:
+        lock.acquire()
+    except LockTimeout as e:
+        raise FlowError(str(e)) from None
+    with lock:
         if art.is_done() and not forced:  # another run finished it while we waited
             return {**base, "status": "cached", "seconds": 0.0}
         if forced:

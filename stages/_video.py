@@ -19,6 +19,7 @@ Every problem a user can cause (missing/corrupt file, bad range, ffmpeg failure)
 from __future__ import annotations
 
 import math
+import operator
 import os
 import re
 import subprocess
@@ -40,6 +41,7 @@ SHEET_GAP = 4              # contact sheet: pixels between tiles and around the 
 SHEET_LABEL_H = 18         # contact sheet: height of the label strip under each tile
 SHEET_BG = (22, 22, 22)    # contact sheet background, RGB
 SHEET_FG = (225, 225, 225)  # contact sheet label colour, RGB
+_END = object()            # end-of-iterator sentinel
 
 
 class VideoError(ValueError):
@@ -122,9 +124,9 @@ def _even_size(src_w: int, src_h: int, max_side: int | None) -> tuple[int, int]:
 def _select(path, n: int, start: int, end: int | None, stride: int) -> tuple[int, ...]:
     """Validate start/end/stride against ``n`` source frames; return the selected indices."""
     try:
-        start, stride = int(start), int(stride)
-        end = n if end is None else int(end)
-    except (TypeError, ValueError):
+        start, stride = operator.index(start), operator.index(stride)
+        end = n if end is None else operator.index(end)
+    except TypeError:
         raise _err(path, f"start/end/stride must be integers (got {start!r}, {end!r}, {stride!r})")
     if stride < 1:
         raise _err(path, f"stride={stride} is invalid; it must be >= 1")
@@ -142,12 +144,7 @@ def _select(path, n: int, start: int, end: int | None, stride: int) -> tuple[int
 
 def _input_section(log: str) -> list[str]:
     """Lines of ffmpeg's log that describe the *input* (before 'Output #'/'Stream mapping')."""
-    out = []
-    for line in log.splitlines():
-        if "Output #" in line or "Stream mapping" in line:
-            break
-        out.append(line)
-    return out
+    return re.split(r"Output #|Stream mapping", log, maxsplit=1)[0].splitlines()
 
 
 def _streams(log: str, kind: str) -> list[str]:
@@ -224,6 +221,7 @@ def _count_frames(path: str) -> tuple[int, int, int, float, tuple[float, ...]]:
 
 
 def _file_stamp(path: str) -> tuple[int, int]:
+    """(size in bytes, mtime in ns): tells whether a file changed since it was probed."""
     st = os.stat(path)
     return st.st_size, st.st_mtime_ns
 
@@ -296,7 +294,7 @@ def probe(path, *, start: int = 0, end: int | None = None, stride: int = 1,
     if not p.exists():
         raise _err(p, "no such file or folder")
     p = p.resolve()
-    if max_side is not None and (int(max_side) != max_side or max_side < 2):
+    if max_side is not None and (not isinstance(max_side, (int, np.integer)) or max_side < 2):
         raise _err(p, f"max_side={max_side!r} is invalid; use None or an integer >= 2")
     pts = None
     if p.is_dir():
@@ -446,9 +444,12 @@ def _as_rgb_u8(frame, i: int, path) -> np.ndarray:
     return np.ascontiguousarray(a)
 
 
-def _pipe_video(frames: Iterable[np.ndarray], out: Path, fps: float, crf: int,
+def _pipe_video(frames: Iterable[np.ndarray], tmp: Path, out: Path, fps: float, crf: int,
                 faststart: bool) -> int:
-    """Encode frames to H.264 mp4 ``out`` through ffmpeg's stdin; return the frame count."""
+    """Encode frames to H.264 mp4 ``tmp`` through ffmpeg's stdin; return the frame count.
+
+    ``out`` (the final path) is only used in error messages.
+    """
     it = iter(frames)
     try:
         first = _as_rgb_u8(next(it), 0, out)
@@ -462,7 +463,7 @@ def _pipe_video(frames: Iterable[np.ndarray], out: Path, fps: float, crf: int,
            "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{w}x{h}", "-framerate", _fps_arg(fps),
            "-i", "pipe:0", "-map", "0:v:0", "-c:v", "libx264", "-preset", "medium",
            "-crf", str(int(crf)), "-pix_fmt", "yuv420p", "-colorspace", "smpte170m",
-           *(["-movflags", "+faststart"] if faststart else []), "-f", "mp4", str(out)]
+           *(["-movflags", "+faststart"] if faststart else []), "-f", "mp4", str(tmp)]
     with tempfile.TemporaryFile() as errf:
         proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=errf)
         n, frame = 0, first
@@ -472,8 +473,8 @@ def _pipe_video(frames: Iterable[np.ndarray], out: Path, fps: float, crf: int,
                     raise _err(out, f"frame {n} has shape {frame.shape} but frame 0 has {first.shape}")
                 proc.stdin.write(frame.data)
                 n += 1
-                nxt = next(it, None)
-                frame = None if nxt is None else _as_rgb_u8(nxt, n, out)
+                nxt = next(it, _END)
+                frame = None if nxt is _END else _as_rgb_u8(nxt, n, out)
             proc.stdin.close()
             rc = proc.wait()
         except BrokenPipeError:  # ffmpeg died; its stderr says why
@@ -495,24 +496,33 @@ def _pipe_video(frames: Iterable[np.ndarray], out: Path, fps: float, crf: int,
     return n
 
 
-def _mux_audio(video: Path, audio_from: str, start_s: float, duration_s: float, out: Path) -> None:
-    """Copy ``video``'s H.264 stream plus ``audio_from``'s first audio stream into ``out``.
-
-    Audio starts at ``start_s`` of ``audio_from`` and is cut at the video's duration (the video
-    is never shortened). The audio is stream-copied when mp4 can hold its codec, else AAC.
-    """
-    rc, log = _run_ffmpeg(["-i", audio_from], 60)
+def _audio_source(path) -> tuple[str | None, float | None]:
+    """(codec of the first audio stream or None, container duration in s or None)."""
+    a = Path(os.fspath(path)).expanduser()
+    if not a.is_file():
+        raise _err(a, "audio source not found")
+    log = _run_ffmpeg(["-i", str(a)], 60)[1]
     codecs = _streams(log, "Audio")
-    if not codecs:
-        raise _err(audio_from, "has no audio stream")  # callers check first; defensive
-    modes = (["copy"] if codecs[0] in MP4_COPY_AUDIO else []) + ["aac"]
+    m = re.search(r"Duration: (\d+):(\d+):(\d+(?:\.\d+)?)", "\n".join(_input_section(log)))
+    dur = int(m.group(1)) * 3600 + int(m.group(2)) * 60 + float(m.group(3)) if m else None
+    return (codecs[0] if codecs else None), dur
+
+
+def _mux_audio(video: Path, audio_from: str, codec: str, start_s: float, duration_s: float,
+               tmp: Path, out: Path) -> None:
+    """Copy ``video``'s H.264 stream plus ``audio_from``'s first audio stream into ``tmp``.
+
+    Audio starts at ``start_s`` of ``audio_from`` and is cut at ``duration_s`` (the video's
+    length; the video is never shortened). The audio is stream-copied when mp4 can hold
+    ``codec``, else (or if copying fails) re-encoded to AAC. ``out`` names errors.
+    """
     tail = ""
-    for mode in modes:
+    for mode in (["copy"] if codec in MP4_COPY_AUDIO else []) + ["aac"]:
         args = ["-loglevel", "error", "-y", "-i", str(video),
                 *(["-ss", f"{start_s:.6f}"] if start_s > 0 else []), "-i", audio_from,
                 "-map", "0:v:0", "-map", "1:a:0", "-c:v", "copy", "-c:a", mode,
                 *(["-b:a", "192k"] if mode == "aac" else []), "-t", f"{duration_s:.6f}",
-                "-movflags", "+faststart", "-f", "mp4", str(out)]
+                "-movflags", "+faststart", "-f", "mp4", str(tmp)]
         rc, log = _run_ffmpeg(args, 600)
         if rc == 0:
             return
@@ -527,31 +537,39 @@ def encode_mp4(frames: Iterable[np.ndarray], path, *, fps: float, audio_from: st
     Args:
         frames: any iterable (consumed once, streamed); all frames the same even size.
         fps: output frame rate; kept exactly (e.g. 29.97002997 is written as 30000/1001).
-        audio_from: a media file whose first audio stream is added (if it has one),
-            starting at ``audio_start_s`` seconds of it and cut to the video's length.
+        audio_from: a media file whose first audio stream is added (if it has one; if not,
+            the output simply has no audio), starting at ``audio_start_s`` seconds of it and
+            cut to the video's length. For a clip cut from source frame ``s`` use
+            ``audio_start_s = s / info.src_fps``.
         crf: x264 quality, 0 (lossless) .. 51; 18 is visually near-transparent.
 
     Writes to a hidden temporary file in the same folder and renames it into place, so
     ``path`` is never left half-written. Raises VideoError on bad input or ffmpeg failure.
     """
-    out = Path(os.fspath(path)).expanduser().resolve()
-    if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
+    out = Path(os.path.abspath(Path(os.fspath(path)).expanduser()))
+    try:
+        ok = math.isfinite(float(fps)) and float(fps) > 0
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
         raise _err(out, f"fps={fps!r} is invalid; it must be a positive number")
     if not 0 <= int(crf) <= 51:
         raise _err(out, f"crf={crf!r} is invalid; x264 accepts 0..51")
-    with_audio = False
+    codec = None
     if audio_from is not None:
-        a = Path(os.fspath(audio_from)).expanduser()
-        if not a.is_file():
-            raise _err(a, "audio source not found")
-        with_audio = bool(_streams(_run_ffmpeg(["-i", str(a)], 60)[1], "Audio"))
+        codec, dur = _audio_source(audio_from)
+        end_s = math.inf if dur is None else dur
+        if codec and not 0 <= audio_start_s < end_s:
+            raise _err(audio_from, f"audio_start_s={audio_start_s} is outside its audio "
+                                   f"(0 .. {end_s:.3f} s)")
     out.parent.mkdir(parents=True, exist_ok=True)
     tag = f".{out.stem}.{uuid.uuid4().hex[:8]}"
     tmp_v, tmp_av = out.with_name(tag + ".video.mp4"), out.with_name(tag + ".partial.mp4")
     try:
-        n = _pipe_video(frames, tmp_v, float(fps), int(crf), faststart=not with_audio)
-        if with_audio:
-            _mux_audio(tmp_v, str(a), float(audio_start_s), (n + 0.5) / float(fps), tmp_av)
+        n = _pipe_video(frames, tmp_v, out, float(fps), int(crf), faststart=codec is None)
+        if codec is not None:
+            _mux_audio(tmp_v, str(audio_from), codec, float(audio_start_s),
+                       (n + 0.5) / float(fps), tmp_av, out)
             os.replace(tmp_av, out)
         else:
             os.replace(tmp_v, out)
@@ -588,7 +606,7 @@ def _fit_tile(frame: np.ndarray, tw: int, th: int) -> np.ndarray:
     import cv2
 
     a = np.asarray(frame)
-    if a.dtype != np.uint8 or a.ndim not in (2, 3):
+    if a.dtype != np.uint8 or not (a.ndim == 2 or (a.ndim == 3 and a.shape[2] in (3, 4))):
         raise ValueError(f"contact_sheet frames must be uint8 HxW or HxWx3, got {a.dtype} {a.shape}")
     if a.ndim == 2:
         a = np.repeat(a[:, :, None], 3, axis=2)

@@ -249,7 +249,8 @@ class Store:
 
     # -- run manifests ------------------------------------------------------------------------
     def write_manifest(self, run_id: str, manifest: dict) -> Path:
-        stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime(manifest.get("started", time.time())))
+        t = manifest.get("started", time.time())
+        stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime(t)) + f".{int(t * 1e6) % 1000000:06d}"
         path = self.root / "runs" / f"{stamp}-{run_id}.json"
         _atomic_json(path, manifest)
         return path

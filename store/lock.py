@@ -81,7 +81,7 @@ class ArtifactLock:
                 self._fd = None
 
     def __enter__(self) -> "ArtifactLock":
-        return self.acquire()
+        return self if self._fd is not None else self.acquire()
 
     def __exit__(self, *exc) -> None:
         self.release()
