@@ -64,8 +64,10 @@ def _load_any(path_or_mesh):
     if p.suffix.lower() not in MESH_EXTENSIONS:
         raise SplatError(f"{p}: unsupported mesh type {p.suffix!r}; use one of "
                          f"{', '.join(MESH_EXTENSIONS)}")
-    try:
-        return trimesh.load_scene(str(p)), str(p)
+    try:  # load_scene: trimesh >= 4.5; older 4.x: load(force="scene")
+        if hasattr(trimesh, "load_scene"):
+            return trimesh.load_scene(str(p)), str(p)
+        return trimesh.load(str(p), force="scene"), str(p)
     except Exception as exc:  # trimesh raises many types for broken files
         raise SplatError(f"{p}: could not load mesh ({type(exc).__name__}: {exc})") from exc
 
@@ -196,11 +198,22 @@ class _Surfels:
     area: float          # visible (non-masked) surface area estimate, source units^2
 
 
-def _draw(mesh, parts, part_of_face, local_face, m, rng):
-    """One round of m area-weighted samples; returns the kept columns as a tuple."""
+def _sample_surface(mesh, m: int, rng):
+    """trimesh.sample.sample_surface with barycentric coordinates on any trimesh >= 4.0:
+    (f64[m,3] points, i64[m] face index, f64[m,3] barycentric)."""
     import trimesh
 
-    pts, fidx, bary = trimesh.sample.sample_surface(mesh, m, return_barycentric=True, seed=rng)
+    try:
+        return trimesh.sample.sample_surface(mesh, m, return_barycentric=True, seed=rng)
+    except TypeError:  # older trimesh without return_barycentric
+        pts, fidx = trimesh.sample.sample_surface(mesh, m, seed=rng)
+        tri = np.asarray(mesh.triangles)[fidx]
+        return pts, fidx, trimesh.triangles.points_to_barycentric(tri, pts)
+
+
+def _draw(mesh, parts, part_of_face, local_face, m, rng):
+    """One round of m area-weighted samples; returns the kept columns as a tuple."""
+    pts, fidx, bary = _sample_surface(mesh, m, rng)
     rgb, alpha = np.empty((m, 3)), np.empty(m)
     keep = np.empty(m, dtype=bool)
     pid = part_of_face[fidx]
@@ -524,6 +537,8 @@ def _beaded(inner_radius, count: int = 24, bead_r: float = 0.0035):
     return parts
 
 
+_PROC_OPACITY = 0.95
+_PROC_THICKNESS_RATIO = 0.1
 _BUILDERS = {"gold_bangle": _gold_bangle, "stone_bangle": _stone_bangle,
              "silver_bangle": _silver_bangle, "beaded": _beaded}
 BRACELET_KINDS = tuple(_BUILDERS)
@@ -538,11 +553,11 @@ def procedural_bracelet(kind: str, *, inner_radius: float = 0.034, n: int = 2000
                          f"{', '.join(BRACELET_KINDS)}")
     if not (math.isfinite(inner_radius) and 0.005 <= inner_radius <= 0.2):
         raise SplatError(f"inner_radius must be in [0.005, 0.2] m, got {inner_radius}")
-    _check_args(n, 0.5, 1.0)
+    _check_args(n, _PROC_OPACITY, _PROC_THICKNESS_RATIO)
     meshes, finishes = zip(*_BUILDERS[kind](float(inner_radius)))
-    s = _sample_parts(list(meshes), int(n), seed)
-    g = _surfels_to_gaussians(s.points, s.normals, s.rgb, np.full(n, 0.95),
-                              math.sqrt(s.area / n), 0.1)
+    s = _sample_parts(list(meshes), int(n), seed)  # same sampler as mesh_to_gaussians
+    g = _surfels_to_gaussians(s.points, s.normals, s.rgb, np.full(n, _PROC_OPACITY),
+                              math.sqrt(s.area / n), _PROC_THICKNESS_RATIO)
     base = np.array([f.base for f in finishes])[s.part]  # f64[n,3] exact (face colours are uint8)
     spec = np.array([f.spec for f in finishes])[s.part]  # f64[n,3]
     sh = specular_sh(s.normals, spec)

@@ -197,10 +197,13 @@ class Gaussians:
 
     @classmethod
     def from_arrays(cls, d: dict) -> "Gaussians":
+        """Inverse of as_arrays (copies, so the result never aliases the inputs)."""
         missing = [key for key in _ARRAY_KEYS if key not in d]
         if missing:
             raise SplatError(f"Gaussian arrays missing keys: {', '.join(missing)}")
-        return cls(*(d[key] for key in _ARRAY_KEYS), normals=d.get("normals"))
+        normals = d.get("normals")
+        return cls(*(np.array(d[key], dtype=np.float32) for key in _ARRAY_KEYS),
+                   normals=None if normals is None else np.array(normals, dtype=np.float32))
 
 
 def concat(parts: list[Gaussians]) -> Gaussians:

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import functools
+
 from pydantic import BaseModel, ConfigDict, Field
 
 from dag import stage
@@ -20,10 +22,19 @@ class DecodeFileCfg(BaseModel):
 
 
 def _probe(cfg: DecodeFileCfg):
+    import os
+
+    st = os.stat(cfg.path) if os.path.exists(cfg.path) else None
+    stamp = (st.st_size, st.st_mtime_ns) if st else None
+    return _probe_cached(cfg.path, stamp, cfg.start, cfg.end, cfg.stride, cfg.max_side)
+
+
+@functools.lru_cache(maxsize=16)
+def _probe_cached(path, _stamp, start, end, stride, max_side):
+    """probe() decodes the whole file to count frames: do it once per file version."""
     from ._video import probe
 
-    return probe(cfg.path, start=cfg.start, end=cfg.end, stride=cfg.stride,
-                 max_side=cfg.max_side)
+    return probe(path, start=start, end=end, stride=stride, max_side=max_side)
 
 
 def _prepare_file(cfg: DecodeFileCfg) -> dict:

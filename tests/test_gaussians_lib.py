@@ -440,10 +440,13 @@ def test_texture_factor_and_alpha_mask(tmp_path):
     assert g.n == 3000
     assert g.means[:, 0].max() < 0.5 + 1.5 / 64  # right half cut out (up to bilinear blur)
     rgb = sh_dc_to_rgb(g.sh[:, 0])
-    red = (g.means[:, 1] > 0.6) & (g.means[:, 0] < 0.4)
+    x, y = g.means[:, 0], g.means[:, 1]
+    red = (y > 0.6) & (y < 0.95) & (x > 0.05) & (x < 0.4)  # away from the REPEAT-wrapped edges
     # sRGB texture * linear factor 0.5 (the factor passes through uint8 in trimesh)
     want = linear_to_srgb(srgb_to_linear(1.0) * 128 / 255)
-    assert np.allclose(rgb[red, 0], want, atol=3e-3) and np.allclose(rgb[red, 1:], 0, atol=1e-3)
+    assert red.sum() > 300
+    assert np.allclose(rgb[red, 0], want, atol=3e-3)
+    assert np.allclose(rgb[red, 1:], 0, atol=1e-3)
 
 
 def test_vertex_colours_interpolated(tmp_path):

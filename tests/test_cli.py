@@ -1,0 +1,111 @@
+"""The `flow` CLI through click's CliRunner and through a real subprocess."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+import cli
+
+TESTS = Path(__file__).resolve().parent
+
+
+@pytest.fixture()
+def cfg_file(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(TESTS))
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")]))
+    p = tmp_path / "c.yaml"
+    p.write_text(textwrap.dedent(f"""
+        modules: [flowtest_stages]
+        store: {tmp_path / 'flowstore'}
+        chunk: 8
+        t_src: {{frames: 20, size: 32}}
+    """))
+    return p
+
+
+def _invoke(*args):
+    r = CliRunner().invoke(cli.main, list(args), catch_exceptions=False)
+    return r
+
+
+def test_run_status_graph_show_gc(cfg_file, tmp_path):
+    r = _invoke("run", str(cfg_file), "--until", "t_sum", "-q")
+    assert r.exit_code == 0, r.output
+    r = _invoke("status", str(cfg_file), "--until", "t_sum")
+    assert r.exit_code == 0
+    lines = r.output.splitlines()
+    assert lines[0].split() == ["stage", "impl", "key", "state", "size", "seconds"]
+    rows = {ln.split()[0]: ln.split() for ln in lines[2:]}
+    assert rows["t_src"][3] == "done" and rows["t_sum"][3] == "done"
+    r = _invoke("status", str(cfg_file), "--until", "t_sum", "--set", "t_map.gain=9")
+    rows = {ln.split()[0]: ln.split() for ln in r.output.splitlines()[2:]}
+    assert rows["t_src"][3] == "done" and rows["t_map"][3] == "stale"
+    r = _invoke("graph", str(cfg_file), "--dot")
+    assert r.exit_code == 0 and "digraph" in r.output
+    png = tmp_path / "img.png"
+    r = _invoke("show", str(cfg_file), "t_src.img", "--frame", "3", "-o", str(png))
+    assert r.exit_code == 0, r.output
+    import cv2
+
+    img = cv2.imread(str(png))
+    assert img.shape == (32, 32, 3) and img.std() > 10  # a colour-mapped picture, not blank
+    plot = tmp_path / "total.png"
+    assert _invoke("show", str(cfg_file), "t_sum.total", "-o", str(plot)).exit_code == 0
+    assert cv2.imread(str(plot)) is not None
+    r = _invoke("gc", "--config", str(cfg_file), "--dry-run")
+    assert r.exit_code == 0
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--set", "t_map.gian=3"], "t_map.gian: unknown key; valid keys: impl, gain"),
+    (["--set", "t_src.frames=many"], "t_src.frames: expected int"),
+    (["--until", "nope"], "--until nope: unknown stage"),
+    (["--set", "oops"], "expected key=value"),
+])
+def test_bad_input_exits_2_with_one_line(cfg_file, args, needle):
+    r = CliRunner().invoke(cli.main, ["run", str(cfg_file), *args])
+    assert r.exit_code == 2
+    out = r.output.strip().splitlines()
+    assert len(out) == 1 and needle in out[0], r.output
+
+
+def test_show_refuses_an_uncomputed_stage(cfg_file, tmp_path):
+    r = CliRunner().invoke(cli.main, ["show", str(cfg_file), "t_map", "-o", str(tmp_path / "x.png")])
+    assert r.exit_code == 2 and "not computed" in r.output
+
+
+def _sub(args, cwd, **kw):
+    return subprocess.run([sys.executable, "-m", "cli", *args], cwd=cwd, capture_output=True,
+                          text=True, timeout=120, **kw)
+
+
+def test_real_subprocess_help_and_errors(cfg_file, tmp_path):
+    r = _sub(["--help"], tmp_path)
+    assert r.returncode == 0 and "run" in r.stdout and "sweep" in r.stdout
+    r = _sub(["run", "--help"], tmp_path)
+    assert "--until" in r.stdout and "--scheduler" in r.stdout
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("t_src: {frames: [1}\n")
+    r = _sub(["run", str(bad)], tmp_path)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+    assert "not valid YAML" in r.stderr
+    r = _sub(["run", str(tmp_path / "missing.yaml")], tmp_path)
+    assert r.returncode == 2 and "config file not found" in r.stderr
+
+
+def test_noop_rerun_imports_no_torch(cfg_file, tmp_path):
+    assert _sub(["run", str(cfg_file), "--until", "t_sum", "-q"], tmp_path).returncode == 0
+    code = ("import sys, dag; c = dag.load_config(sys.argv[1]); "
+            "r = dag.run(dag.plan(c, until='t_sum'), quiet=True); "
+            "print(len(r.ran), 'torch' in sys.modules, 'cv2' in sys.modules)")
+    r = subprocess.run([sys.executable, "-c", code, str(cfg_file)], capture_output=True,
+                       text=True, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["0", "False", "False"]
