@@ -363,7 +363,12 @@ def load_config(path: str | os.PathLike | None = None, overrides=(), *,
         source = "<dict>"
     if not isinstance(values, dict):
         raise ConfigError(f"config error: {source}: the top level must be a mapping")
-    for k, v in parse_set(overrides) if overrides and isinstance(overrides[0], str) else overrides:
+    pairs = parse_set(overrides) if overrides and isinstance(overrides[0], str) else overrides
+    for k, v in pairs:
+        # switching a stage's implementation drops the file's keys meant for the old one
+        if k.count(".") == 1 and k.endswith(".impl") and isinstance(values.get(k[:-5]), dict) \
+                and values[k[:-5]].get("impl") != v:
+            values[k[:-5]] = {}
         _apply_set(values, k, v)
     for k, t in GLOBAL_KEYS.items():
         if k in values and not isinstance(values[k], t) or (t is int and isinstance(values.get(k), bool)):
@@ -834,6 +839,14 @@ def _exec_whole(p, node, art, views, attrs, prog):
             bar.close()
         return ("resumed" if done else "ran"), n_chunks - len(done)
     bar = prog.bar(node.name, 1, unit="step")
+    try:
+        return _exec_whole_once(p, node, art, attrs, kwargs, bar)
+    finally:
+        bar.close()
+
+
+def _exec_whole_once(p, node, art, attrs, kwargs, bar):
+    si, chunk = node.impl, p.config.chunk
     import shutil
     import tempfile
 
@@ -870,7 +883,6 @@ def _exec_whole(p, node, art, views, attrs, prog):
         if tmp_files is not None:
             shutil.rmtree(tmp_files, ignore_errors=True)
     bar.update(1)
-    bar.close()
     return "ran", 1
 
 

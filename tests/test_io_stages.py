@@ -1,0 +1,100 @@
+"""decode / encode / splat through the engine, on the real sample data in ../shared/data."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import dag
+from stages import _gaussians, _video
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+needs_data = pytest.mark.skipif(not DATA.exists(), reason=f"sample data not found at {DATA}")
+
+
+def _run(tmp_path, until, **sections):
+    values = {"store": str(tmp_path / "flowstore"), "chunk": 8}
+    values.update(sections)
+    p = dag.plan(dag.load_config(values=values), until=until)
+    return dag.run(p, quiet=True, workers=2), p
+
+
+def _arr(p, stage, out):
+    return np.asarray(p.store.artifact(stage, p.nodes[stage].key).group()[out][...])
+
+
+@needs_data
+def test_video_round_trip_decode_encode_decode(tmp_path):
+    clip = DATA / "videos" / "handpose3d_cam1_test.mp4"
+    out = tmp_path / "rt.mp4"
+    r, p = _run(tmp_path, "encode",
+                decode={"impl": "file", "path": str(clip), "start": 10, "end": 40,
+                        "max_side": 256},
+                encode={"output": str(out), "contact_sheet": str(tmp_path / "sheet.png")})
+    assert r.ran == ["decode", "encode"]
+    frames = _arr(p, "decode", "frames")
+    assert frames.shape == (30, 256, 256, 3)
+    info = _video.probe(out)
+    assert info.src_frames == 30 and abs(info.src_fps - 30.0) < 0.01
+    # decode the encoded file again through the engine
+    r2, p2 = _run(tmp_path, "decode", decode={"impl": "file", "path": str(out)})
+    again = _arr(p2, "decode", "frames")
+    err = np.abs(again.astype(np.int16) - frames.astype(np.int16)).mean()
+    assert again.shape == frames.shape and err < 3.0  # H.264 crf 18 is lossy: ~1.8 measured
+    assert (tmp_path / "sheet.png").exists()
+    # the same clip at another path has the same key: files enter by content
+    import shutil
+
+    moved = tmp_path / "moved.mp4"
+    shutil.copy(clip, moved)
+    r3, p3 = _run(tmp_path, "decode", decode={"impl": "file", "path": str(moved), "start": 10,
+                                              "end": 40, "max_side": 256})
+    assert r3.ran == [] and p3.nodes["decode"].key == p.nodes["decode"].key
+
+
+@needs_data
+def test_decode_folder_and_bad_input(tmp_path):
+    import cv2
+
+    d = tmp_path / "frames"
+    d.mkdir()
+    for i in range(5):
+        cv2.imwrite(str(d / f"img{i + 1}.png"), np.full((32, 48, 3), 40 * i, np.uint8))
+    _, p = _run(tmp_path, "decode", decode={"impl": "file", "path": str(d)})
+    f = _arr(p, "decode", "frames")
+    assert f.shape == (5, 32, 48, 3) and list(f[:, 0, 0, 0]) == [0, 40, 80, 120, 160]
+    bad = tmp_path / "bad.mp4"
+    bad.write_bytes(np.random.default_rng(0).bytes(5000))
+    with pytest.raises(dag.FlowError, match="bad.mp4"):
+        _run(tmp_path, "decode", decode={"impl": "file", "path": str(bad)})
+
+
+@needs_data
+def test_splat_ply_round_trip_through_the_stage(tmp_path):
+    src = DATA / "splats" / "kacytran_try_iter7000_point_cloud.ply"
+    exp = tmp_path / "b.ply"
+    _, p = _run(tmp_path, "splat", splat={"impl": "ply", "path": str(src), "export": str(exp)})
+    g0 = _gaussians.read_ply(src)
+    g1 = _gaussians.read_ply(exp)
+    assert g1.degree == 3 and g1.n == 9080
+    np.testing.assert_array_equal(g0.sh, g1.sh)
+    np.testing.assert_array_equal(_arr(p, "splat", "means"), g0.means)
+    _, p = _run(tmp_path, "splat", splat={"impl": "ply", "path": str(src), "units": "mm"})
+    np.testing.assert_allclose(_arr(p, "splat", "means"), g0.means / 1000, rtol=1e-6)
+
+
+@needs_data
+def test_splat_mesh_and_builtin(tmp_path):
+    mesh = DATA / "meshes" / "sketchfab_rowley_bracelet_cuff.glb"
+    _, p = _run(tmp_path, "splat", splat={"impl": "mesh", "path": str(mesh), "n": 3000,
+                                          "scale": 0.035})
+    means = _arr(p, "splat", "means")
+    assert means.shape == (3000, 3) and np.abs(means.mean(0)).max() < 0.01
+    _, p = _run(tmp_path, "splat", splat={"impl": "builtin", "kind": "gold_bangle", "n": 4000})
+    m = _arr(p, "splat", "means")
+    r = np.hypot(m[:, 0], m[:, 1])
+    assert abs(r.min() - 0.034) < 1e-3 and _arr(p, "splat", "sh").shape == (4000, 16, 3)
+    with pytest.raises(dag.FlowError, match="gold_bangle"):
+        _run(tmp_path, "splat", splat={"impl": "builtin", "kind": "tin_foil"})
