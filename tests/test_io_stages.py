@@ -98,3 +98,24 @@ def test_splat_mesh_and_builtin(tmp_path):
     assert abs(r.min() - 0.034) < 1e-3 and _arr(p, "splat", "sh").shape == (4000, 16, 3)
     with pytest.raises(dag.FlowError, match="gold_bangle"):
         _run(tmp_path, "splat", splat={"impl": "builtin", "kind": "tin_foil"})
+
+
+def test_encode_copies_the_source_audio_and_keeps_fps(tmp_path):
+    import subprocess
+
+    import imageio_ffmpeg
+
+    src = tmp_path / "with_audio.mp4"
+    subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-v", "error", "-f", "lavfi", "-i",
+                    "testsrc=size=96x64:rate=25:duration=2", "-f", "lavfi", "-i",
+                    "sine=frequency=440:duration=2", "-c:v", "libx264", "-pix_fmt", "yuv420p",
+                    "-c:a", "aac", "-shortest", str(src)], check=True)
+    out = tmp_path / "enc.mp4"
+    _run(tmp_path, "encode", decode={"impl": "file", "path": str(src)},
+         encode={"output": str(out), "contact_sheet": None})
+    info = _video.probe(out)
+    assert info.has_audio and abs(info.src_fps - 25.0) < 0.01 and info.src_frames == 50
+    out2 = tmp_path / "silent.mp4"
+    _run(tmp_path, "encode", decode={"impl": "file", "path": str(src)},
+         encode={"output": str(out2), "audio": False})
+    assert not _video.probe(out2).has_audio
