@@ -25,6 +25,7 @@ Only stdlib / numpy / dataclasses at module top; cv2 is imported inside function
 from __future__ import annotations
 
 import functools
+import threading
 import math
 import os
 from dataclasses import dataclass
@@ -643,6 +644,9 @@ class _Clip:
         self.noise_off = rng.integers(0, n, p.frames)
 
 
+_CLIP_LOCK = threading.Lock()
+
+
 @functools.lru_cache(maxsize=2)
 def _clip(p: SceneParams) -> _Clip:
     return _Clip(p)
@@ -976,7 +980,9 @@ def render(p: SceneParams, t0: int, t1: int) -> dict:
     from concurrent.futures import ThreadPoolExecutor
     if not 0 <= t0 <= t1 <= p.frames:
         raise ValueError(f"frame range [{t0}, {t1}) outside [0, {p.frames})")
-    c, n, H, W = _clip(p), t1 - t0, p.height, p.width
+    with _CLIP_LOCK:  # concurrent chunks of one clip build its textures once, not per thread
+        c = _clip(p)
+    n, H, W = t1 - t0, p.height, p.width
     out = {"frames": np.empty((n, H, W, 3), np.uint8), "depth": np.empty((n, H, W), np.float32),
            "normals": np.empty((n, H, W, 3), np.float32), "skin": np.empty((n, H, W), np.uint8),
            "shading": np.empty((n, H, W), np.float32)}

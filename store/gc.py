@@ -54,7 +54,10 @@ def collect(store: Store, *, keep_runs: int | None = None, dry_run: bool = False
                 art.lock_path().unlink()
             except FileNotFoundError:
                 pass
+    busy = [a.dir for a in store.all_artifacts() if is_locked(a.lock_path())]
     for root, _dirs, files in os.walk(store.root):
+        if any(Path(root).is_relative_to(b) for b in busy):
+            continue  # a running write owns its temp files
         for f in files:
             if f.endswith(".partial"):
                 p = Path(root) / f
