@@ -7,7 +7,6 @@ Every option can also come from the environment with the FLOW_ prefix (FLOW_STOR
 from __future__ import annotations
 
 import functools
-import os
 import sys
 from pathlib import Path
 

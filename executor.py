@@ -1,0 +1,462 @@
+"""Execution of a plan (see dag.py): per-frame stages over frame chunks on dask (threads, or a
+dask.distributed cluster), whole-clip stages once, streaming stages chunk by chunk; run
+manifests; exports of file outputs; sweeps of many keyed runs over one store.
+
+Every stage runs under its artifact's lock, writes its chunks, and is marked done only after
+the data is on disk, so a killed run resumes at its first incomplete chunk.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import sys
+import tempfile
+import threading
+import time
+import traceback
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+from dag import (REGISTRY, ConfigError, FlowError, Node, Plan, StageImpl, _apply_set,
+                 default_config_path, load_config, load_modules, plan)
+from store import ArraySpec, ArtifactLock, FileHashCache, LockTimeout, Store
+
+
+class Inputs:
+    """A read view of one upstream artifact: `view["frames"]` is a lazy zarr array."""
+
+    def __init__(self, store: Store, stage_name: str, key: str):
+        self.stage, self.key = stage_name, key
+        self.artifact = store.artifact(stage_name, key)
+        self._group = None
+
+    @property
+    def group(self):
+        if self._group is None:
+            self._group = self.artifact.group("r")
+        return self._group
+
+    def __getitem__(self, name: str):
+        return self.group[name]
+
+    def __contains__(self, name: str) -> bool:
+        return name in self.artifact.done_info().get("outputs", [])
+
+    @property
+    def attrs(self) -> dict:
+        return dict(self.group.attrs)
+
+    def file(self, name: str) -> Path:
+        return self.artifact.dir / "files" / name
+
+
+def _open_inputs(store: Store, input_keys: dict[str, tuple[str, str]]) -> dict[str, Inputs]:
+    return {role: Inputs(store, s, k) for role, (s, k) in input_keys.items()}
+
+
+def _bind_dims(views: dict[str, Inputs]) -> dict[str, int]:
+    """Axis sizes named by the inputs' arrays (e.g. T, H, W of decode.frames)."""
+    dims: dict[str, int] = {}
+    for v in views.values():
+        for name in v.artifact.done_info().get("outputs", []):
+            arr = v[name]
+            for d, n in zip(arr.attrs.get("dims", []), arr.shape):
+                if not d.isdigit():
+                    dims.setdefault(d, int(n))
+    return dims
+
+
+def _specs(si: StageImpl, dims: dict[str, int], chunk: int) -> list[ArraySpec]:
+    out = []
+    for name, o in si.outputs.items():
+        try:
+            shape = tuple(int(d) if d.isdigit() else dims[d] for d in o.dims)
+        except KeyError as e:
+            raise FlowError(f"stage {si.stage}: cannot size output {name!r}: axis {e} unknown")
+        out.append(ArraySpec(name, o.dtype, shape, o.dims, o.units, chunk if o.per_t else None))
+    return out
+
+
+def _prepare(si: StageImpl, cfg, views) -> dict:
+    """{"dims": axis sizes, "attrs": metadata} from the stage's prepare() or its inputs."""
+    if si.prepare is not None:
+        return si.prepare(cfg, **views) or {}
+    return {"dims": _bind_dims(views), "attrs": {}}
+
+
+def _run_chunk(payload: dict) -> int:
+    """One frame chunk of a per-frame stage; runs on a dask worker (thread or process)."""
+    load_modules(payload["modules"])
+    si = REGISTRY[payload["stage"]].impls[payload["impl"]]
+    cfg = si.config.model_validate(payload["cfg"])
+    store = Store(payload["store"])
+    art = store.artifact(payload["stage"], payload["key"])
+    views = _open_inputs(store, payload["inputs"])
+    t0, t1, idx = payload["t0"], payload["t1"], payload["index"]
+    start = time.perf_counter()
+    out = si.fn(cfg=cfg, t=slice(t0, t1), **views)
+    wanted = [k for k, o in si.outputs.items() if o.per_t or idx == 0]
+    missing = [k for k in wanted if k not in out]
+    if missing:
+        raise FlowError(f"stage {si.stage}: chunk {idx} did not return {missing}")
+    art.write_chunk(idx, t0, t1, {k: out[k] for k in wanted}, time.perf_counter() - start)
+    return t1 - t0
+
+
+@dataclass
+class RunResult:
+    manifest: dict
+    ran: list[str]
+    cached: list[str]
+    manifest_path: Path | None = None
+
+
+class _Run:
+    """State of one run: where chunks go (threads, distributed, inline), progress, lock owner."""
+
+    def __init__(self, p: Plan, workers: int, scheduler: str | None, quiet: bool,
+                 lock_timeout: float | None, nested: bool):
+        self.p, self.workers, self.scheduler = p, workers, scheduler
+        self.quiet, self.lock_timeout, self.nested = quiet, lock_timeout, nested
+        self.run_id = uuid.uuid4().hex[:8]
+        self.client = None
+
+    # -- output -------------------------------------------------------------------------------
+    def bar(self, name: str, total: int, unit: str = "frame"):
+        from tqdm import tqdm
+
+        return tqdm(total=total, desc=f"{name:>10}", unit=unit, file=sys.stderr,
+                    disable=self.quiet, leave=True, dynamic_ncols=True, mininterval=0.2)
+
+    def log(self, msg: str) -> None:
+        if not self.quiet:
+            print(msg, file=sys.stderr)
+
+    def close(self) -> None:
+        if self.client is not None:
+            self.client.close()
+
+    # -- one stage ----------------------------------------------------------------------------
+    def node(self, node: Node, forced: bool) -> dict:
+        p = self.p
+        art = p.store.artifact(node.name, node.key)
+        base = {"impl": node.impl.impl, "key": node.key,
+                "inputs": {r: p.nodes[u].key for r, u in node.inputs.items()},
+                "external": node.external_hashes}
+        if art.is_done() and not forced:
+            return {**base, "status": "cached", "seconds": 0.0}
+        lock = ArtifactLock(art.lock_path(), self.run_id, timeout=self.lock_timeout,
+                            on_wait=self.log)
+        try:
+            lock.acquire()
+        except LockTimeout as e:
+            raise FlowError(str(e)) from None
+        with lock:
+            if art.is_done() and not forced:  # another run finished it while we waited
+                return {**base, "status": "cached", "seconds": 0.0}
+            if forced:
+                art.reset()
+            t_start = time.perf_counter()
+            input_keys = {role: (up, p.nodes[up].key) for role, up in node.inputs.items()}
+            views = _open_inputs(p.store, input_keys)
+            si = node.impl
+            attrs = {"stage": node.name, "impl": si.impl, "key": node.key,
+                     "params": node.cfg.model_dump(mode="json"), "inputs": base["inputs"],
+                     "external": node.external_hashes}
+            try:
+                if si.per_frame:
+                    status, nrun = self._per_frame(node, art, views, input_keys, attrs)
+                elif si.streaming:
+                    status, nrun = self._streaming(node, art, views, attrs)
+                else:
+                    status, nrun = self._whole(node, art, views, attrs)
+            except FlowError:
+                raise
+            except (ValueError, OSError) as e:  # bad input data: one line, not a traceback
+                if os.environ.get("FLOW_DEBUG"):
+                    traceback.print_exc()
+                raise FlowError(f"stage {node.name} ({si.impl}): {e}") from e
+            seconds = time.perf_counter() - t_start
+            art.finalize(attrs, seconds)
+        return {**base, "status": "forced" if forced else status, "seconds": seconds,
+                "chunks_run": nrun}
+
+    def _per_frame(self, node, art, views, input_keys, attrs):
+        si, chunk = node.impl, self.p.config.chunk
+        prep = _prepare(si, node.cfg, views)
+        dims = prep.get("dims", {})
+        if "T" not in dims:
+            raise FlowError(f"stage {node.name}: per-frame stage has no T axis to map over")
+        attrs.update(prep.get("attrs", {}))
+        T = dims["T"]
+        bounds = [(i, t0, min(T, t0 + chunk)) for i, t0 in enumerate(range(0, T, chunk))]
+        resumed = art.prepare(_specs(si, dims, chunk), attrs, len(bounds))
+        done = art.chunks_done() if resumed else {}
+        todo = [b for b in bounds if b[0] not in done]
+        if done:
+            self.log(f"{node.name}: resuming at chunk {todo[0][0] if todo else len(bounds)} "
+                     f"({len(done)} of {len(bounds)} chunks already done)")
+        payloads = [{"modules": list(self.p.config.values.get("modules", [])),
+                     "stage": node.name, "impl": si.impl,
+                     "cfg": node.cfg.model_dump(mode="python"), "store": str(self.p.store.root),
+                     "key": node.key, "inputs": input_keys, "index": i, "t0": t0, "t1": t1}
+                    for i, t0, t1 in todo]
+        bar = self.bar(node.name, T)
+        bar.update(T - sum(t1 - t0 for _, t0, t1 in todo))
+        try:
+            if not payloads:
+                pass
+            elif self.scheduler:
+                self._distributed(payloads, bar)
+            elif self.nested or self.workers == 1 or len(payloads) == 1:
+                for pl in payloads:
+                    bar.update(_run_chunk(pl))
+            else:
+                self._threaded(payloads, bar)
+        finally:
+            bar.close()
+        return ("resumed" if done else "ran"), len(payloads)
+
+    def _threaded(self, payloads, bar):
+        import dask
+        from dask.callbacks import Callback
+
+        lock = threading.Lock()
+
+        class _Bar(Callback):
+            def _posttask(self, key, result, dsk, state, worker_id):
+                if isinstance(result, int):
+                    with lock:
+                        bar.update(result)
+
+        tasks = [dask.delayed(_run_chunk, pure=False)(pl) for pl in payloads]
+        with _Bar():
+            dask.compute(*tasks, scheduler="threads", num_workers=self.workers)
+
+    def _distributed(self, payloads, bar):
+        from distributed import Client, as_completed
+
+        if self.client is None:
+            try:
+                self.client = Client(self.scheduler, timeout="10s")
+            except OSError as e:
+                raise FlowError(f"cannot reach dask scheduler at {self.scheduler}: {e}") from None
+        for fut in as_completed(self.client.map(_run_chunk, payloads, pure=False)):
+            bar.update(fut.result())
+
+    def _streaming(self, node, art, views, attrs):
+        """A whole-clip generator of (t0, t1, arrays): chunks are written as they come."""
+        si, chunk = node.impl, self.p.config.chunk
+        prep = _prepare(si, node.cfg, views)
+        dims = prep.get("dims", {})
+        attrs.update(prep.get("attrs", {}))
+        T = dims.get("T", 0)
+        n_chunks = max(1, -(-T // chunk))
+        resumed = art.prepare(_specs(si, dims, chunk), attrs, n_chunks)
+        done = art.chunks_done() if resumed else {}
+        kwargs = dict(views)
+        if si.files:
+            kwargs["out_dir"] = art.files_dir()
+        bar = self.bar(node.name, T)
+        g = art.group("r+")
+        try:
+            for i, (t0, t1, arrays) in enumerate(si.fn(cfg=node.cfg, chunk=chunk, **kwargs)):
+                if i not in done:
+                    art.write_chunk(i, t0, t1, arrays, 0.0, group=g)
+                bar.update(t1 - t0)
+        finally:
+            bar.close()
+        return ("resumed" if done else "ran"), n_chunks - len(done)
+
+    def _whole(self, node, art, views, attrs):
+        """A whole-clip stage: one call; output shapes come from what it returns."""
+        import numpy as np
+
+        si, chunk = node.impl, self.p.config.chunk
+        kwargs = dict(views)
+        tmp_files = None
+        if si.files:  # written aside, moved in once the artifact folder is laid out
+            (self.p.store.root / "tmp").mkdir(parents=True, exist_ok=True)
+            tmp_files = Path(tempfile.mkdtemp(prefix=f"{node.name}-", dir=self.p.store.root / "tmp"))
+            kwargs["out_dir"] = tmp_files
+        bar = self.bar(node.name, 1, unit="step")
+        try:
+            start = time.perf_counter()
+            out = dict(si.fn(cfg=node.cfg, **kwargs) or {})
+            attrs.update(out.pop("attrs", {}))
+            missing = set(si.outputs) - set(out)
+            if missing:
+                raise FlowError(f"stage {node.name}: did not return outputs {sorted(missing)}")
+            arrays = {k: np.asarray(out[k]) for k in si.outputs}
+            dims: dict[str, int] = {}
+            for k, o in si.outputs.items():
+                if arrays[k].ndim != len(o.dims):
+                    raise FlowError(f"stage {node.name}: output {k} has {arrays[k].ndim} axes, "
+                                    f"declared {len(o.dims)} ({' '.join(o.dims)})")
+                for d, n in zip(o.dims, arrays[k].shape):
+                    dims.setdefault(d, n)
+            art.prepare(_specs(si, dims, chunk), attrs, 1)
+            if tmp_files is not None:
+                shutil.move(str(tmp_files), str(art.dir / "files"))
+                tmp_files = None
+            art.write_chunk(0, 0, dims.get("T", 1), arrays, time.perf_counter() - start)
+            bar.update(1)
+        finally:
+            bar.close()
+            if tmp_files is not None:
+                shutil.rmtree(tmp_files, ignore_errors=True)
+        return "ran", 1
+
+    def export(self, node: Node) -> None:
+        """Copy a stage's file outputs to the destinations its config names (outside the store)."""
+        exports = node.impl.exports(node.cfg)
+        if not any(exports.values()):
+            return
+        art = self.p.store.artifact(node.name, node.key)
+        hashes = art.done_info().get("file_hash", {})
+        fh = FileHashCache(None)
+        for fname, dest in exports.items():
+            if not dest:
+                continue
+            d = Path(dest)
+            if d.exists() and fh.hash_path(d) == hashes.get(fname):
+                continue
+            d.parent.mkdir(parents=True, exist_ok=True)
+            tmp = d.with_name(f".{d.name}.partial")
+            shutil.copyfile(art.dir / "files" / fname, tmp)
+            os.replace(tmp, d)
+            self.log(f"{node.name}: wrote {d}")
+
+
+def run(p: Plan, *, force: str | None = None, workers: int | None = None,
+        scheduler: str | None = None, quiet: bool = False, lock_timeout: float | None = None,
+        argv: list[str] | None = None, nested: bool = False) -> RunResult:
+    """Execute a plan: every needed stage without a complete artifact runs, in graph order.
+
+    force: recompute that stage and everything downstream of it. workers: threads for
+    per-frame chunks (default: CPU count). scheduler: a dask.distributed address. nested: run
+    chunks inline (inside a sweep, whose points are already parallel). lock_timeout: seconds to
+    wait for an artifact another run holds (None: wait as long as it takes).
+    """
+    if force is not None and force not in p.nodes:
+        raise ConfigError(f"--force {force}: not in this run's stages: {', '.join(p.nodes)}")
+    forced = p.downstream(force) if force else set()
+    r = _Run(p, workers or os.cpu_count() or 1, scheduler, quiet, lock_timeout, nested)
+    manifest = {"run": r.run_id, "started": time.time(), "config_source": p.config.source,
+                "config": p.config.resolved(), "argv": argv or [], "targets": p.targets,
+                "force": force, "workers": r.workers, "scheduler": scheduler or "threads",
+                "order": list(p.nodes), "stages": {}}
+    ran, cached = [], []
+    try:
+        for name, node in p.nodes.items():
+            rec = r.node(node, name in forced)
+            manifest["stages"][name] = rec
+            (ran if rec["status"] != "cached" else cached).append(name)
+            r.export(node)
+    finally:
+        manifest["finished"] = time.time()
+        manifest["seconds"] = manifest["finished"] - manifest["started"]
+        path = p.store.write_manifest(r.run_id, manifest)
+        r.close()
+    return RunResult(manifest, ran, cached, path)
+
+
+# ---------------------------------------------------------------------------------------------
+# sweeps
+# ---------------------------------------------------------------------------------------------
+def _substitute(obj, mapping: dict[str, str]):
+    if isinstance(obj, str):
+        for k, v in mapping.items():
+            obj = obj.replace("{" + k + "}", v)
+        return obj
+    if isinstance(obj, dict):
+        return {k: _substitute(v, mapping) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_substitute(v, mapping) for v in obj]
+    return obj
+
+
+def sweep_points(spec: dict, base_dir: Path) -> list[tuple[str, dict]]:
+    """Expand a sweep spec into (point name, config values) pairs: the product of `grid` lists.
+
+    spec keys: base (config path relative to the sweep file; default the demo), set (fixed
+    overrides), grid ({dotted key: [values]}), until, store. Strings may use {point}, {index}.
+    """
+    import itertools
+
+    import yaml
+
+    allowed = {"base", "set", "grid", "until", "store"}
+    for k in spec:
+        if k not in allowed:
+            raise ConfigError(f"sweep error: {k}: unknown key; valid keys: {', '.join(sorted(allowed))}")
+    grid = spec.get("grid") or {}
+    if not isinstance(grid, dict) or not all(isinstance(v, list) and v for v in grid.values()):
+        raise ConfigError("sweep error: grid: expected a mapping of dotted keys to non-empty lists")
+    base = spec.get("base")
+    base_path = (base_dir / base) if base else default_config_path()
+    if not base_path.exists():
+        raise ConfigError(f"sweep error: base: config not found: {base_path}")
+    base_values = yaml.safe_load(base_path.read_text()) or {}
+    for k, v in (spec.get("set") or {}).items():
+        _apply_set(base_values, k, v)
+    if spec.get("store"):
+        base_values["store"] = spec["store"]
+    keys = list(grid)
+    points = []
+    for i, combo in enumerate(itertools.product(*(grid[k] for k in keys))):
+        values = json.loads(json.dumps(base_values))
+        for k, v in zip(keys, combo):
+            _apply_set(values, k, v)
+        name = ",".join(f"{k}={v}" for k, v in zip(keys, combo)) or "base"
+        slug = re.sub(r"[^A-Za-z0-9._=-]+", "_", name.replace(",", "__").replace("=", "-"))
+        points.append((name, _substitute(values, {"point": slug, "index": str(i)})))
+    return points
+
+
+def run_sweep(path: Path, *, store: str | None = None, parallel: int = 2,
+              quiet: bool = False) -> tuple[list[list[str]], int]:
+    """Run every point of a sweep over one store, `parallel` points at a time on dask threads.
+
+    Stages shared by several points have one key and so run once (the others wait on the
+    artifact lock, then reuse it); a stopped sweep resumes from the store. Returns the summary
+    table rows and the number of failed points.
+    """
+    import dask
+    import yaml
+
+    try:
+        spec = yaml.safe_load(Path(path).read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"sweep error: {path}: not valid YAML: {str(e).splitlines()[0]}")
+    points = sweep_points(spec, Path(path).resolve().parent)
+    configs = [(name, load_config(values=v)) for name, v in points]  # validate all up front
+    until = spec.get("until")
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(configs), desc="     sweep", unit="point", file=sys.stderr,
+               disable=quiet)
+    lock = threading.Lock()
+
+    def one(name, cfg):
+        t = time.perf_counter()
+        try:
+            p = plan(cfg, until=until, store=store)
+            res = run(p, workers=1, quiet=True, nested=True, argv=["sweep", str(path), name])
+            outs = [d for n in p.nodes.values() for d in n.impl.exports(n.cfg).values() if d]
+            row = [name, "ok", str(len(res.ran)), str(len(res.cached)),
+                   f"{time.perf_counter() - t:.1f}", " ".join(outs)]
+        except FlowError as e:
+            row = [name, f"failed: {e}", "", "", f"{time.perf_counter() - t:.1f}", ""]
+        with lock:
+            bar.update(1)
+        return row
+
+    tasks = [dask.delayed(one, pure=False)(n, c) for n, c in configs]
+    rows = list(dask.compute(*tasks, scheduler="threads", num_workers=parallel))
+    bar.close()
+    return rows, sum(1 for r in rows if r[1] != "ok")
