@@ -1,4 +1,4 @@
-"""The wristflow engine: stage registry, keys, config validation, planning and execution.
+"""The wristflow engine: stage registry, keys, config validation and planning.
 
 A stage is a pure function registered with `@stage(...)`. Its key is a hash of the stage name,
 the implementation name, the normalised source of its module (and of the project modules it
@@ -6,7 +6,8 @@ imports) plus an explicit version, its parameters, its input artifacts' keys and
 hash of its external files. Only stages whose key has no complete artifact run.
 
 This module imports no stage implementation's heavy dependencies: a no-op `flow run` reads
-done-markers and nothing else. The click CLI lives in `cli.py`.
+done-markers and nothing else. Execution and sweeps live in `executor.py`, the click CLI
+in `cli.py`.
 """
 
 from __future__ import annotations
@@ -226,31 +227,54 @@ def _local_imports(tree: ast.AST, modname: str, is_pkg: bool) -> set[str]:
     return found
 
 
-def fingerprint(modname: str) -> str:
-    """Hash of the normalised source (AST without docstrings) of a module and the project
-    modules it imports, transitively. Comments and formatting don't change it."""
+def _is_stage_def(node: ast.AST) -> bool:
+    """A top-level function decorated with @stage(...) (or @dag.stage(...))."""
+    if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+        return False
+    for d in node.decorator_list:
+        f = d.func if isinstance(d, ast.Call) else d
+        if (isinstance(f, ast.Name) and f.id == "stage") or \
+                (isinstance(f, ast.Attribute) and f.attr == "stage"):
+            return True
+    return False
+
+
+def _module_parts(m: str, path: Path) -> list[tuple[str | None, str, list[str]]]:
+    """(stage function name or None, digest, project imports) of each top-level statement,
+    docstrings stripped and positions dropped; memoised by path, size and mtime."""
+    st = path.stat()
+    memo_key = (str(path), st.st_size, st.st_mtime_ns)
+    cached = _FP_MEMO.get(memo_key)
+    if cached is None:
+        tree = _StripDocstrings().visit(ast.parse(path.read_text(), filename=str(path)))
+        is_pkg = path.name == "__init__.py"
+        cached = [(node.name if _is_stage_def(node) else None,
+                   tokenize(ast.dump(node, include_attributes=False)),
+                   sorted(_local_imports(node, m, is_pkg))) for node in tree.body]
+        _FP_MEMO[memo_key] = cached
+    return cached
+
+
+def fingerprint(modname: str, entry: str | None = None) -> str:
+    """Hash of the normalised source (AST without docstrings) of a stage's module and of the
+    project modules it imports, transitively. Comments and formatting don't change it.
+
+    entry: the stage function's name; the other @stage functions of its module are left out,
+    so editing one stage does not re-key its neighbours (their shared helpers still count).
+    """
     seen: dict[str, str] = {}
-    todo = [modname]
+    todo = [(modname, entry)]
     while todo:
-        m = todo.pop()
+        m, fn_name = todo.pop()
         if m in seen:
             continue
         path = _module_file(m)
         if path is None:
             continue
-        st = path.stat()
-        memo_key = (str(path), st.st_size, st.st_mtime_ns)
-        cached = _FP_MEMO.get(memo_key)
-        if cached is None:
-            tree = ast.parse(path.read_text(), filename=str(path))
-            norm = ast.dump(_StripDocstrings().visit(tree), include_attributes=False)
-            deps = sorted(_local_imports(ast.parse(path.read_text()), m,
-                                         path.name == "__init__.py"))
-            cached = json.dumps([tokenize(norm), deps])
-            _FP_MEMO[memo_key] = cached
-        digest, deps = json.loads(cached)
-        seen[m] = digest
-        todo.extend(d for d in deps if d not in seen)
+        parts = [p for p in _module_parts(m, path) if p[0] is None or fn_name is None
+                 or p[0] == fn_name]
+        seen[m] = tokenize([p[1] for p in parts])
+        todo.extend((d, None) for p in parts for d in p[2] if d not in seen)
     return tokenize(seen)
 
 
@@ -527,7 +551,7 @@ def _node_key(node: Node, done: dict[str, Node], cfg: Config, fh: FileHashCache)
     try:
         return tokenize({
             "engine": ENGINE_VERSION, "stage": node.name, "impl": si.impl,
-            "code": fingerprint(si.module), "version": si.version, "params": params,
+            "code": fingerprint(si.module, si.fn.__name__), "version": si.version, "params": params,
             "inputs": {role: done[up].key for role, up in node.inputs.items()},
             "chunk": cfg.chunk if (si.per_frame or si.streaming) else None,
         })[:32]

@@ -123,8 +123,12 @@ def test_comment_edit_runs_nothing_code_edit_reruns_dependants(tmp_path):
     src.write_text(text)
     _flow(args, tmp_path, mods)
     assert _ran(tmp_path / "s") == []
-    # a real code change in t_map's module: every stage defined in that module is re-keyed
+    # a real code change in t_map: it and its dependants run, not its module neighbour t_src
     src.write_text(text.replace("* cfg.gain}", "* cfg.gain + 0.0}"))
+    _flow(args, tmp_path, mods)
+    assert _ran(tmp_path / "s") == ["t_map", "t_sum"]
+    # a change in a helper the module shares (here the config class of t_src): t_src re-keys
+    src.write_text(src.read_text().replace("size: int = 16", "size: int = 16  # px\n    spare: int = 0"))
     _flow(args, tmp_path, mods)
     assert _ran(tmp_path / "s") == ["t_src", "t_map", "t_sum"]
 
