@@ -16,6 +16,7 @@ splat:
   impl: mesh
   path: ../shared/data/meshes/sketchfab_rowley_bracelet_cuff.glb
   n: 20000
+  scale: 0.035        # the model is ~2 units across; this makes it a 7 cm cuff
 
 encode:
   output: out/handpose3d_cam1.mp4

@@ -109,3 +109,26 @@ def test_noop_rerun_imports_no_torch(cfg_file, tmp_path):
                        text=True, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert r.stdout.split() == ["0", "False", "False"]
+
+
+def test_sweep_prints_a_summary_table(cfg_file, tmp_path):
+    sw = tmp_path / "sw.yaml"
+    sw.write_text(textwrap.dedent(f"""
+        base: {cfg_file.name}
+        until: t_sum
+        grid:
+          t_map.gain: [1.5, 2.5]
+    """))
+    r = _invoke("sweep", str(sw), "--parallel", "2", "-q")
+    assert r.exit_code == 0, r.output
+    lines = r.output.strip().splitlines()
+    assert lines[0].split()[:4] == ["point", "status", "ran", "cached"]
+    body = [ln.split() for ln in lines[2:]]
+    assert [b[0] for b in body] == ["t_map.gain=1.5", "t_map.gain=2.5"]
+    assert all(b[1] == "ok" for b in body)
+    # t_src is shared: it ran in exactly one of the two points
+    assert sorted(int(b[2]) for b in body) == [2, 3]
+    bad = tmp_path / "bad_sweep.yaml"
+    bad.write_text("grid: {t_map.gain: 3}\n")
+    r = CliRunner().invoke(cli.main, ["sweep", str(bad)])
+    assert r.exit_code == 2 and "non-empty lists" in r.output
