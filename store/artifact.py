@@ -21,6 +21,7 @@ import json
 import os
 import shutil
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,6 +30,7 @@ import numpy as np
 from .hashing import tokenize
 
 SCHEMA = 1
+_HASHER = ThreadPoolExecutor(max_workers=2, thread_name_prefix="wf-hash")
 
 
 def _atomic_json(path: Path, obj) -> None:
@@ -168,25 +170,30 @@ class Artifact:
 
     def write_chunk(self, index: int, t0: int, t1: int, arrays: dict[str, np.ndarray],
                     seconds: float, group=None) -> None:
-        """Write frames [t0, t1) of T outputs (and whole non-T outputs), then the marker."""
+        """Write frames [t0, t1) of T outputs (and whole non-T outputs), then the marker.
+
+        Each output's content hash is computed on a helper thread while zarr writes it.
+        """
         g = group if group is not None else self.group("r+")
-        hashes = {}
+        pending = {}
         for name, data in arrays.items():
             arr = g[name]
-            data = np.asarray(data, dtype=arr.dtype)
+            data = np.asarray(data)
+            if not np.can_cast(data.dtype, arr.dtype, "same_kind"):
+                raise TypeError(f"{self.stage}.{name}: stage returned {data.dtype}, the output "
+                                f"is declared {arr.dtype}")
+            data = np.ascontiguousarray(data, dtype=arr.dtype)
             is_t = arr.attrs.get("dims", [None])[:1] == ["T"]
+            want = ((t1 - t0,) + tuple(arr.shape[1:])) if is_t else tuple(arr.shape)
+            if data.shape != want:
+                raise ValueError(f"{self.stage}.{name}: chunk {index} has shape {data.shape}, "
+                                 f"expected {want}")
+            pending[name] = _HASHER.submit(array_digest, data)
             if is_t:
-                want = (t1 - t0,) + tuple(arr.shape[1:])
-                if data.shape != want:
-                    raise ValueError(f"{self.stage}.{name}: chunk {index} has shape {data.shape}, "
-                                     f"expected {want}")
                 arr[t0:t1] = data
             else:
-                if data.shape != tuple(arr.shape):
-                    raise ValueError(f"{self.stage}.{name}: shape {data.shape}, expected "
-                                     f"{tuple(arr.shape)}")
                 arr[...] = data
-            hashes[name] = array_digest(data)
+        hashes = {name: f.result() for name, f in pending.items()}
         _atomic_json(self.dir / "chunks" / f"{index}.json",
                      {"t0": t0, "t1": t1, "hashes": hashes, "seconds": seconds})
 
