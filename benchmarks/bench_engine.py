@@ -124,13 +124,13 @@ def bench_scene(tmp: Path, frames: int) -> list[tuple[str, str]]:
         _scene.render(p, 0, 1)
         t = time.perf_counter()
         _scene.render(p, 0, frames)
-        rows.append((f"scene render 640x480, supersample {ss}, 1 thread",
+        rows.append((f"scene library render 640x480, supersample {ss} (2 frame threads)",
                      f"{frames / (time.perf_counter() - t):.2f} fps"))
     s = tmp / "scstore"
     c = dag.load_config(values={"store": str(s), "scene": {"frames": frames}})
     t = time.perf_counter()
     dag.run(dag.plan(c, until="scene"), workers=2, quiet=True)
-    rows.append(("scene stage through the engine, supersample 2, 2 workers",
+    rows.append(("scene stage via the engine (2 workers, + zarr writes of 9 outputs)",
                  f"{frames / (time.perf_counter() - t):.2f} fps"))
     return rows
 
