@@ -75,13 +75,17 @@ def bench_store(tmp: Path, frames: int) -> list[tuple[str, str]]:
     mb = data.nbytes / 1e6
     chunk = 8
 
-    def plain():
-        d = tmp / "plain.zarr"
+    def new_array(name):
+        """The same array layout and codec the engine's store uses."""
+        d = tmp / name
         shutil.rmtree(d, ignore_errors=True)
         g = zarr.open_group(d, mode="w", zarr_format=3)
-        a = g.create_array("frames", shape=data.shape, dtype="uint8",
-                           chunks=(chunk,) + data.shape[1:],
-                           compressors=zarr.codecs.ZstdCodec(level=1), fill_value=0)
+        return g.create_array("frames", shape=data.shape, dtype="uint8",
+                              chunks=(chunk,) + data.shape[1:],
+                              compressors=zarr.codecs.ZstdCodec(level=1), fill_value=0)
+
+    def plain():
+        a = new_array("plain.zarr")
         for t0 in range(0, frames, chunk):
             a[t0:t0 + chunk] = data[t0:t0 + chunk]
 
@@ -97,12 +101,7 @@ def bench_store(tmp: Path, frames: int) -> list[tuple[str, str]]:
     def plain_threads():
         from concurrent.futures import ThreadPoolExecutor
 
-        d = tmp / "plain2.zarr"
-        shutil.rmtree(d, ignore_errors=True)
-        g = zarr.open_group(d, mode="w", zarr_format=3)
-        a = g.create_array("frames", shape=data.shape, dtype="uint8",
-                           chunks=(chunk,) + data.shape[1:],
-                           compressors=zarr.codecs.ZstdCodec(level=1), fill_value=0)
+        a = new_array("plain2.zarr")
         with ThreadPoolExecutor(2) as ex:
             list(ex.map(lambda t0: a.__setitem__(slice(t0, t0 + chunk), data[t0:t0 + chunk]),
                         range(0, frames, chunk)))
