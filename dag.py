@@ -567,11 +567,10 @@ def state_of(p: Plan, name: str) -> dict:
         info = art.done_info()
         return {"state": "done", "seconds": info.get("seconds"), "size": art.size_bytes()}
     if art.exists():
-        plan_info = art.plan_info() or {}
-        n = len(art.chunks_done())
-        m = plan_info.get("n_chunks", "?")
-        secs = sum(c.get("seconds", 0) for c in art.chunks_done().values())
-        return {"state": f"partial {n}/{m}", "seconds": secs, "size": art.size_bytes()}
+        chunks = art.chunks_done()
+        m = (art.plan_info() or {}).get("n_chunks", "?")
+        secs = sum(c.get("seconds", 0) for c in chunks.values())
+        return {"state": f"partial {len(chunks)}/{m}", "seconds": secs, "size": art.size_bytes()}
     if p.store.stage_keys(name):
         return {"state": "stale", "seconds": None, "size": 0}
     return {"state": "missing", "seconds": None, "size": 0}
