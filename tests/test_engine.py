@@ -181,6 +181,7 @@ def test_sigkilled_per_frame_stage_resumes_and_is_byte_identical(tmp_path, monke
     done_before = set(art.chunks_done())
     n_before = len(done_before)
     assert 4 <= n_before < 12 and not art.is_done()
+    assert dag.state_of(p, "t_src")["state"] == f"partial {n_before}/12"  # what `flow status` shows
     log.write_text("")
     monkeypatch.setenv("FLOWTEST_LOG", str(log))
     # the rerun computes only the missing chunks
