@@ -133,7 +133,9 @@ def graph(config, overrides, dot):
     for name, n in p.nodes.items():
         ins = ", ".join(f"{up}" if up == r else f"{r}={up}" for r, up in n.inputs.items())
         outs = ", ".join(list(n.impl.outputs) + list(n.impl.files))
-        click.echo(f"{name} [{n.impl.impl}]" + (f" <- {ins}" if ins else "") + f" -> {outs}")
+        doc = (n.impl.fn.__doc__ or "").strip().splitlines()[:1]
+        click.echo(f"{name} [{n.impl.impl}]" + (f" <- {ins}" if ins else "") + f" -> {outs}"
+                   + (f"\n    {doc[0]}" if doc else ""))
 
 
 @main.command()

@@ -90,10 +90,6 @@ class StageImpl:
     available: Callable[[], str | None]  # None if usable, else why not
     module: str = ""
 
-    @property
-    def label(self) -> str:
-        return f"{self.stage}:{self.impl}"
-
 
 @dataclass
 class StageDef:
@@ -102,7 +98,6 @@ class StageDef:
     impls: dict[str, StageImpl] = field(default_factory=dict)
     default: str | None = None
     auto: bool = True  # run in a full `flow run` even when nothing depends on it
-    doc: str = ""
 
 
 REGISTRY: dict[str, StageDef] = {}
@@ -151,8 +146,6 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
             sd.auto = sd.auto and auto
             if default or sd.default is None:
                 sd.default = impl
-            if not sd.doc and fn.__doc__:
-                sd.doc = fn.__doc__.strip().splitlines()[0]
         return fn
     return deco
 
