@@ -31,23 +31,13 @@ from pathlib import Path
 
 import numpy as np
 
+from ._color import linear_to_srgb, srgb_to_linear
+
 from ._gaussians import Gaussians, SplatError, UNIT_TO_METRES, logit, rgb_to_sh_dc, sh_basis
 
 MESH_EXTENSIONS = (".obj", ".glb", ".gltf", ".ply", ".stl")
 NEUTRAL_GREY = (0.6, 0.6, 0.6)  # sRGB, for meshes without any colour information
 _MAX_ROUNDS = 30                # rejection-sampling rounds for alpha-masked materials
-
-
-# --------------------------------------------------------------------------- colour space
-
-def srgb_to_linear(c: np.ndarray) -> np.ndarray:
-    c = np.clip(np.asarray(c, dtype=np.float64), 0.0, 1.0)
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
-
-
-def linear_to_srgb(c: np.ndarray) -> np.ndarray:
-    c = np.clip(np.asarray(c, dtype=np.float64), 0.0, 1.0)
-    return np.where(c <= 0.0031308, c * 12.92, 1.055 * c ** (1 / 2.4) - 0.055)
 
 
 # --------------------------------------------------------------------------- loading

@@ -32,6 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._color import srgb_to_linear
+
 
 @dataclass(frozen=True)
 class SceneParams:
@@ -76,8 +78,8 @@ _WOOD_SRGB = (((196, 150, 102), (146, 100, 60)),    # oak (early, late wood)
 
 # ----------------------------------------------------------------------------- small math
 def _srgb_to_lin(c):
-    c = np.asarray(c, float) / 255.0
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    """8-bit sRGB triple -> f64 linear RGB."""
+    return srgb_to_linear(np.asarray(c, float) / 255.0)
 
 
 def _smooth(x, e0, e1):

@@ -7,10 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-
-def _srgb_from_linear(x: np.ndarray) -> np.ndarray:
-    x = np.clip(x, 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+from ._color import linear_to_srgb
 
 
 def colorize(frame: np.ndarray, units: str = "", lo: float | None = None,
@@ -27,7 +24,7 @@ def colorize(frame: np.ndarray, units: str = "", lo: float | None = None,
         a = a.astype(np.float32)
         if "unit" in u or "normal" in u:
             return (np.clip(a * 0.5 + 0.5, 0, 1) * 255).astype(np.uint8)
-        return (_srgb_from_linear(a) * 255 + 0.5).astype(np.uint8)
+        return (linear_to_srgb(a) * 255 + 0.5).astype(np.uint8)
     if a.ndim != 2:
         raise ValueError(f"cannot draw an array of shape {a.shape} as an image")
     a = a.astype(np.float32)
@@ -35,7 +32,7 @@ def colorize(frame: np.ndarray, units: str = "", lo: float | None = None,
         g = (np.clip(a, 0, 1) * 255).astype(np.uint8)
         return np.repeat(g[..., None], 3, axis=2)
     if "linear" in u:
-        g = (_srgb_from_linear(a) * 255 + 0.5).astype(np.uint8)
+        g = (linear_to_srgb(a) * 255 + 0.5).astype(np.uint8)
         return np.repeat(g[..., None], 3, axis=2)
     finite = np.isfinite(a)
     if lo is None or hi is None:
