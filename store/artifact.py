@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .hashing import tokenize
+from .hashing import hash_file, tokenize
 
 SCHEMA = 1
 _HASHER = ThreadPoolExecutor(max_workers=2, thread_name_prefix="wf-hash")
@@ -203,11 +203,7 @@ class Artifact:
         if d.exists():
             for f in sorted(d.iterdir()):
                 if f.is_file() and not f.name.startswith("."):
-                    h = hashlib.sha256()
-                    with open(f, "rb") as fh:
-                        for block in iter(lambda: fh.read(1 << 20), b""):
-                            h.update(block)
-                    out[f.name] = h.hexdigest()
+                    out[f.name] = hash_file(f)
         return out
 
     def finalize(self, attrs: dict, seconds: float) -> dict:

@@ -90,14 +90,8 @@ def tokenize(value) -> str:
     return h.hexdigest()
 
 
-def hash_bytes_iter(chunks) -> str:
-    h = hashlib.sha256()
-    for c in chunks:
-        h.update(c)
-    return h.hexdigest()
-
-
-def _hash_file_raw(path: Path) -> str:
+def hash_file(path: Path) -> str:
+    """sha256 hex of a file's bytes, read in 1 MiB blocks."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -141,7 +135,7 @@ class FileHashCache:
             hit = self._memo.get(k)
             if hit is not None and hit[:2] == stamp:
                 return hit[2]
-        digest = _hash_file_raw(p)
+        digest = hash_file(p)
         with self._lock:
             self._memo[k] = stamp + [digest]
             self._dirty = True
