@@ -356,19 +356,25 @@ def _pydantic_error(section: str, err, model: type) -> ConfigError:
                        f"(got {e.get('input')!r})")
 
 
+def read_yaml(path: Path, what: str = "config"):
+    """The parsed YAML file at `path` ({} if empty); a missing or malformed file is a
+    ConfigError of one line (`what` names the kind of file in the message)."""
+    import yaml
+
+    if not path.exists():
+        raise ConfigError(f"{what} file not found: {path}")
+    try:
+        return yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{what} error: {path}: not valid YAML: {str(e).splitlines()[0]}") from None
+
+
 def load_config(path: str | os.PathLike | None = None, overrides=(), *,
                 values: dict | None = None) -> Config:
     """Read a YAML config (or `values`), apply `key=value` overrides, validate every section."""
-    import yaml
-
     if values is None:
         p = Path(path) if path is not None else default_config_path()
-        if not p.exists():
-            raise ConfigError(f"config file not found: {p}")
-        try:
-            values = yaml.safe_load(p.read_text()) or {}
-        except yaml.YAMLError as e:
-            raise ConfigError(f"config error: {p}: not valid YAML: {str(e).splitlines()[0]}")
+        values = read_yaml(p, "config")
         source = str(p)
     else:
         values = json.loads(json.dumps(values))

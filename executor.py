@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dag import (REGISTRY, ConfigError, FlowError, Node, Plan, StageImpl, _apply_set,
-                 default_config_path, load_config, load_modules, plan)
+                 default_config_path, load_config, load_modules, plan, read_yaml)
 from store import ArraySpec, ArtifactLock, FileHashCache, LockTimeout, Store
 
 
@@ -388,8 +388,6 @@ def sweep_points(spec: dict, base_dir: Path) -> list[tuple[str, dict]]:
     """
     import itertools
 
-    import yaml
-
     allowed = {"base", "set", "grid", "until", "store"}
     for k in spec:
         if k not in allowed:
@@ -399,9 +397,7 @@ def sweep_points(spec: dict, base_dir: Path) -> list[tuple[str, dict]]:
         raise ConfigError("sweep error: grid: expected a mapping of dotted keys to non-empty lists")
     base = spec.get("base")
     base_path = (base_dir / base) if base else default_config_path()
-    if not base_path.exists():
-        raise ConfigError(f"sweep error: base: config not found: {base_path}")
-    base_values = yaml.safe_load(base_path.read_text()) or {}
+    base_values = read_yaml(base_path, "sweep base config")
     for k, v in (spec.get("set") or {}).items():
         _apply_set(base_values, k, v)
     if spec.get("store"):
@@ -427,12 +423,10 @@ def run_sweep(path: Path, *, store: str | None = None, parallel: int = 2,
     table rows and the number of failed points.
     """
     import dask
-    import yaml
 
-    try:
-        spec = yaml.safe_load(Path(path).read_text()) or {}
-    except yaml.YAMLError as e:
-        raise ConfigError(f"sweep error: {path}: not valid YAML: {str(e).splitlines()[0]}")
+    spec = read_yaml(Path(path), "sweep")
+    if not isinstance(spec, dict):
+        raise ConfigError(f"sweep error: {path}: the top level must be a mapping")
     points = sweep_points(spec, Path(path).resolve().parent)
     configs = [(name, load_config(values=v)) for name, v in points]  # validate all up front
     until = spec.get("until")
