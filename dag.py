@@ -28,7 +28,8 @@ from store import FileHashCache, Store, tokenize
 from store.hashing import UnhashableError
 
 ENGINE_VERSION = 1
-BUILTIN_MODULES = ("stages.scene", "stages.video", "stages.splat")
+BUILTIN_MODULES = ("stages.scene", "stages.video", "stages.splat", "stages.camera", "stages.depth",
+                   "stages.place", "stages.track", "stages.pose", "stages.render", "stages.occlude")
 PROJECT_PACKAGES = ("stages", "store")
 HERE = Path(__file__).resolve().parent
 

@@ -14,11 +14,21 @@ scene:
 decode:
   impl: scene
 
+camera:
+  impl: scene           # the scene's true K (a real video would use fov, file or opencv-dat)
+
 splat:
   impl: builtin
   kind: gold_bangle
 
+place:
+  impl: scene           # the scene's true bracelet pose on frame 0 (a real video: impl manual)
+  frame: 0
+
+depth:
+  impl: proxy           # the forearm proxy; `impl: scene` gives the true depth
+
 encode:
-  input: decode
+  input: preview
   output: out/demo.mp4
   contact_sheet: out/demo_contact.png

@@ -1,4 +1,5 @@
-# A real clip: the bare forearm of handpose3d (MIT), from the shared sample data.
+# A real clip: the bare forearm of handpose3d (MIT), from the shared sample data, with the
+# camera's own calibration and a placement on frame 0 (what `flow gui` will write).
 # Run from the repository root: flow run configs/video.yaml
 name: handpose3d-cam1
 store: .flow
@@ -10,7 +11,11 @@ decode:
   start: 0
   end: 120
   stride: 1
-  max_side: 640
+  max_side: 640       # 720x720 -> 640x640; the calibration is rescaled to it
+
+camera:
+  impl: opencv-dat
+  path: ../shared/data/calibration/c1.dat   # K and 5 distortion coefficients at 720x720
 
 splat:
   impl: mesh
@@ -18,6 +23,20 @@ splat:
   n: 20000
   scale: 0.035        # the model is ~2 units across; this makes it a 7 cm cuff
 
+place:
+  impl: manual
+  frame: 0
+  center: [385, 205]  # px on the 640x640 frame: on the forearm just before the wrist crease
+  elbow: [285, 238]   # a point along the forearm toward the elbow
+  hand: [445, 185]    # ... and toward the hand
+  width_px: 42        # the wrist's apparent width: sets the depth from the cuff's inner radius
+  roll_deg: 0
+  band_hand: 0.0      # the hand bends at the wrist: anchor on the forearm only
+
+depth:
+  impl: proxy
+
 encode:
+  input: preview
   output: out/handpose3d_cam1.mp4
   contact_sheet: out/handpose3d_cam1_contact.png

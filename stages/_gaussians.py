@@ -381,3 +381,8 @@ def write_ply(g: Gaussians, path) -> None:
     tmp = path.with_name(path.name + ".tmp")
     plyfile.PlyData([element], text=False, byte_order="<").write(str(tmp))
     os.replace(tmp, path)
+
+
+def from_view(view) -> Gaussians:
+    """The Gaussians of a `splat` artifact (an Inputs view or any mapping of zarr arrays)."""
+    return Gaussians.from_arrays({key: view[key][:] for key in _ARRAY_KEYS})

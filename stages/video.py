@@ -43,6 +43,7 @@ def _prepare_file(cfg: DecodeFileCfg) -> dict:
             "attrs": {"fps": info.fps, "source": info.path, "kind": info.kind,
                       "has_audio": info.has_audio, "src_fps": info.src_fps,
                       "src_frames": info.src_frames, "indices": list(info.indices),
+                      "src_size": [info.src_width, info.src_height],
                       "audio_start_s": info.indices[0] / info.src_fps if info.indices else 0.0}}
 
 

@@ -25,6 +25,8 @@ def demo(tmp_path_factory):
         chunk: 4
         scene: {{frames: 12, width: 192, height: 144, seed: 3}}
         decode: {{impl: scene}}
+        camera: {{impl: scene}}
+        place: {{impl: scene}}
         splat: {{impl: builtin, kind: stone_bangle, n: 3000}}
         encode: {{output: {tmp / 'out' / 'demo.mp4'}, contact_sheet: {tmp / 'out' / 'sheet.png'}}}
     """))

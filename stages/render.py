@@ -1,0 +1,120 @@
+"""3DGS render of the bracelet at each frame's pose: colour, alpha, depth and normals.
+
+`torch` (default): EWA splatting with INRIA/gsplat conventions; the forward pass runs on a
+compiled numba kernel when numba is importable (`backend: auto`), else on the pure-torch tile
+path, which is also the differentiable one (used to optimise SH colours). Only the bracelet's
+screen-space box is rasterised. `gsplat`: gsplat's CUDA rasteriser, where CUDA and gsplat are
+available. Colour is the Gaussians' own display (sRGB-valued) colour, not premultiplied.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from dag import stage
+
+RENDER = {"rgb": "f16[T,H,W,3] sRGB 0..1, not premultiplied",
+          "alpha": "f16[T,H,W] 0..1",
+          "depth": "f32[T,H,W] m z-depth of the bracelet (0 = none)",
+          "normals": "f16[T,H,W,3] unit camera-frame (0 = none)",
+          "box": "i32[T,4] x0 y0 x1 y1 px rendered box (-1 = none)"}
+INPUTS = {"splat": "splat", "pose": "pose", "place": "place", "camera": "camera"}
+
+
+def _dims(camera) -> dict:
+    T, H, W, _ = camera["frames"].shape
+    return {"dims": {"T": T, "H": H, "W": W}}
+
+
+def finish(full: dict, eps: float = 1e-3) -> dict:
+    """Premultiplied full-frame maps -> the stage's outputs (un-premultiplied, unit normals)."""
+    import numpy as np
+
+    a = full["alpha"].astype(np.float32)
+    cov = a > eps
+    inv = np.where(cov, 1.0 / np.maximum(a, eps), 0.0).astype(np.float32)
+    rgb = np.clip(full["color"] * inv[..., None], 0.0, 1.0)
+    depth = full["depth"] * inv
+    n = full["normal"]
+    nn = np.linalg.norm(n, axis=-1, keepdims=True)
+    normals = np.where(cov[..., None] & (nn > 1e-8), n / np.maximum(nn, 1e-8), 0.0)
+    return {"rgb": rgb, "alpha": np.clip(a, 0.0, 1.0), "depth": depth.astype(np.float32),
+            "normals": normals}
+
+
+def _frames(cfg, splat, pose, place, camera, t: slice, draw) -> dict:
+    import numpy as np
+
+    from ._gaussians import from_view
+
+    _, H, W, _ = camera["frames"].shape
+    K = np.asarray(camera["K"][:], dtype=np.float64)
+    g = from_view(splat)
+    scale = float(place.attrs.get("scale", 1.0))
+    outs = {k: [] for k in RENDER}
+    for P in pose["poses"][t]:
+        full, box = draw(g, P, K, W, H, scale)
+        done = finish(full)
+        for k, v in done.items():
+            outs[k].append(v)
+        if box is None and (done["alpha"] > 0).any():  # a full-frame renderer: box of coverage
+            ys, xs = np.nonzero(done["alpha"] > 0)
+            box = (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
+        outs["box"].append(np.asarray(box if box is not None else (-1, -1, -1, -1), np.int32))
+    return {k: np.stack(v) for k, v in outs.items()}
+
+
+class TorchCfg(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    backend: Literal["auto", "numba", "torch"] = Field(
+        "auto", description="forward kernel: numba (compiled CPU) or the pure-torch tile path")
+    near: float = Field(0.01, gt=0, description="near plane, m")
+    tile: int = Field(16, ge=4, le=64)
+
+
+@stage("render", impl="torch", config=TorchCfg, outputs=RENDER, per_frame=True, inputs=INPUTS,
+       prepare=lambda c, splat, pose, place, camera: _dims(camera), nokey=("backend",),
+       default=True, version=1)
+def render_torch(splat, pose, place, camera, *, cfg: TorchCfg, t: slice) -> dict:
+    """EWA 3DGS rasteriser (numba forward kernel or pure torch), bracelet box only."""
+    from ._raster import render
+
+    def draw(g, P, K, W, H, scale):
+        fr = render(g, viewmat=P, K=K, width=W, height=H, scale=scale, near=cfg.near,
+                    backend=cfg.backend, tile=cfg.tile)
+        return fr.full(H, W), fr.box
+
+    return _frames(cfg, splat, pose, place, camera, t, draw)
+
+
+def _gsplat_missing() -> str | None:
+    import importlib.util
+
+    if importlib.util.find_spec("gsplat") is None:
+        return "gsplat is not installed (pip install gsplat; it needs CUDA)"
+    import torch
+
+    if not torch.cuda.is_available():
+        return "no CUDA device (gsplat's rasteriser needs CUDA)"
+    return None
+
+
+class GsplatCfg(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    near: float = Field(0.01, gt=0)
+    device: str = "cuda"
+
+
+@stage("render", impl="gsplat", config=GsplatCfg, outputs=RENDER, per_frame=True, inputs=INPUTS,
+       prepare=lambda c, splat, pose, place, camera: _dims(camera), nokey=("device",),
+       available=_gsplat_missing, version=1)
+def render_gsplat(splat, pose, place, camera, *, cfg: GsplatCfg, t: slice) -> dict:
+    """gsplat's CUDA rasteriser (full frame)."""
+    from ._gsplat import draw_gsplat
+
+    def draw(g, P, K, W, H, scale):
+        return draw_gsplat(g, P, K, W, H, scale, near=cfg.near, device=cfg.device), None
+
+    return _frames(cfg, splat, pose, place, camera, t, draw)

@@ -1,0 +1,79 @@
+"""The placement maths (stages/_place.py): pixels + depth + roll/pitch <-> the pose P1."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from stages import _place
+
+K = np.array([[554.3, 0.0, 319.5], [0.0, 554.3, 239.5], [0.0, 0.0, 1.0]])
+
+
+def _rot_err_deg(Ra, Rb):
+    return math.degrees(Rotation.from_matrix(Ra.T @ Rb).magnitude())
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 10_000))
+def test_placement_round_trip(seed):
+    rng = np.random.default_rng(seed)
+    R = Rotation.random(random_state=seed).as_matrix()
+    if abs(R[2, 2]) > 0.95:          # axis almost along the line of sight: roll is undefined
+        R = R @ Rotation.from_euler("x", 60, degrees=True).as_matrix()
+    P = np.eye(4)
+    P[:3, :3] = R
+    P[:3, 3] = [rng.uniform(-0.1, 0.1), rng.uniform(-0.08, 0.08), rng.uniform(0.3, 1.5)]
+    pl = _place.placement_from_pose(K, P)
+    back = _place.pose_from_placement(K, pl["center"], pl["elbow"], pl["hand"], pl["depth"],
+                                      roll_deg=pl["roll_deg"], pitch_deg=pl["pitch_deg"])
+    assert _rot_err_deg(back[:3, :3], R) < 1e-6
+    assert np.allclose(back[:3, 3], P[:3, 3], atol=1e-9)
+
+
+def test_roll_zero_convention():
+    P = _place.pose_from_placement(K, (319.5, 239.5), (200.0, 239.5), (400.0, 239.5), 0.5)
+    R = P[:3, :3]
+    assert np.allclose(R[:, 2], [1, 0, 0])            # axis elbow -> hand = +x in the image
+    assert np.allclose(R[:, 1], [0, 0, 1])            # +y along the line of sight, away
+    assert np.allclose(P[:3, 3], [0, 0, 0.5])
+    P2 = _place.pose_from_placement(K, (319.5, 239.5), (200.0, 239.5), (400.0, 239.5), 0.5,
+                                    roll_deg=90.0)
+    assert np.allclose(P2[:3, 0], R[:, 1])            # roll is about the axis
+    P3 = _place.pose_from_placement(K, (319.5, 239.5), (200.0, 239.5), (400.0, 239.5), 0.5,
+                                    pitch_deg=30.0)
+    assert P3[2, 2] < 0                               # the hand end tilts toward the camera
+
+
+def test_bad_placements_are_one_line_errors():
+    with pytest.raises(_place.PlaceError, match="coincide"):
+        _place.pose_from_placement(K, (300, 200), (250, 200), (250, 200), 0.5)
+    with pytest.raises(_place.PlaceError, match="depth"):
+        _place.pose_from_placement(K, (300, 200), (250, 200), (350, 200), -1.0)
+    with pytest.raises(_place.PlaceError, match="outside"):
+        _place.check_in_frame((700, 10), 640, 480, "center")
+    with pytest.raises(_place.PlaceError, match="finite"):
+        _place.check_in_frame((float("nan"), 10), 640, 480, "center")
+
+
+def test_radius_width_and_band():
+    th = np.linspace(0, 2 * np.pi, 400, endpoint=False)
+    ring = np.stack([0.03 * np.cos(th), 0.03 * np.sin(th), np.linspace(-0.005, 0.005, 400)], 1)
+    ring = np.concatenate([ring, ring * [1.2, 1.2, 1]])
+    assert _place.inner_radius(ring) == pytest.approx(0.03, rel=1e-6)
+    assert _place.inner_radius(ring, 2.0) == pytest.approx(0.06, rel=1e-6)
+    assert _place.half_width(ring) == pytest.approx(0.005, rel=0.02)
+    z = np.array([-0.1, -0.03, -0.008, 0.0, 0.008, 0.02, 0.05, np.nan])
+    m = _place.band_mask(z, 0.005, gap=0.002, elbow=0.05, hand=0.02)
+    assert m.tolist() == [False, True, True, False, True, True, False, False]
+
+
+def test_depth_at_center_adds_the_radius_and_rejects_holes():
+    D = np.full((20, 20), 0.5, np.float32)
+    assert _place.depth_at_center(D, (10, 10), 0.03) == pytest.approx(0.53)
+    D[:] = np.nan
+    with pytest.raises(_place.PlaceError, match="no valid depth"):
+        _place.depth_at_center(D, (10, 10), 0.03)
