@@ -2,7 +2,7 @@
 
     python benchmarks/bench_render.py            # 640x480 and 1280x720, 20k / 50k / 200k
     python benchmarks/bench_render.py --quick    # 640x480, 20k and 50k, fewer repeats
-    python benchmarks/bench_render.py --sizes 640x480 --n 50000 --torch-tile 4
+    python benchmarks/bench_render.py --sizes 640x480 --n 50000 --torch-tile 4 --no-ref
 
 The bangle (axis +z, 7.4 cm wide) sits 0.45 m in front of the camera, tilted 60 degrees about
 the camera x axis; fx gives a 60 degree horizontal field of view at each size, principal point

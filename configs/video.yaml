@@ -8,8 +8,8 @@ chunk: 8
 decode:
   impl: file
   path: ../shared/data/videos/handpose3d_cam1_test.mp4
-  start: 0
-  end: 120
+  start: 230         # the calmer second half: the hand hovers and turns over the desk
+  end: 330
   stride: 1
   max_side: 640       # 720x720 -> 640x640; the calibration is rescaled to it
 
@@ -26,12 +26,15 @@ splat:
 place:
   impl: manual
   frame: 0
-  center: [385, 205]  # px on the 640x640 frame: on the forearm just before the wrist crease
-  elbow: [285, 238]   # a point along the forearm toward the elbow
-  hand: [445, 185]    # ... and toward the hand
-  width_px: 42        # the wrist's apparent width: sets the depth from the cuff's inner radius
+  center: [282, 290]  # px on the 640x640 frame: on the forearm just before the wrist
+  elbow: [182, 312]   # a point along the forearm toward the elbow
+  hand: [382, 268]    # ... and toward the hand
+  width_px: 52        # the wrist's apparent width: sets the depth from the cuff's inner radius
   roll_deg: 0
+  band_elbow: 0.10    # m of forearm to anchor on
   band_hand: 0.0      # the hand bends at the wrist: anchor on the forearm only
+  min_distance: 5
+  quality: 0.003
 
 depth:
   impl: proxy

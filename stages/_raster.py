@@ -36,6 +36,7 @@ Only numpy/math/stdlib at module top; torch and numba are imported when first us
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 from types import SimpleNamespace
 from typing import Any
@@ -263,13 +264,8 @@ def _k_project(means, log_scales, quats, opac_logit, sh, cam, mean2d, conic, dep
     limyp = (ht - cy) / fy + 0.3 * (0.5 * ht / fy)
     limyn = cy / fy + 0.3 * (0.5 * ht / fy)
     for i in prange(n):
-        bbox[i, 0] = 0
-        bbox[i, 1] = -1
-        bbox[i, 2] = 0
-        bbox[i, 3] = -1
-        px = sc * means[i, 0]
-        py = sc * means[i, 1]
-        pz = sc * means[i, 2]
+        bbox[i, 0], bbox[i, 1], bbox[i, 2], bbox[i, 3] = 0, -1, 0, -1  # empty
+        px, py, pz = sc * means[i, 0], sc * means[i, 1], sc * means[i, 2]
         x = r00 * px + r01 * py + r02 * pz + t0
         y = r10 * px + r11 * py + r12 * pz + t1
         z = r20 * px + r21 * py + r22 * pz + t2
@@ -286,15 +282,9 @@ def _k_project(means, log_scales, quats, opac_logit, sh, cam, mean2d, conic, dep
         if not (qn > 0):
             continue
         qw, qx, qy, qz = qw / qn, qx / qn, qy / qn, qz / qn
-        q00 = 1 - 2 * (qy * qy + qz * qz)
-        q01 = 2 * (qx * qy - qw * qz)
-        q02 = 2 * (qx * qz + qw * qy)
-        q10 = 2 * (qx * qy + qw * qz)
-        q11 = 1 - 2 * (qx * qx + qz * qz)
-        q12 = 2 * (qy * qz - qw * qx)
-        q20 = 2 * (qx * qz - qw * qy)
-        q21 = 2 * (qy * qz + qw * qx)
-        q22 = 1 - 2 * (qx * qx + qy * qy)
+        q00, q01, q02 = 1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz), 2 * (qx * qz + qw * qy)
+        q10, q11, q12 = 2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qw * qx)
+        q20, q21, q22 = 2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy)
         # Rc = Rview @ Rq (local -> camera)
         c00 = r00 * q00 + r01 * q10 + r02 * q20
         c01 = r00 * q01 + r01 * q11 + r02 * q21
@@ -306,9 +296,7 @@ def _k_project(means, log_scales, quats, opac_logit, sh, cam, mean2d, conic, dep
         c21 = r20 * q01 + r21 * q11 + r22 * q21
         c22 = r20 * q02 + r21 * q12 + r22 * q22
         ls0, ls1, ls2 = log_scales[i, 0], log_scales[i, 1], log_scales[i, 2]
-        s0 = sc * math.exp(ls0)
-        s1 = sc * math.exp(ls1)
-        s2 = sc * math.exp(ls2)
+        s0, s1, s2 = sc * math.exp(ls0), sc * math.exp(ls1), sc * math.exp(ls2)
         # perspective Jacobian, x/z and y/z clamped to the frustum
         tx = z * min(limxp, max(-limxn, x / z))
         ty = z * min(limyp, max(-limyn, y / z))
@@ -317,12 +305,10 @@ def _k_project(means, log_scales, quats, opac_logit, sh, cam, mean2d, conic, dep
         j11 = fy / z
         j12 = -fy * ty / (z * z)
         # T = J Rc S (2x3); cov2D = T T^T + 0.3 I
-        a0 = (j00 * c00 + j02 * c20) * s0
-        a1 = (j00 * c01 + j02 * c21) * s1
-        a2 = (j00 * c02 + j02 * c22) * s2
-        b0 = (j11 * c10 + j12 * c20) * s0
-        b1 = (j11 * c11 + j12 * c21) * s1
-        b2 = (j11 * c12 + j12 * c22) * s2
+        a0, a1, a2 = ((j00 * c00 + j02 * c20) * s0, (j00 * c01 + j02 * c21) * s1,
+                      (j00 * c02 + j02 * c22) * s2)
+        b0, b1, b2 = ((j11 * c10 + j12 * c20) * s0, (j11 * c11 + j12 * c21) * s1,
+                      (j11 * c12 + j12 * c22) * s2)
         ca = a0 * a0 + a1 * a1 + a2 * a2 + 0.3
         cb = a0 * b0 + a1 * b1 + a2 * b2
         cc = b0 * b0 + b1 * b1 + b2 * b2 + 0.3
@@ -343,15 +329,10 @@ def _k_project(means, log_scales, quats, opac_logit, sh, cam, mean2d, conic, dep
         by1 = min(np.floor(v + ry), ht - 1)
         if not (bx0 <= bx1 and by0 <= by1):
             continue
-        bbox[i, 0] = np.int64(bx0)
-        bbox[i, 1] = np.int64(bx1)
-        bbox[i, 2] = np.int64(by0)
-        bbox[i, 3] = np.int64(by1)
-        mean2d[i, 0] = u
-        mean2d[i, 1] = v
-        conic[i, 0] = cc / det
-        conic[i, 1] = -cb / det
-        conic[i, 2] = ca / det
+        bbox[i, 0], bbox[i, 1] = np.int64(bx0), np.int64(bx1)
+        bbox[i, 2], bbox[i, 3] = np.int64(by0), np.int64(by1)
+        mean2d[i, 0], mean2d[i, 1] = u, v
+        conic[i, 0], conic[i, 1], conic[i, 2] = cc / det, -cb / det, ca / det
         # normal: column of the smallest scale axis, facing the camera
         if ls0 <= ls1 and ls0 <= ls2:
             nx, ny, nz = c00, c10, c20
@@ -361,9 +342,7 @@ def _k_project(means, log_scales, quats, opac_logit, sh, cam, mean2d, conic, dep
             nx, ny, nz = c02, c12, c22
         if nx * x + ny * y + nz * z > 0:
             nx, ny, nz = -nx, -ny, -nz
-        normal[i, 0] = nx
-        normal[i, 1] = ny
-        normal[i, 2] = nz
+        normal[i, 0], normal[i, 1], normal[i, 2] = nx, ny, nz
         # view direction in the object frame: R^T normalize(mean_cam)
         dn = math.sqrt(x * x + y * y + z * z)
         dx = (r00 * x + r10 * y + r20 * z) / dn
@@ -486,6 +465,8 @@ def _k_composite(start, lst, mean2d, conic, opacity, color, depth, normal, bbox,
 
 
 _KERNELS: SimpleNamespace | None = None
+_LAYER: str | None = None        # numba threading layer, known after the first parallel call
+_PAR_LOCK = threading.Lock()     # the workqueue layer must not run two parallel kernels at once
 
 
 def numba_status() -> tuple[bool, str]:
@@ -511,6 +492,21 @@ def _kernels() -> SimpleNamespace:
     return _KERNELS
 
 
+def _run_parallel(kernel, *args) -> None:
+    """Call a parallel kernel; serialised across Python threads only where the threading layer
+    is not thread safe (numba's workqueue; omp and tbb are)."""
+    global _LAYER
+    if _LAYER is not None and _LAYER != "workqueue":
+        kernel(*args)
+        return
+    with _PAR_LOCK:
+        kernel(*args)
+        if _LAYER is None:
+            import numba
+
+            _LAYER = numba.threading_layer()
+
+
 def _project_numba(means, log_scales, quats, opacity_logit, sh, cam: _Camera):
     """Per-Gaussian screen quantities (f64) and inclusive pixel boxes i64[N,4] (frame-clipped)."""
     kern = _kernels()
@@ -519,8 +515,9 @@ def _project_numba(means, log_scales, quats, opacity_logit, sh, cam: _Camera):
     p = SimpleNamespace(mean2d=np.zeros((n, 2)), conic=np.zeros((n, 3)), depth=np.zeros(n),
                         color=np.zeros((n, 3)), normal=np.zeros((n, 3)), opacity=np.zeros(n),
                         bbox=np.empty((n, 4), np.int64))
-    kern.project(f32(means), f32(log_scales), f32(quats), f32(opacity_logit), f32(sh),
-                 cam.packed(), p.mean2d, p.conic, p.depth, p.color, p.normal, p.opacity, p.bbox)
+    _run_parallel(kern.project, f32(means), f32(log_scales), f32(quats), f32(opacity_logit),
+                  f32(sh), cam.packed(), p.mean2d, p.conic, p.depth, p.color, p.normal,
+                  p.opacity, p.bbox)
     return p
 
 
@@ -537,8 +534,8 @@ def _render_numba(means, log_scales, quats, opacity_logit, sh, cam, box, tile) -
     h, w = y1 - y0, x1 - x0
     out = (np.zeros((h, w, 3), np.float32), np.zeros((h, w), np.float32),
            np.zeros((h, w), np.float32), np.zeros((h, w, 3), np.float32))
-    kern.composite(start, lst, p.mean2d, p.conic, p.opacity, p.color, p.depth, p.normal, b,
-                   x0, y0, x1, y1, tile, ntx, *out)
+    _run_parallel(kern.composite, start, lst, p.mean2d, p.conic, p.opacity, p.color, p.depth,
+                  p.normal, b, x0, y0, x1, y1, tile, ntx, *out)
     return Frame(box, *out)
 
 
@@ -738,6 +735,8 @@ def render_torch(means, log_scales, quats, opacity_logit, sh, *, viewmat, K, wid
     (default: the device of ``means``). box: as ``render``. ``budget``: elements per
     [tiles, pixels, Gaussians] chunk (bounds memory; under autograd each tile batch is
     checkpointed and recomputed in the backward pass, so memory stays bounded for N ~ 200k).
+    Every pixel of a tile is tested against the tile's whole list, so on CPU with small splats
+    ``tile=4`` is ~3-4x faster than the default 16 (same result up to float32 rounding).
     """
     cam = _camera(viewmat, K, width, height, scale, near, far)
     return _render_torch(means, log_scales, quats, opacity_logit, sh, cam, box,

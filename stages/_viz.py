@@ -56,6 +56,19 @@ def _plot_series(arr: np.ndarray, name: str, path: Path) -> Path:
             ax.plot(arr[:, i, 3], label=f"t{lab} (m)")
         ax.set_xlabel("frame")
         ax.set_title(f"{name}: translation")
+    elif arr.ndim == 3 and arr.shape[2] == 2:  # point tracks: image-plane trajectories
+        fig.set_size_inches(6, 5)
+        cols = plt.cm.hsv(np.linspace(0, 1, arr.shape[1], endpoint=False))
+        for i in range(arr.shape[1]):
+            ax.plot(arr[:, i, 0], arr[:, i, 1], lw=0.8, color=cols[i])
+            ok = np.isfinite(arr[:, i, 0])
+            if ok.any():
+                ax.plot(*arr[np.argmax(ok), i], "o", ms=2.5, color=cols[i])
+        ax.invert_yaxis()
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (px)")
+        ax.set_ylabel("y (px)")
+        ax.set_title(f"{name}: {arr.shape[1]} tracks (dot = first seen)")
     elif arr.ndim == 2 and arr.shape[0] > arr.shape[1]:
         for i in range(arr.shape[1]):
             ax.plot(arr[:, i], label=f"[{i}]")

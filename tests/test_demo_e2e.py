@@ -26,7 +26,7 @@ def demo(tmp_path_factory):
         scene: {{frames: 12, width: 192, height: 144, seed: 3}}
         decode: {{impl: scene}}
         camera: {{impl: scene}}
-        place: {{impl: scene}}
+        place: {{impl: scene, min_distance: 3, quality: 0.001}}
         splat: {{impl: builtin, kind: stone_bangle, n: 3000}}
         encode: {{output: {tmp / 'out' / 'demo.mp4'}, contact_sheet: {tmp / 'out' / 'sheet.png'}}}
     """))
@@ -61,11 +61,13 @@ def test_rerun_computes_nothing_and_status_says_done(demo):
     runs = sorted((tmp / "flowstore" / "runs").glob("*.json"))
     m = json.loads(runs[-1].read_text())
     assert all(s["status"] == "cached" for s in m["stages"].values())
-    assert set(m["stages"]) == {"scene", "decode", "splat", "encode"}
+    every = {"scene", "decode", "camera", "splat", "place", "track", "pose", "depth", "render",
+             "occlude", "preview", "encode"}
+    assert set(m["stages"]) == every
     r = subprocess.run([sys.executable, "-m", "cli", "status", str(cfg)], cwd=tmp,
                        capture_output=True, text=True, timeout=120)
     states = {ln.split()[0]: ln.split()[3] for ln in r.stdout.splitlines()[2:]}
-    assert states == {"scene": "done", "decode": "done", "splat": "done", "encode": "done"}
+    assert states == {name: "done" for name in every}
 
 
 def test_show_depth_and_mask_pictures(demo):

@@ -120,6 +120,14 @@ def test_random_scene_matches_reference(scene, backend):
     assert_render_close(frame_dict(fr), ref, ATOL[backend], 1.6, f"{backend}")
 
 
+@pytest.mark.parametrize("tile", [4, 7])
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_other_tile_sizes_match_reference(bracelet_case, backend, tile):
+    g, cam, ref = bracelet_case
+    fr = R.render(g, box=None, backend=backend, tile=tile, **cam)
+    assert_render_close(frame_dict(fr), ref, ATOL[backend], 0.2, f"{backend} tile {tile}")
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_box_is_crop_of_full_frame(scene, backend):
     g, cam, ref = scene
@@ -356,6 +364,20 @@ def test_bad_input_raises_render_error(bad):
     with pytest.raises(R.RenderError) as exc:
         R.render(single([[0.0, 0.0, 1.0]]), **kw)
     assert "\n" not in str(exc.value)
+
+
+def test_concurrent_renders_from_threads(bracelet_case):
+    """The engine renders frames from worker threads: results must not depend on that."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    g, cam, _ = bracelet_case
+    poses = [view(rot_x(a), (0.0, 0.0, 0.16)) for a in (20.0, 40.0, 60.0, 80.0)]
+    kw = {k: v for k, v in cam.items() if k != "viewmat"}
+    serial = [R.render(g, viewmat=P, box=None, **kw).color for P in poses]
+    with ThreadPoolExecutor(4) as ex:
+        par = list(ex.map(lambda P: R.render(g, viewmat=P, box=None, **kw).color, poses))
+    for a, b in zip(serial, par):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_import_is_cheap():
