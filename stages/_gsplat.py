@@ -25,8 +25,8 @@ def _normals_cam(quats_wxyz: np.ndarray, log_scales: np.ndarray, R: np.ndarray,
 
 
 def draw_gsplat(g, P, K, W: int, H: int, scale: float, *, near: float = 0.01,
-                device: str = "cuda") -> dict:
-    """Premultiplied {color, alpha, depth, normal} full frames (numpy) through gsplat."""
+                device: str = "cuda"):
+    """A _raster.Frame (premultiplied, cropped to the covered box) through gsplat."""
     import torch
     from gsplat import rasterization
 
@@ -47,6 +47,13 @@ def draw_gsplat(g, P, K, W: int, H: int, scale: float, *, near: float = 0.01,
         rgbd, alpha, _ = rasterization(colors=T(g.sh), sh_degree=g.degree, render_mode="RGB+D",
                                        **common)
         nrm, _, _ = rasterization(colors=T(normals), sh_degree=None, render_mode="RGB", **common)
-    rgbd = rgbd[0].cpu().numpy()
-    return {"color": rgbd[..., :3], "depth": rgbd[..., 3], "alpha": alpha[0, ..., 0].cpu().numpy(),
-            "normal": nrm[0].cpu().numpy()}
+    from ._raster import Frame
+
+    rgbd, a, nrm = rgbd[0].cpu().numpy(), alpha[0, ..., 0].cpu().numpy(), nrm[0].cpu().numpy()
+    ys, xs = np.nonzero(a > 0)
+    if len(xs) == 0:
+        z = np.zeros((0, 0), np.float32)
+        return Frame(None, np.zeros((0, 0, 3), np.float32), z, z, np.zeros((0, 0, 3), np.float32))
+    x0, y0, x1, y1 = int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
+    c = (slice(y0, y1), slice(x0, x1))
+    return Frame((x0, y0, x1, y1), rgbd[c][..., :3], a[c], rgbd[c][..., 3], nrm[c])

@@ -118,6 +118,26 @@ def measure(ref_tex, cur_tex, K, P_ref, P_t, Y, radius, z_range, *, win: int = 2
     return out, ok
 
 
+class CropTexture:
+    """`shading_invariant(gray, sigma)` computed only for the crops asked for (`tex[ys, xs]`,
+    two slices), with enough margin that a crop equals the same crop of the full result."""
+
+    def __init__(self, gray: np.ndarray, sigma: float):
+        self.gray, self.sigma, self.shape = gray, sigma, gray.shape
+        self.margin = int(np.ceil(12 * sigma)) + 2     # 4 sigma (high-pass) + 8 sigma (RMS)
+
+    def __getitem__(self, sl):
+        from ._track import shading_invariant
+
+        ys, xs = sl
+        H, W = self.shape
+        m = self.margin
+        a0, a1 = max(0, ys.start - m), min(H, ys.stop + m)
+        b0, b1 = max(0, xs.start - m), min(W, xs.stop + m)
+        tex = shading_invariant(self.gray[a0:a1, b0:b1], self.sigma)
+        return tex[ys.start - a0:ys.stop - a0, xs.start - b0:xs.stop - b0]
+
+
 def refine_tracks(frames, start: int, K, P_ref, X, Y, radius: float, z_range, *,
                   fallback=None, highpass: float = 3.0, win: int = 21, iters: int = 2,
                   ransac_px: float = 2.0, min_inliers: int = 6, progress=None):
@@ -135,14 +155,13 @@ def refine_tracks(frames, start: int, K, P_ref, X, Y, radius: float, z_range, *,
     from ._pose import MIN_SPREAD, _solve_frame
     from ._track import shading_invariant
 
-    def tex(t):
-        return shading_invariant(cv2.cvtColor(np.ascontiguousarray(frames[t]),
-                                              cv2.COLOR_RGB2GRAY), highpass)
+    def gray(t):
+        return cv2.cvtColor(np.ascontiguousarray(frames[t]), cv2.COLOR_RGB2GRAY)
 
     T, Pn = len(frames), len(X)
     tracks = np.full((T, Pn, 2), np.nan, np.float32)
     visible = np.zeros((T, Pn), bool)
-    ref = tex(start)
+    ref = shading_invariant(gray(start), highpass)
     usable = np.isfinite(X).all(1) & np.isfinite(Y).all(1)
     tracks[start, usable] = _project(K, P_ref, X[usable])[0]
     visible[start] = usable
@@ -152,7 +171,7 @@ def refine_tracks(frames, start: int, K, P_ref, X, Y, radius: float, z_range, *,
         hist = [np.asarray(P_ref, np.float64)]
         t = start + step
         while 0 <= t < T:
-            cur = tex(t)
+            cur = CropTexture(gray(t), highpass)
             guesses = [hist[-1] if len(hist) < 2 else hist[-1] @ np.linalg.inv(hist[-2]) @ hist[-1]]
             if fallback is not None:
                 guesses.append(np.asarray(fallback[t], np.float64))
@@ -165,7 +184,10 @@ def refine_tracks(frames, start: int, K, P_ref, X, Y, radius: float, z_range, *,
                                        0.999, 200, MIN_SPREAD, guess)
                     if sol is None:
                         break
+                    moved = np.abs(sol[0][:3] - guess[:3]).max()
                     guess, best = sol[0], (m, ok, sol[0])
+                    if moved < 1e-4:               # the warp would not change: converged
+                        break
                 if best is not None:
                     break
             if best is not None:

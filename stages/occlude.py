@@ -82,14 +82,18 @@ def occlude(render, depth, pose, camera, *, cfg: OccludeCfg, t: slice) -> dict:
                   for i in range(len(poses))])
     fill = float(np.median(s[np.isfinite(s)])) if np.isfinite(s).any() else 1.0
     s_used = np.where(np.isfinite(s), s, fill)
-    alpha, br = render["alpha"][t], render["depth"][t]
-    masks, vis = [], []
-    for i in range(len(poses)):
-        m, v = soft_mask(alpha[i], br[i], s_used[i] * D[i], cfg.sigma, cfg.margin)
-        masks.append(m)
-        vis.append(v)
-    return {"mask": np.stack(masks), "visible": np.stack(vis).astype(np.uint8),
-            "scale": s.astype(np.float32)}
+    alpha, br, boxes = render["alpha"][t], render["depth"][t], render["box"][t]
+    n, H, W = alpha.shape
+    masks, vis = np.zeros((n, H, W), np.float32), np.zeros((n, H, W), np.uint8)
+    pad = int(np.ceil(4 * cfg.sigma)) + 1
+    for i in range(n):
+        if boxes[i][0] < 0:
+            continue                       # nothing rendered in this frame
+        x0, y0, x1, y1 = (int(v) for v in boxes[i])
+        c = (slice(max(0, y0 - pad), min(H, y1 + pad)), slice(max(0, x0 - pad), min(W, x1 + pad)))
+        m, v = soft_mask(alpha[i][c], br[i][c], s_used[i] * D[i][c], cfg.sigma, cfg.margin)
+        masks[i][c], vis[i][c] = m, v
+    return {"mask": masks, "visible": vis, "scale": s.astype(np.float32)}
 
 
 class PreviewCfg(BaseModel):
@@ -104,7 +108,15 @@ def preview(camera, render, occlude, *, cfg: PreviewCfg, t: slice) -> dict:
     """The preview composite: M x bracelet + (1 - M) x frame."""
     import numpy as np
 
-    frame = camera["frames"][t].astype(np.float32) / 255.0
-    m = occlude["mask"][t].astype(np.float32)[..., None]
-    out = m * render["rgb"][t].astype(np.float32) + (1.0 - m) * frame
-    return {"frames": np.clip(np.rint(out * 255.0), 0, 255).astype(np.uint8)}
+    frames = np.array(camera["frames"][t])
+    masks = occlude["mask"][t]
+    rgb = render["rgb"][t]
+    for i in range(len(frames)):           # blend only where the mask is non-zero
+        ys, xs = np.nonzero(masks[i])
+        if len(xs) == 0:
+            continue
+        c = (slice(ys.min(), ys.max() + 1), slice(xs.min(), xs.max() + 1))
+        m = masks[i][c].astype(np.float32)[..., None]
+        out = m * rgb[i][c].astype(np.float32) + (1.0 - m) * (frames[i][c] / np.float32(255.0))
+        frames[i][c] = np.clip(np.rint(out * 255.0), 0, 255).astype(np.uint8)
+    return {"frames": frames}

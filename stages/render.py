@@ -28,23 +28,9 @@ def _dims(camera) -> dict:
     return {"dims": {"T": T, "H": H, "W": W}}
 
 
-def finish(full: dict, eps: float = 1e-3) -> dict:
-    """Premultiplied full-frame maps -> the stage's outputs (un-premultiplied, unit normals)."""
-    import numpy as np
-
-    a = full["alpha"].astype(np.float32)
-    cov = a > eps
-    inv = np.where(cov, 1.0 / np.maximum(a, eps), 0.0).astype(np.float32)
-    rgb = np.clip(full["color"] * inv[..., None], 0.0, 1.0)
-    depth = full["depth"] * inv
-    n = full["normal"]
-    nn = np.linalg.norm(n, axis=-1, keepdims=True)
-    normals = np.where(cov[..., None] & (nn > 1e-8), n / np.maximum(nn, 1e-8), 0.0)
-    return {"rgb": rgb, "alpha": np.clip(a, 0.0, 1.0), "depth": depth.astype(np.float32),
-            "normals": normals}
-
-
-def _frames(cfg, splat, pose, place, camera, t: slice, draw) -> dict:
+def _frames(splat, pose, place, camera, t: slice, draw) -> dict:
+    """Per-frame outputs from draw(g, P, K, W, H, scale) -> a _raster.Frame (premultiplied,
+    box-sized): un-premultiplied inside the box, zeros outside."""
     import numpy as np
 
     from ._gaussians import from_view
@@ -53,17 +39,23 @@ def _frames(cfg, splat, pose, place, camera, t: slice, draw) -> dict:
     K = np.asarray(camera["K"][:], dtype=np.float64)
     g = from_view(splat)
     scale = float(place.attrs.get("scale", 1.0))
-    outs = {k: [] for k in RENDER}
-    for P in pose["poses"][t]:
-        full, box = draw(g, P, K, W, H, scale)
-        done = finish(full)
-        for k, v in done.items():
-            outs[k].append(v)
-        if box is None and (done["alpha"] > 0).any():  # a full-frame renderer: box of coverage
-            ys, xs = np.nonzero(done["alpha"] > 0)
-            box = (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
-        outs["box"].append(np.asarray(box if box is not None else (-1, -1, -1, -1), np.int32))
-    return {k: np.stack(v) for k, v in outs.items()}
+    poses = pose["poses"][t]
+    n = len(poses)
+    out = {"rgb": np.zeros((n, H, W, 3), np.float16), "alpha": np.zeros((n, H, W), np.float16),
+           "depth": np.zeros((n, H, W), np.float32), "normals": np.zeros((n, H, W, 3), np.float16),
+           "box": np.full((n, 4), -1, np.int32)}
+    for i, P in enumerate(poses):
+        fr = draw(g, P, K, W, H, scale)
+        if fr.box is None:
+            continue
+        x0, y0, x1, y1 = fr.box
+        d = fr.finished()
+        out["rgb"][i, y0:y1, x0:x1] = np.clip(d["color"], 0.0, 1.0)
+        out["alpha"][i, y0:y1, x0:x1] = np.clip(d["alpha"], 0.0, 1.0)
+        out["depth"][i, y0:y1, x0:x1] = d["depth"]
+        out["normals"][i, y0:y1, x0:x1] = d["normal"]
+        out["box"][i] = fr.box
+    return out
 
 
 class TorchCfg(BaseModel):
@@ -82,11 +74,10 @@ def render_torch(splat, pose, place, camera, *, cfg: TorchCfg, t: slice) -> dict
     from ._raster import render
 
     def draw(g, P, K, W, H, scale):
-        fr = render(g, viewmat=P, K=K, width=W, height=H, scale=scale, near=cfg.near,
-                    backend=cfg.backend, tile=cfg.tile)
-        return fr.full(H, W), fr.box
+        return render(g, viewmat=P, K=K, width=W, height=H, scale=scale, near=cfg.near,
+                      backend=cfg.backend, tile=cfg.tile)
 
-    return _frames(cfg, splat, pose, place, camera, t, draw)
+    return _frames(splat, pose, place, camera, t, draw)
 
 
 def _gsplat_missing() -> str | None:
@@ -115,6 +106,6 @@ def render_gsplat(splat, pose, place, camera, *, cfg: GsplatCfg, t: slice) -> di
     from ._gsplat import draw_gsplat
 
     def draw(g, P, K, W, H, scale):
-        return draw_gsplat(g, P, K, W, H, scale, near=cfg.near, device=cfg.device), None
+        return draw_gsplat(g, P, K, W, H, scale, near=cfg.near, device=cfg.device)
 
-    return _frames(cfg, splat, pose, place, camera, t, draw)
+    return _frames(splat, pose, place, camera, t, draw)
