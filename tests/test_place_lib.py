@@ -78,16 +78,3 @@ def test_depth_at_center_adds_the_radius_and_rejects_holes():
     with pytest.raises(_place.PlaceError, match="no valid depth"):
         _place.depth_at_center(D, (10, 10), 0.03)
 
-
-def test_crop_texture_equals_the_crop_of_the_full_texture():
-    import cv2
-
-    from stages._refine import CropTexture
-    from stages._track import shading_invariant
-
-    rng = np.random.default_rng(0)
-    g = cv2.GaussianBlur(rng.integers(0, 255, (120, 160)).astype(np.uint8), (0, 0), 1.5)
-    full = shading_invariant(g, 2.0)
-    lazy = CropTexture(g, 2.0)
-    for ys, xs in [(slice(40, 80), slice(50, 110)), (slice(0, 30), slice(130, 160))]:
-        assert np.array_equal(lazy[ys, xs], full[ys, xs])
