@@ -134,3 +134,35 @@ def band_mask(z_obj: np.ndarray, hz: float, *, gap: float, elbow: float, hand: f
         a = np.abs(z_obj)
         side = np.where(z_obj < 0, elbow, hand)
         return np.isfinite(z_obj) & (a >= hz + gap) & (a <= hz + gap + side)
+
+
+def anchor_mask(K, P, H: int, W: int, radius: float, z_range, hz: float, band: dict,
+                bracelet_alpha, *, depth=None, r_in: float | None = None) -> np.ndarray:
+    """u8[H,W] where anchors may be detected at pose P: skin in the band (`band_mask`, keys gap,
+    elbow, hand) facing the camera (proxy normal . view >= band["min_facing"]), away from the
+    bracelet itself (its alpha dilated by 3 px). Surface points come from the forearm proxy
+    (radius, z_range) or, when `depth` f[H,W] is given, from it; then only points within half
+    the inner radius of the proxy's surface count (the arm, not the background behind it)."""
+    import cv2
+
+    from ._depth import cylinder_depth
+
+    if depth is None:
+        Dm = cylinder_depth(K, P, radius, z_range, H, W, far=np.inf)
+    else:
+        Dm = np.where(np.isfinite(depth) & (depth > 0), depth, np.inf).astype(np.float32)
+    v, u = np.mgrid[0:H, 0:W]
+    X = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((H, W))], -1) * \
+        Dm[..., None]
+    with np.errstate(invalid="ignore"):
+        Xo = (X - P[:3, 3]) @ P[:3, :3]
+        nrm = np.concatenate([Xo[..., :2], np.zeros_like(Xo[..., :1])], -1) @ P[:3, :3].T
+        cosv = -np.sum(nrm * X, -1) / (np.linalg.norm(nrm, axis=-1) * np.linalg.norm(X, axis=-1))
+        ok = band_mask(Xo[..., 2], hz, gap=band["gap"], elbow=band["elbow"],
+                       hand=band["hand"]) & (cosv >= band["min_facing"])
+        if depth is not None:
+            r = r_in if r_in is not None else radius
+            ok &= np.abs(np.hypot(Xo[..., 0], Xo[..., 1]) - r) < 0.5 * r
+    foot = cv2.dilate((np.asarray(bracelet_alpha) > 0.02).astype(np.uint8),
+                      np.ones((7, 7), np.uint8))
+    return (ok & (foot == 0)).astype(np.uint8)

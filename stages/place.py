@@ -78,12 +78,17 @@ def _frame_of(cfg, camera):
     return camera["frames"][cfg.frame]
 
 
+def _band(cfg) -> dict:
+    return {"gap": cfg.band_gap, "elbow": cfg.band_elbow, "hand": cfg.band_hand,
+            "min_facing": cfg.min_facing}
+
+
 def _finish(cfg, P1, camera, splat, depth) -> dict:
     """Anchors, their lift, and the outputs shared by both implementations."""
     import numpy as np
 
     from . import _place
-    from ._depth import cylinder_depth, cylinder_hits
+    from ._depth import cylinder_hits
     from ._gaussians import from_view
     from ._pose import lift, sample_depth
     from ._raster import render
@@ -113,27 +118,9 @@ def _finish(cfg, P1, camera, splat, depth) -> dict:
     else:
         import cv2
 
-        if D is None:
-            Dm = cylinder_depth(K, P1, r_px, z_range, H, W, far=np.inf)
-        else:
-            Dm = np.where(np.isfinite(D) & (D > 0), D, np.inf).astype(np.float32)
-        v, u = np.mgrid[0:H, 0:W]
-        X = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((H, W))], -1) * \
-            Dm[..., None]
-        with np.errstate(invalid="ignore"):
-            Xo = (X - P1[:3, 3]) @ P1[:3, :3]
-            nrm = np.concatenate([Xo[..., :2], np.zeros_like(Xo[..., :1])], -1) @ P1[:3, :3].T
-            cosv = -np.sum(nrm * X, -1) / (np.linalg.norm(nrm, axis=-1) * np.linalg.norm(X, axis=-1))
-            ok = _place.band_mask(Xo[..., 2], hz, gap=cfg.band_gap, elbow=cfg.band_elbow,
-                                  hand=cfg.band_hand) & (cosv >= cfg.min_facing)
-        if D is not None:  # keep points on the arm's surface, not the background behind it
-            rad = np.hypot(Xo[..., 0], Xo[..., 1])
-            ok &= np.abs(rad - r_in) < 0.5 * r_in
-        foot = np.zeros((H, W), np.uint8)
-        full = fr.full(H, W)
-        foot[full["alpha"] > 0.02] = 1
-        foot = cv2.dilate(foot, np.ones((7, 7), np.uint8))
-        mask = (ok & (foot == 0)).astype(np.uint8)
+        band = _band(cfg)
+        mask = _place.anchor_mask(K, P1, H, W, r_px, z_range, hz, band, fr.full(H, W)["alpha"],
+                                  depth=D, r_in=r_in)
         gray = cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2GRAY)
         pts = detect_anchors(gray, mask, max_points=cfg.max_anchors, quality=cfg.quality,
                              min_distance=cfg.min_distance)
@@ -153,6 +140,9 @@ def _finish(cfg, P1, camera, splat, depth) -> dict:
             "attrs": {"frame": cfg.frame, "scale": cfg.scale, "inner_radius": r_in,
                       "half_width": hz, "lift": cfg.lift, "box": list(fr.box),
                       "proxy": {"radius": r_px, "z_range": list(z_range)},
+                      "band": _band(cfg),
+                      "detect": {"max_anchors": cfg.max_anchors, "quality": cfg.quality,
+                                 "min_distance": cfg.min_distance},
                       "dropped_anchors": int((~good).sum())}}
 
 

@@ -63,18 +63,19 @@ def pose_pnp(track, place, camera, *, cfg: PnpCfg) -> dict:
     tracks, visible = track["tracks"][:], track["visible"][:].astype(bool)
     res = solve(tracks, visible, X)
     if cfg.refine:
-        tracks, visible = _refined(cfg, camera, place, K, X, P1, f0, res["poses"])
+        ref = _refined(cfg, camera, place, K, X, P1, f0, res["poses"])
+        tracks, visible, X = ref["tracks"], ref["visible"], ref["anchors_obj"]
         res = solve(tracks, visible, X)
-    if cfg.bundle:
-        from ._bundle import refine_depths
-        from ._pose import lift
+        if cfg.bundle:
+            from ._bundle import refine_depths
+            from ._pose import lift
 
-        a = place["anchors"][:]
-        d0 = X @ P1[2, :3] + P1[2, 3]
-        d, _ = refine_depths(K, P1, a, d0, tracks, visible & res["inlier_mask"], res["poses"], f0,
-                             sigma_d=cfg.bundle_sigma)
-        X = lift(a, d, K, P1)
-        res = solve(tracks, visible, X)
+            a = place["anchors"][:]
+            d0 = X @ P1[2, :3] + P1[2, 3]
+            d, _ = refine_depths(K, P1, a, d0, tracks, visible & res["inlier_mask"],
+                                 res["poses"], f0, sigma_d=cfg.bundle_sigma)
+            X = lift(a, d, K, P1)
+            res = solve(tracks, visible, X)
     raw, flag = res["poses"], res["flag"]
     poses = raw
     if cfg.smooth:
@@ -97,7 +98,7 @@ def pose_pnp(track, place, camera, *, cfg: PnpCfg) -> dict:
                       "median_inliers": float(np.median(res["inliers"]))}}
 
 
-def _refined(cfg: PnpCfg, camera, place, K, X, P1, f0, guesses):
+def _refined(cfg: PnpCfg, camera, place, K, X, P1, f0, guesses) -> dict:
     """Anchor tracks re-measured against the placement frame (stages/_refine.py)."""
     from tqdm import tqdm
 
