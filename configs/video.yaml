@@ -9,7 +9,8 @@ decode:
   impl: file
   path: ../shared/data/videos/handpose3d_cam1_test.mp4
   start: 230         # the calmer second half: the hand hovers and turns over the desk
-  end: 330
+  end: 290           # past ~frame 275 the forearm turns its anchors out of view: tracking is
+                     # lost and those frames are flagged (pose.flag), see the issue notes
   stride: 1
   max_side: 640       # 720x720 -> 640x640; the calibration is rescaled to it
 

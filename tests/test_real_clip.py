@@ -20,7 +20,7 @@ CLIP = ROOT.parent / "shared" / "data" / "videos" / "handpose3d_cam1_test.mp4"
 @pytest.mark.skipif(not CLIP.exists(), reason="../shared/data is not present")
 def test_real_clip_runs_to_preview_with_small_reprojection(tmp_path):
     store = tmp_path / "flowstore"
-    sets = ["decode.end=290", "splat.n=8000"]            # 60 frames keep the test short
+    sets = ["splat.n=8000"]
     args = [sys.executable, "-m", "cli", "run", "configs/video.yaml", "--until", "preview",
             "--store", str(store), "-q"] + [a for s in sets for a in ("--set", s)]
     r = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=900)
