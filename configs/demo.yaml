@@ -24,6 +24,7 @@ splat:
 place:
   impl: scene           # the scene's true bracelet pose on frame 0 (a real video: impl manual)
   frame: 0
+  band_hand: 0.02       # the demo's hand is rigid with the forearm: anchors on it help
 
 depth:
   impl: proxy           # the forearm proxy; `impl: scene` gives the true depth

@@ -33,7 +33,6 @@ place:
   width_px: 52        # the wrist's apparent width: sets the depth from the cuff's inner radius
   roll_deg: 0
   band_elbow: 0.10    # m of forearm to anchor on
-  band_hand: 0.0      # the hand bends at the wrist: anchor on the forearm only
   min_distance: 5
   quality: 0.003
 

@@ -33,7 +33,8 @@ class _Common(BaseModel):
     quality: float = Field(0.01, gt=0, lt=1, description="good-features quality level")
     band_gap: float = Field(0.004, ge=0, description="m between the bracelet's edge and the band")
     band_elbow: float = Field(0.06, ge=0, description="m of band toward the elbow")
-    band_hand: float = Field(0.02, ge=0, description="m of band toward the hand")
+    band_hand: float = Field(0.0, ge=0, description="m of band toward the hand (0: forearm "
+                                                    "only, since the hand bends at the wrist)")
     min_facing: float = Field(0.5, ge=0, lt=1, description="cosine between the proxy's normal "
                                                         "and the view ray an anchor needs")
     lift: Literal["proxy", "depth"] = Field(
