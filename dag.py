@@ -29,7 +29,9 @@ from store.hashing import UnhashableError
 
 ENGINE_VERSION = 1
 BUILTIN_MODULES = ("stages.scene", "stages.video", "stages.splat", "stages.camera", "stages.depth",
-                   "stages.place", "stages.track", "stages.pose", "stages.render", "stages.occlude")
+                   "stages.place", "stages.track", "stages.pose", "stages.render", "stages.occlude",
+                   "stages.enhance")
+ALIASES = {"enhance": "srgb"}  # `--until enhance`: the last step of relight -> shadow -> srgb
 PROJECT_PACKAGES = ("stages", "store")
 HERE = Path(__file__).resolve().parent
 
@@ -508,6 +510,7 @@ def plan(cfg: Config, *, until: str | None = None, store: str | os.PathLike | No
                 raise ConfigError(f"stage {name}: input {role!r} names unknown stage {up!r}")
         graph[name] = ins
     if until is not None:
+        until = ALIASES.get(until, until) if until not in cfg.stages else until
         if until not in cfg.stages:
             raise ConfigError(f"--until {until}: unknown stage; stages: {', '.join(cfg.stages)}")
         targets = [until]
