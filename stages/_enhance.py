@@ -108,30 +108,46 @@ def eval_sh(coef: np.ndarray, normals: np.ndarray) -> np.ndarray:
     return sh9(normals) @ coef
 
 
+def _fibonacci(n: int = 4000) -> np.ndarray:
+    i = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * i / n
+    r = np.sqrt(1.0 - z * z)
+    phi = i * math.pi * (3.0 - math.sqrt(5.0))
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], 1)
+
+
 def dominant_direction(coef: np.ndarray) -> np.ndarray:
-    """f64[3] unit direction toward the light: the order-1 band of the luminance coefficients
-    (Y1,-1 ~ y, Y1,0 ~ z, Y1,1 ~ x)."""
+    """f64[3] unit direction toward the light: where the fitted irradiance (luminance) peaks
+    on the sphere, refined as the irradiance-weighted mean of the directions near the peak.
+    (The order-1 band alone is biased when the normals cover only the visible hemisphere.)"""
     c = coef @ LUMA.astype(np.float64) if coef.ndim == 2 and coef.shape[1] == 3 else coef.ravel()
-    d = np.array([c[3], c[1], c[2]])
-    n = np.linalg.norm(d)
-    return d / n if n > 1e-12 else np.array([0.0, 0.0, -1.0])
+    dirs = _fibonacci()
+    e = sh9(dirs) @ c
+    if not np.isfinite(e).all() or np.ptp(e) < 1e-12:
+        return np.array([0.0, 0.0, -1.0])
+    top = dirs[np.argmax(e)]
+    near = dirs @ top > math.cos(math.radians(15.0))
+    w = e[near] - e[near].min() + 1e-12
+    d = (dirs[near] * w[:, None]).sum(0)
+    return d / np.linalg.norm(d)
 
 
 def relight(shading: np.ndarray, scene_normals: np.ndarray, bracelet_normals: np.ndarray,
-            mask: np.ndarray, background: np.ndarray, *, beta: float = 0.3,
+            mask: np.ndarray, context: np.ndarray, *, beta: float = 0.3,
             near_px: float = 60.0, step: int = 3):
     """(shading with the bracelet relit f32[H,W,3], coef f64[9,3], light direction f64[3]).
 
-    The SH fit uses background pixels with valid scene normals, subsampled every `step` px and
-    weighted toward the bracelet (exp(-distance / near_px): the skin around the wrist sees the
-    same light). Inside the bracelet mask M the shading becomes
+    The SH fit uses the `context` pixels (bool[H,W]: outside the bracelet, on the same surface
+    as the wrist) with valid scene normals, subsampled every `step` px and weighted toward the
+    bracelet (exp(-distance / near_px): the skin around the wrist sees the same light; surfaces
+    of another albedo would read as light from their normal's direction). Inside the bracelet mask M the shading becomes
     M * ((1 - beta) * E(n_bracelet) + beta * S) + (1 - M) * S: E is the fitted irradiance at the
     bracelet's normals, beta keeps the original (rendered) shading's material detail.
     """
     import cv2
 
     H, W = mask.shape
-    bg = background.astype(bool)
+    bg = context.astype(bool)
     nn = np.linalg.norm(scene_normals, axis=-1)
     sel = bg & (nn > 0.5)
     grid = np.zeros((H, W), bool)

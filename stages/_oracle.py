@@ -198,7 +198,7 @@ def _shade_band(fr, band, face, px, py, pz, roughness):
     """Linear rgb f64[N,3] of band points (bracelet-local f64[N], face ids): gold Lambert +
     GGX specular under the scene light, hemispherical ambient x crease occlusion, the arm's
     soft shadow (``_scene._vis``) and the band's own shadow."""
-    nx, ny, nz = band.normal(face, px, py, pz)
+    nx, ny, nz = band.normal(face, px, py)
     ax, ay, az = px, py, pz + S._BRACELET_Z                    # arm-local points
     l = fr.l
     vis = np.ones(px.shape)

@@ -84,6 +84,7 @@ def decompose_intrinsic(preview, *, cfg: IntrinsicCfg, t: slice) -> dict:
 class DepthNormalsCfg(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True)
     smooth: float = Field(1.0, ge=0, description="Gaussian blur of the depth before, px")
+    edge_ratio: float = Field(1.05, gt=1, description="a depth jump of this ratio is an edge")
 
 
 @stage("normals", impl="depth", config=DepthNormalsCfg, per_frame=True,
@@ -100,6 +101,10 @@ def normals_depth(depth, camera, *, cfg: DepthNormalsCfg, t: slice) -> dict:
     D = np.asarray(depth["depth"][t], np.float32)
     bad = ~np.isfinite(D) | (D <= 0)
     D = np.where(bad, 0.0, D)
+    k = np.ones((2 * int(np.ceil(2 * cfg.smooth)) + 3,) * 2, np.uint8)
+    for i in range(len(D)):  # depth edges (e.g. the arm against the far plane): no normal
+        hi, lo = cv2.dilate(D[i], k), cv2.erode(D[i], k)
+        bad[i] |= hi > cfg.edge_ratio * np.maximum(lo, 1e-6)
     if cfg.smooth > 0:
         D = np.stack([cv2.GaussianBlur(d, (0, 0), cfg.smooth) for d in D])
     K = torch.as_tensor(np.asarray(camera["K"][:], np.float32))[None].expand(len(D), 3, 3)
@@ -158,12 +163,14 @@ class RelightCfg(BaseModel):
                 "sh": "f32[T,9,3] order-2 SH irradiance (camera frame)",
                 "light_dir": "f32[T,3] unit camera-frame, toward the dominant light"},
        inputs={"decompose": "decompose", "normals": "normals", "render": "render",
-               "regions": "regions"},
-       prepare=lambda c, decompose, normals, render, regions: {
-           "dims": {k: v for k, v in zip("THW", decompose["shading"].shape[:3])}},
+               "regions": "regions", "pose": "pose", "place": "place", "camera": "camera"},
+       prepare=lambda c, decompose, normals, render, regions, pose, place, camera: _dims(camera),
        default=True, version=1)
-def relight_physical(decompose, normals, render, regions, *, cfg: RelightCfg, t: slice) -> dict:
-    """SH irradiance fitted to the background shading, evaluated at the bracelet's normals."""
+def relight_physical(decompose, normals, render, regions, pose, place, camera, *,
+                     cfg: RelightCfg, t: slice) -> dict:
+    """SH irradiance fitted to the shading of the forearm around the bracelet (outside M, where
+    the forearm proxy projects: one surface, one albedo; weighted toward the bracelet),
+    evaluated at the bracelet's normals."""
     import numpy as np
 
     from ._enhance import relight
@@ -172,10 +179,18 @@ def relight_physical(decompose, normals, render, regions, *, cfg: RelightCfg, t:
     Ns = np.asarray(normals["normals"][t], np.float32)
     Nb = np.asarray(render["normals"][t], np.float32)
     M = np.asarray(regions["bracelet"][t], np.float32)
-    BG = np.asarray(regions["background"][t])
+    from ._depth import cylinder_depth
+
+    K = np.asarray(camera["K"][:], np.float64)
+    px = place.attrs["proxy"]
+    poses = pose["poses"][t]
+    H, W = M.shape[1:]
     out, sh, ld = [], [], []
     for i in range(len(S)):
-        s, c, d = relight(S[i], Ns[i], Nb[i], M[i], BG[i], beta=cfg.beta, near_px=cfg.near_px,
+        arm = np.isfinite(cylinder_depth(K, poses[i], px["radius"], tuple(px["z_range"]), H, W,
+                                         far=np.inf))
+        ctx = arm & (M[i] <= 0.01)
+        s, c, d = relight(S[i], Ns[i], Nb[i], M[i], ctx, beta=cfg.beta, near_px=cfg.near_px,
                           step=cfg.step)
         out.append(s)
         sh.append(c)

@@ -4,8 +4,9 @@
 inlier anchors (D = scene depth at the track, z = anchor depth under the frame's pose), then
 where the bracelet's rendered depth is in front of s_t * D. As printed, the paper's O_t is 1
 where the scene is in front and the preview then weights the bracelet by blur(O_t); that is
-inverted. Here the bracelet's weight is M = alpha x G_sigma * F, with F = 1 where the bracelet
-is in front of the scene (and 1 where there is no bracelet, so the blur never eats its edge).
+inverted. Here the bracelet's weight is M = alpha x (G_sigma * F), with F = 1 where the bracelet
+is in front of the scene; the blur is normalised over the bracelet's own pixels, so neither a
+hidden part's faint edge nor the silhouette of a visible part takes the outside's value.
 
 `preview`: I_preview = M x I_bracelet + (1 - M) x I_scene, in sRGB as the paper writes it.
 """
@@ -56,9 +57,12 @@ def soft_mask(alpha, br_depth, scene_depth, sigma: float, margin: float = 0.0):
     known = np.isfinite(scene_depth)
     front = ~has | ~known | (br_depth <= np.where(known, scene_depth, 0.0) + margin)
     f = front.astype(np.float32)
-    if sigma > 0:
-        f = cv2.GaussianBlur(f, (0, 0), sigmaX=sigma, sigmaY=sigma,
-                             borderType=cv2.BORDER_REPLICATE)
+    if sigma > 0:  # normalised over the bracelet's own pixels: no leak across its silhouette
+        blur = dict(ksize=(0, 0), sigmaX=sigma, sigmaY=sigma, borderType=cv2.BORDER_REPLICATE)
+        h = has.astype(np.float32)
+        num = cv2.GaussianBlur(f * h, **blur)
+        den = cv2.GaussianBlur(h, **blur)
+        f = np.where(den > 1e-6, num / np.maximum(den, 1e-6), 1.0)
     return alpha.astype(np.float32) * f, front & has & (alpha >= 0.5)
 
 
