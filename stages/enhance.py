@@ -124,8 +124,8 @@ class RegionsCfg(BaseModel):
 
 
 @stage("regions", impl="box", config=RegionsCfg, per_frame=True,
-       outputs={"bracelet": "f16[T,H,W] M", "surround": "f16[T,H,W] M_surr = 1 - M_bg - M",
-                "background": "u8[T,H,W] M_bg, outside the expanded box"},
+       outputs={"bracelet": "f16[T,H,W] mask M", "surround": "f16[T,H,W] mask M_surr = 1 - M_bg - M",
+                "background": "u8[T,H,W] mask M_bg, outside the expanded box"},
        inputs={"occlude": "occlude", "camera": "camera"},
        prepare=lambda c, occlude, camera: _dims(camera), default=True, version=1)
 def regions(occlude, camera, *, cfg: RegionsCfg, t: slice) -> dict:
@@ -212,7 +212,7 @@ class ShadowCfg(BaseModel):
 
 @stage("shadow", impl="physical", config=ShadowCfg, per_frame=True,
        outputs={"shading": "f16[T,H,W,3] linear S_enhanced",
-                "visibility": "f16[T,H,W] light reaching the scene past the bracelet (1 = all)"},
+                "visibility": "f16[T,H,W] mask: light reaching the scene past the bracelet"},
        inputs={"relight": "relight", "regions": "regions", "depth": "depth",
                "normals": "normals", "occlude": "occlude", "pose": "pose", "splat": "splat",
                "place": "place", "camera": "camera"},
