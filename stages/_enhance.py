@@ -47,7 +47,8 @@ def decompose(img_lin: np.ndarray, *, radii=(4, 16, 48), eps: float = 0.02,
               albedo_max: float = 1.0, floor: float = 1e-4):
     """(albedo, shading, residual) f32[H,W,3] with img_lin = albedo * shading + residual exactly.
 
-    Shading: the log-luminance smoothed by guided filters at several radii (edge-aware, so a
+    Shading: the log-luminance smoothed by guided filters at several radii (radii >= 12 px at
+    half resolution; edge-aware, so a
     shadow edge or the arm's silhouette stays in the shading while texture goes to the albedo),
     averaged in the log domain, times the frame's illuminant colour. Albedo: the
     chromaticity-preserving quotient img / shading, capped at `albedo_max` (a diffuse surface
@@ -61,8 +62,16 @@ def decompose(img_lin: np.ndarray, *, radii=(4, 16, 48), eps: float = 0.02,
     lum = np.maximum(img @ LUMA, floor).astype(np.float32)
     log_l = np.log(lum)
     acc = np.zeros_like(log_l)
+    H, W = log_l.shape
+    half = None
     for r in radii:
-        acc += cv2.ximgproc.guidedFilter(log_l, log_l, int(r), float(eps))
+        if r >= 12 and min(H, W) >= 64:  # wide radii: at half resolution (smooth result anyway)
+            if half is None:
+                half = cv2.resize(log_l, (W // 2, H // 2), interpolation=cv2.INTER_AREA)
+            sm = cv2.ximgproc.guidedFilter(half, half, max(1, int(r) // 2), float(eps))
+            acc += cv2.resize(sm, (W, H), interpolation=cv2.INTER_LINEAR)
+        else:
+            acc += cv2.ximgproc.guidedFilter(log_l, log_l, int(r), float(eps))
     grey = np.exp(acc / len(radii)).astype(np.float32)
     shading = grey[..., None] * illuminant(img)[None, None, :]
     albedo = np.clip(img / np.maximum(shading, floor), 0.0, albedo_max).astype(np.float32)

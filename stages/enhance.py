@@ -18,9 +18,20 @@ def _dims(camera) -> dict:
 
 
 def _f16(a):
+    """float16 copy, NaN -> 0. numpy's float16 cast is ~30x slower on values that become
+    float16 subnormals (tiny normal components, float noise in the residual): cast by torch
+    when a stage already imported it, else flush those values to 0 (an error < 6.1e-5)."""
+    import sys
+
     import numpy as np
 
-    return np.asarray(a, np.float32).astype(np.float16)
+    a = np.nan_to_num(np.asarray(a, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    if "torch" in sys.modules:
+        import torch
+
+        return torch.from_numpy(np.ascontiguousarray(a)).to(torch.float16).numpy()
+    # without torch: flush what would be a float16 subnormal (|x| < 6.1e-5) to 0 first
+    return np.where(np.abs(a) < 6.104e-05, np.float32(0), a).astype(np.float16)
 
 
 # ----------------------------------------------------------------------------- decompose
@@ -85,6 +96,8 @@ class DepthNormalsCfg(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True)
     smooth: float = Field(1.0, ge=0, description="Gaussian blur of the depth before, px")
     edge_ratio: float = Field(1.05, gt=1, description="a depth jump of this ratio is an edge")
+    resolution: float = Field(0.5, gt=0.1, le=1, description="normals computed at this scale "
+                                                            "and upsampled (they are smooth)")
 
 
 @stage("normals", impl="depth", config=DepthNormalsCfg, per_frame=True,
@@ -107,9 +120,22 @@ def normals_depth(depth, camera, *, cfg: DepthNormalsCfg, t: slice) -> dict:
         bad[i] |= hi > cfg.edge_ratio * np.maximum(lo, 1e-6)
     if cfg.smooth > 0:
         D = np.stack([cv2.GaussianBlur(d, (0, 0), cfg.smooth) for d in D])
-    K = torch.as_tensor(np.asarray(camera["K"][:], np.float32))[None].expand(len(D), 3, 3)
+    K = np.asarray(camera["K"][:], np.float64)
+    n_, H, W = D.shape
+    f = cfg.resolution
+    h, w = max(2, int(round(H * f))), max(2, int(round(W * f)))
+    Ds = np.stack([cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST) for d in D])
+    sx, sy = w / W, h / H                       # K at the lower resolution (pixel centres)
+    Ks = K.copy()
+    Ks[0] *= sx
+    Ks[1] *= sy
+    Ks[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+    Ks[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    Kt = torch.as_tensor(Ks, dtype=torch.float32)[None].expand(n_, 3, 3)
     with torch.no_grad():
-        n = depth_to_normals(torch.from_numpy(D)[:, None], K).permute(0, 2, 3, 1).numpy()
+        ns = depth_to_normals(torch.from_numpy(Ds)[:, None], Kt).permute(0, 2, 3, 1).numpy()
+    n = np.stack([cv2.resize(x, (W, H), interpolation=cv2.INTER_LINEAR) for x in ns])
+    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-9)
     flip = n[..., 2] > 0                      # face the camera (z toward it is negative)
     n[flip] *= -1
     n[bad] = 0

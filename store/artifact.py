@@ -17,6 +17,7 @@ vouch for is on disk, so an artifact that looks complete is complete.
 from __future__ import annotations
 
 import hashlib
+import sys
 import json
 import os
 import shutil
@@ -41,6 +42,18 @@ def _atomic_json(path: Path, obj) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def _cast(data: np.ndarray, dtype) -> np.ndarray:
+    """C-contiguous copy in `dtype`. float32 -> float16 goes through torch when a stage has
+    already imported it: numpy's float16 cast is ~30x slower on values that are float16
+    subnormals (tiny normal components, dark shading); torch rounds the same way (tested)."""
+    dtype = np.dtype(dtype)
+    if dtype == np.float16 and data.dtype == np.float32 and "torch" in sys.modules:
+        import torch
+
+        return torch.from_numpy(np.ascontiguousarray(data)).to(torch.float16).numpy()
+    return np.ascontiguousarray(data, dtype=dtype)
 
 
 def array_digest(a: np.ndarray) -> str:
@@ -182,7 +195,7 @@ class Artifact:
             if not np.can_cast(data.dtype, arr.dtype, "same_kind"):
                 raise TypeError(f"{self.stage}.{name}: stage returned {data.dtype}, the output "
                                 f"is declared {arr.dtype}")
-            data = np.ascontiguousarray(data, dtype=arr.dtype)
+            data = _cast(data, arr.dtype)
             is_t = arr.attrs.get("dims", [None])[:1] == ["T"]
             want = ((t1 - t0,) + tuple(arr.shape[1:])) if is_t else tuple(arr.shape)
             if data.shape != want:

@@ -84,3 +84,14 @@ def test_resume_recomputes_exactly_the_missing_chunks(tmp_path, monkeypatch, fra
     assert r.manifest["stages"]["t_src"]["chunks_run"] == len(lost)
     assert sorted(int(x) for x in log.read_text().split()[1::2]) == sorted(i * chunk for i in lost)
     assert np.asarray(art.group()["img"][...]).tobytes() == before
+
+
+def test_fast_float16_cast_rounds_like_numpy():
+    import torch  # noqa: F401  (the fast path is taken when torch is imported)
+
+    from store.artifact import _cast
+
+    rng = np.random.default_rng(0)
+    a = np.concatenate([rng.normal(size=1000), rng.normal(size=1000) * 1e-6,
+                        [0.0, -0.0, 65504.0, 1e5, 6.1e-5, 5.96e-8, 2.9e-8]]).astype(np.float32)
+    assert np.array_equal(_cast(a, np.float16), a.astype(np.float16))
