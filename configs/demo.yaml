@@ -30,6 +30,6 @@ depth:
   impl: proxy           # the forearm proxy; `impl: scene` gives the true depth
 
 encode:
-  input: preview
+  input: srgb           # the enhanced frames (preview: the plain composite)
   output: out/demo.mp4
   contact_sheet: out/demo_contact.png

@@ -62,7 +62,8 @@ def test_rerun_computes_nothing_and_status_says_done(demo):
     m = json.loads(runs[-1].read_text())
     assert all(s["status"] == "cached" for s in m["stages"].values())
     every = {"scene", "decode", "camera", "splat", "place", "track", "pose", "depth", "render",
-             "occlude", "preview", "encode"}
+             "occlude", "preview", "decompose", "normals", "regions", "relight", "shadow", "srgb",
+             "encode"}
     assert set(m["stages"]) == every
     r = subprocess.run([sys.executable, "-m", "cli", "status", str(cfg)], cwd=tmp,
                        capture_output=True, text=True, timeout=120)

@@ -10,7 +10,7 @@ import pytest
 
 import dag
 
-SETS = ["scene.frames=16", "splat.n=12000"]
+SETS = ["scene.frames=96", "decode.end=16", "splat.n=12000"]  # the demo's motion, 16 frames
 
 
 @pytest.fixture(scope="module")
@@ -29,8 +29,9 @@ def _a(p, stage, name):
 @pytest.mark.slow
 def test_recovered_shading_follows_the_true_shading(run):
     S = _a(run, "decompose", "shading").astype(np.float32) @ [0.2126, 0.7152, 0.0722]
-    truth = _a(run, "scene", "shading").astype(np.float32)
-    skin = _a(run, "scene", "skin") > 0
+    n = len(S)                                              # decode takes the first n frames
+    truth = _a(run, "scene", "shading")[:n].astype(np.float32)
+    skin = _a(run, "scene", "skin")[:n] > 0
     away = _a(run, "regions", "background") > 0            # the preview's own pixels
     m = skin & away
     r = np.corrcoef(S[m], truth[m])[0, 1]
