@@ -257,18 +257,6 @@ def _shadow_box(c, fr, band, dirs):
     return _box(c, (P - fr.C) @ fr.Rcw.T)
 
 
-def _edges(pid, zb):
-    """bool[H,W] the scene's anti-aliased edge pixels (as ``_scene._antialias``)."""
-    e = np.zeros(pid.shape, bool)
-    dv = (pid[1:] != pid[:-1]) & (np.abs(zb[1:] - zb[:-1]) > 0.003 * zb[1:])
-    dh = (pid[:, 1:] != pid[:, :-1]) & (np.abs(zb[:, 1:] - zb[:, :-1]) > 0.003 * zb[:, 1:])
-    e[1:] |= dv
-    e[:-1] |= dv
-    e[:, 1:] |= dh
-    e[:, :-1] |= dh
-    return e
-
-
 def _sub_rays(c, ii, jj, s):
     """Camera ray slopes f64[N, s*s] of s x s subsamples of pixels (ii, jj)."""
     o = (np.arange(s) + 0.5) / s - 0.5
@@ -320,14 +308,14 @@ def _oracle_frame(c, t, band, aa, n_rays, roughness):
                    tuple(x[sel] for x in tr[5]))
             cr, cs = _shade_scene(c, fr, trs, rx, ry, ao[sl].ravel()[sel], vb[sel])
             rs, ss = rgb[sl].reshape(-1, 3), shade[sl].ravel()
-            e = _edges(pid, zb)[sl].ravel()
+            e = S.edge_pixels(pid, zb)[sl].ravel()
             ne = ~e[sel]
             rs[sel[ne]], ss[sel] = cr[ne], cs
             rgb[sl], shade[sl] = rs.reshape(rgb[sl].shape), ss.reshape(shade[sl].shape)
         # anti-aliased edge pixels near the shadow: re-shade their subsamples
         import cv2
         near = cv2.dilate((vbm < 1).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
-        ii, jj = np.nonzero(near & _edges(pid, zb)[sl])
+        ii, jj = np.nonzero(near & S.edge_pixels(pid, zb)[sl])
         s = c.p.supersample
         if ii.size and s > 1:
             ii, jj = ii + sr0, jj + sc0

@@ -907,12 +907,9 @@ def _shade_rays(c: _Clip, fr: _Frame, rx, ry, ao):
     return rgb
 
 
-def _antialias(c: _Clip, fr: _Frame, pid, zb, rgb, ao):
-    """Replace the colour of pixels at depth discontinuities between primitives (pid i16[H,W],
-    zb f64[H,W] depth) by the mean of s x s subsamples; depth/normals/mask stay exact."""
-    s = c.p.supersample
-    if s <= 1:
-        return
+def edge_pixels(pid, zb) -> np.ndarray:
+    """bool[H,W] pixels at a depth discontinuity between primitives (pid i16[H,W] primitive id,
+    zb f64[H,W] depth): both sides of every such edge."""
     e = np.zeros(pid.shape, bool)
     dv = (pid[1:] != pid[:-1]) & (np.abs(zb[1:] - zb[:-1]) > 0.003 * zb[1:])
     dh = (pid[:, 1:] != pid[:, :-1]) & (np.abs(zb[:, 1:] - zb[:, :-1]) > 0.003 * zb[:, 1:])
@@ -920,7 +917,16 @@ def _antialias(c: _Clip, fr: _Frame, pid, zb, rgb, ao):
     e[:-1] |= dv
     e[:, 1:] |= dh
     e[:, :-1] |= dh
-    ii, jj = np.nonzero(e)
+    return e
+
+
+def _antialias(c: _Clip, fr: _Frame, pid, zb, rgb, ao):
+    """Replace the colour of pixels at depth discontinuities between primitives (pid i16[H,W],
+    zb f64[H,W] depth) by the mean of s x s subsamples; depth/normals/mask stay exact."""
+    s = c.p.supersample
+    if s <= 1:
+        return
+    ii, jj = np.nonzero(edge_pixels(pid, zb))
     if ii.size == 0:
         return
     o = (np.arange(s) + 0.5) / s - 0.5
