@@ -1,0 +1,183 @@
+"""Temporal smoothing (paper Sec. 3.3): smooth-bracelet (SH colours optimised over a window of
+frames), smooth-shadow (keyframe interpolation of the shadow with optical flow) and blend
+(I_smooth = M * I_rerender + (1 - M) * I_interp). See stages/_smooth.py."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from dag import stage
+
+REBRACELET = {"rgb": "f16[T,H,W,3] sRGB 0..1, the re-rendered bracelet (not premultiplied)"}
+
+
+def _dims(camera) -> dict:
+    T, H, W, _ = camera["frames"].shape
+    return {"dims": {"T": T, "H": H, "W": W}}
+
+
+class ShWindowCfg(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    window: int = Field(5, ge=1, le=31, description="W frames (odd) around each frame")
+    sigma: float | None = Field(None, gt=0, description="Gaussian window std-dev, frames "
+                                                        "(default W/4)")
+    steps: int = Field(10, ge=1, le=1000, description="Adam steps per frame (warm-started)")
+    lr_dc: float = Field(1e-2, gt=0)
+    lr_rest: float = Field(1e-4, gt=0)
+
+
+@stage("smooth-bracelet", impl="sh-window", config=ShWindowCfg, outputs=REBRACELET,
+       inputs={"splat": "splat", "pose": "pose", "place": "place", "camera": "camera",
+               "srgb": "srgb", "regions": "regions"}, default=True, version=1)
+def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindowCfg) -> dict:
+    """Per frame, the bracelet's SH colours fitted (Adam) to the refined frames of a window."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from ._gaussians import from_view, sh_basis
+    from ._smooth import optimise_sh
+    from ._splat_weights import composite, weights
+
+    g = from_view(splat)
+    K = np.asarray(camera["K"][:], np.float64)
+    T, H, W, _ = camera["frames"].shape
+    scale = float(place.attrs.get("scale", 1.0))
+    poses = pose["poses"][:]
+    frames, wts = [], []
+    for t in tqdm(range(T), desc="smooth-bracelet (raster)", unit="frame", leave=False,
+                  disable=None):
+        wt = weights(g, viewmat=poses[t], K=K, width=W, height=H, scale=scale)
+        wts.append(wt)
+        if wt is None:
+            frames.append(None)
+            continue
+        x0, y0, x1, y1 = wt.box
+        target = np.asarray(srgb["frames"][t, y0:y1, x0:x1], np.float32) / 255.0
+        mask = np.asarray(regions["bracelet"][t, y0:y1, x0:x1], np.float32)
+        frames.append((wt, sh_basis(wt.dirs, g.degree), target, mask))
+    with tqdm(total=T, desc="smooth-bracelet (SH)", unit="frame", leave=False,
+              disable=None) as bar:
+        shs = optimise_sh(g.sh, frames, cfg.window, steps=cfg.steps, lr_dc=cfg.lr_dc,
+                          lr_rest=cfg.lr_rest, sigma=cfg.sigma, progress=bar.update)
+    rgb = np.zeros((T, H, W, 3), np.float16)
+    change = []
+    for t, (wt, sh) in enumerate(zip(wts, shs)):
+        if wt is None or sh is None:
+            continue
+        basis = sh_basis(wt.dirs, g.degree)
+        col = np.maximum(np.einsum("nk,nkc->nc", basis, sh.astype(np.float64)) + 0.5, 0.0)
+        x0, y0, x1, y1 = wt.box
+        prem = composite(wt, col)
+        alpha = composite(wt, np.ones_like(col))[..., :1]
+        rgb[t, y0:y1, x0:x1] = np.clip(prem / np.maximum(alpha, 1e-6), 0, 1) * (alpha > 1e-4)
+        change.append(float(np.abs(sh[:, 0] - g.sh[:, 0]).mean()))
+    return {"rgb": rgb, "attrs": {"mean_dc_change": change}}
+
+
+class NoSmoothCfg(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+@stage("smooth-bracelet", impl="none", config=NoSmoothCfg, outputs=REBRACELET, per_frame=True,
+       inputs={"srgb": "srgb", "camera": "camera"},
+       prepare=lambda c, srgb, camera: _dims(camera), version=1)
+def smooth_none(srgb, camera, *, cfg: NoSmoothCfg, t: slice) -> dict:
+    """No SH smoothing: the refined frames themselves."""
+    import numpy as np
+
+    return {"rgb": (np.asarray(srgb["frames"][t], np.float32) / 255.0).astype(np.float16)}
+
+
+class FlowCfg(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    every: int = Field(8, ge=1, description="a keyframe every n frames")
+    eps: float = Field(1e-3, gt=0, description="linear-RGB floor of the ratio's denominator")
+
+
+def _ratio(enh, src, bg, eps):
+    """f32[H,W,3] shadow ratio I_enh / I_src in linear RGB, 1 in the background."""
+    import numpy as np
+
+    from ._enhance import to_linear
+
+    r = (to_linear(enh) + eps) / (to_linear(src) + eps)
+    r[bg.astype(bool)] = 1.0
+    return r.astype(np.float32)
+
+
+@stage("smooth-shadow", impl="flow", config=FlowCfg, per_frame=True,
+       outputs={"frames": "u8[T,H,W,3] sRGB, I_interp"},
+       inputs={"srgb": "srgb", "preview": "preview", "regions": "regions"},
+       prepare=lambda c, srgb, preview, regions: _dims(preview), default=True, version=1)
+def smooth_flow(srgb, preview, regions, *, cfg: FlowCfg, t: slice) -> dict:
+    """Shadows at keyframes, carried to the other frames by optical flow of the source video
+    (as a ratio to the source frame) and blended by temporal distance."""
+    import cv2
+    import numpy as np
+
+    from ._enhance import to_linear, to_srgb, to_u8
+    from ._smooth import interpolate_ratio, keyframes
+
+    T = preview["frames"].shape[0]
+    ks = keyframes(T, cfg.every)
+    memo: dict = {}
+
+    def ratio_at(k):
+        if ("r", k) not in memo:
+            memo[("r", k)] = _ratio(srgb["frames"][k], preview["frames"][k],
+                                    regions["background"][k], cfg.eps)
+        return memo[("r", k)]
+
+    def gray_at(k):
+        if ("g", k) not in memo:
+            memo[("g", k)] = cv2.cvtColor(np.asarray(preview["frames"][k]), cv2.COLOR_RGB2GRAY)
+        return memo[("g", k)]
+
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    out = []
+    for i in range(t.start, t.stop):
+        src = np.asarray(preview["frames"][i])
+        enh = np.asarray(srgb["frames"][i])
+        bg = np.asarray(regions["background"][i]).astype(bool)
+        if i in ks:
+            out.append(enh)
+            continue
+        r = interpolate_ratio(i, ks, ratio_at, gray_at, dis)
+        frame = to_u8(to_srgb((to_linear(src) + cfg.eps) * r - cfg.eps))
+        frame[bg] = src[bg]
+        out.append(frame)
+    return {"frames": np.stack(out)}
+
+
+@stage("smooth-shadow", impl="none", config=NoSmoothCfg, per_frame=True,
+       outputs={"frames": "u8[T,H,W,3] sRGB, I_interp"}, inputs={"srgb": "srgb"},
+       prepare=lambda c, srgb: _dims(srgb), version=1)
+def smooth_shadow_none(srgb, *, cfg: NoSmoothCfg, t: slice) -> dict:
+    """No shadow interpolation: the refined frames."""
+    return {"frames": srgb["frames"][t]}
+
+
+class BlendCfg(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+@stage("blend", impl="mask", config=BlendCfg, per_frame=True,
+       outputs={"frames": "u8[T,H,W,3] sRGB, I_smooth (the final video)"},
+       inputs={"bracelet": "smooth-bracelet", "shadow": "smooth-shadow", "regions": "regions"},
+       prepare=lambda c, bracelet, shadow, regions: _dims(shadow), default=True, version=1)
+def blend(bracelet, shadow, regions, *, cfg: BlendCfg, t: slice) -> dict:
+    """I_smooth = M * I_rerender + (1 - M) * I_interp."""
+    import numpy as np
+
+    base = np.array(shadow["frames"][t])
+    M = np.asarray(regions["bracelet"][t], np.float32)
+    rgb = bracelet["rgb"][t]
+    for i in range(len(base)):
+        ys, xs = np.nonzero(M[i] > 0)
+        if len(xs) == 0:
+            continue
+        c = (slice(ys.min(), ys.max() + 1), slice(xs.min(), xs.max() + 1))
+        m = M[i][c][..., None]
+        mix = m * rgb[i][c].astype(np.float32) + (1 - m) * (base[i][c] / np.float32(255.0))
+        base[i][c] = np.clip(np.rint(mix * 255.0), 0, 255).astype(np.uint8)
+    return {"frames": base}

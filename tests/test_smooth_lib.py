@@ -1,0 +1,106 @@
+"""Temporal smoothing maths: render weights, SH window optimisation, flow interpolation."""
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from stages._bracelets import procedural_bracelet
+from stages._gaussians import eval_sh_rgb, sh_basis
+from stages._raster import render
+from stages._smooth import interpolate_ratio, keyframes, optimise_sh, window_weights
+from stages._splat_weights import composite, weights
+
+K = np.array([[554.3, 0, 319.5], [0, 554.3, 239.5], [0, 0, 1.0]])
+
+
+def _pose(deg):
+    P = np.eye(4)
+    P[:3, :3] = Rotation.from_euler("xy", [60 + deg, 20], degrees=True).as_matrix()
+    P[:3, 3] = [0.0, 0.0, 0.45]
+    return P
+
+
+@pytest.fixture(scope="module")
+def bangle():
+    return procedural_bracelet("gold_bangle", n=4000)
+
+
+def test_weights_reproduce_the_renderer_exactly(bangle):
+    P = _pose(0)
+    fr = render(bangle, viewmat=P, K=K, width=320, height=240)
+    wt = weights(bangle, viewmat=P, K=K, width=320, height=240)
+    assert wt.box == fr.box
+    C = composite(wt, eval_sh_rgb(bangle, wt.dirs))
+    assert np.abs(C - fr.color).max() < 1e-6           # float64 sums either way
+    assert np.abs(composite(wt, np.ones((bangle.n, 3)))[..., 0] - fr.alpha).max() < 1e-6
+
+
+@pytest.mark.parametrize("W", [1, 5, 9])
+def test_window_weights_are_a_normalised_gaussian(W):
+    g = window_weights(W)
+    assert len(g) == W and g.sum() == pytest.approx(1.0)
+    assert np.allclose(g, g[::-1]) and np.argmax(g) == W // 2
+    if W > 1:
+        o = np.arange(W) - W // 2
+        s = W / 4
+        assert np.allclose(g / g[W // 2], np.exp(-0.5 * (o / s) ** 2))
+    with pytest.raises(ValueError, match="odd"):
+        window_weights(4)
+
+
+def test_sh_optimisation_converges_to_a_target_colour_and_touches_only_colour(bangle):
+    target_rgb = np.array([0.2, 0.5, 0.8], np.float32)
+    frames = []
+    geometry = {k: getattr(bangle, k).copy() for k in ("means", "log_scales", "quats",
+                                                          "opacity_logit")}
+    for t in range(5):
+        wt = weights(bangle, viewmat=_pose(2 * t), K=K, width=320, height=240)
+        h, w = wt.shape
+        frames.append((wt, sh_basis(wt.dirs, bangle.degree), np.broadcast_to(target_rgb,
+                       (h, w, 3)).copy(), np.ones((h, w), np.float32)))
+
+    def err(sh, t):
+        wt, basis, target, _ = frames[t]
+        col = np.maximum(np.einsum("nk,nkc->nc", basis, sh) + 0.5, 0)
+        prem = composite(wt, col)
+        a = composite(wt, np.ones_like(col))[..., 0]
+        m = a >= 0.5
+        return np.abs(prem[m] / a[m, None] - target_rgb).mean()
+
+    before = err(bangle.sh, 2)
+    out = optimise_sh(bangle.sh, frames, window=3, steps=60, lr_dc=5e-2)
+    after = err(out[2], 2)
+    assert after < 0.2 * before
+    assert all(o.shape == bangle.sh.shape for o in out)
+    for k, v in geometry.items():
+        assert np.array_equal(getattr(bangle, k), v)    # geometry is never touched
+    rest_change = np.abs(out[-1][:, 1:] - bangle.sh[:, 1:]).max()
+    dc_change = np.abs(out[-1][:, 0] - bangle.sh[:, 0]).max()
+    assert rest_change < dc_change                       # lr 1e-4 vs the DC's
+
+
+def test_flow_interpolation_is_exact_at_keyframes_and_follows_a_translation():
+    rng = np.random.default_rng(0)
+    base = cv2.GaussianBlur(rng.uniform(0, 255, (200, 260)).astype(np.float32), (0, 0), 2.0)
+    shift = 1.5                                          # px per frame, to the right
+    T = 9
+    grays, ratios = [], []
+    for t in range(T):
+        M = np.float32([[1, 0, shift * t], [0, 1, 0]])
+        grays.append(np.clip(cv2.warpAffine(base, M, (260, 200), borderMode=cv2.BORDER_REFLECT),
+                             0, 255).astype(np.uint8))
+        r = np.ones((200, 260, 3), np.float32)
+        x0 = int(round(100 + shift * t))
+        r[80:120, x0:x0 + 30] = 0.5                       # a shadow moving with the content
+        ratios.append(r)
+    ks = keyframes(T, 8)
+    assert ks == [0, 8]
+    got0 = interpolate_ratio(0, ks, lambda k: ratios[k], lambda k: grays[k])
+    assert np.array_equal(got0, ratios[0])
+    mid = interpolate_ratio(4, ks, lambda k: ratios[k], lambda k: grays[k])
+    inner = (slice(85, 115), slice(int(100 + 4 * shift) + 4, int(100 + 4 * shift) + 26))
+    assert np.abs(mid[inner] - 0.5).max() < 0.05         # the shadow is where it moved to
+    assert np.abs(mid[40:60, 30:80] - 1.0).max() < 1e-3  # and nowhere else
