@@ -29,25 +29,37 @@ def window_weights(W: int, sigma: float | None = None) -> np.ndarray:
 
 
 class _Frame:
-    """What one window frame needs: sparse weights, SH basis, target and mask (torch)."""
+    """What one window frame needs: sparse weights, SH basis, target and mask (torch). Only
+    the Gaussians that contribute to the frame (`used`) are evaluated."""
 
     def __init__(self, wts, basis, target, mask, torch):
         h, w = wts.shape
         self.n_pix = h * w
+        used, local = np.unique(wts.gid, return_inverse=True)
+        self.used = torch.as_tensor(used)
         self.pix = torch.as_tensor(wts.pix)
-        self.gid = torch.as_tensor(wts.gid)
+        self.gid = torch.as_tensor(local.reshape(-1))
         self.w = torch.as_tensor(wts.w, dtype=torch.float32)
-        self.basis = torch.as_tensor(basis, dtype=torch.float32)          # [N,K]
+        self.basis = torch.as_tensor(basis[used], dtype=torch.float32)    # [N_used,K]
         alpha = torch.zeros(self.n_pix).index_add_(0, self.pix, self.w)
         m = torch.as_tensor(mask.reshape(-1), dtype=torch.float32) * (alpha >= 0.5)
-        self.alpha = alpha.clamp_min(1e-6)
-        self.mask = m
-        self.target = torch.as_tensor(target.reshape(-1, 3), dtype=torch.float32)
+        keep = m > 0                                    # only masked pixels enter the loss
+        self.sel = torch.nonzero(keep).squeeze(1)
+        self.alpha = alpha.clamp_min(1e-6)[self.sel]
+        self.mask = m[self.sel]
+        self.target = torch.as_tensor(target.reshape(-1, 3), dtype=torch.float32)[self.sel]
+        inside = keep[self.pix]                         # contributions to those pixels
+        remap = torch.full((self.n_pix,), -1, dtype=torch.long)
+        remap[self.sel] = torch.arange(len(self.sel))
+        self.cpix = remap[self.pix[inside]]
+        self.cgid = self.gid[inside]
+        self.cw = self.w[inside]
 
     def render(self, sh, torch):
-        """f32[n_pix,3] un-premultiplied colour for SH coefficients sh [N,K,3]."""
-        col = (torch.einsum("nk,nkc->nc", self.basis, sh) + 0.5).clamp_min(0.0)
-        out = torch.zeros(self.n_pix, 3).index_add_(0, self.pix, self.w[:, None] * col[self.gid])
+        """f32[n_masked,3] un-premultiplied colour of the masked pixels for SH sh [N,K,3]."""
+        col = (torch.einsum("nk,nkc->nc", self.basis, sh[self.used]) + 0.5).clamp_min(0.0)
+        out = torch.zeros(len(self.sel), 3).index_add_(0, self.cpix,
+                                                         self.cw[:, None] * col[self.cgid])
         return out / self.alpha[:, None]
 
 
