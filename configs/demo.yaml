@@ -30,6 +30,6 @@ depth:
   impl: proxy           # the forearm proxy; `impl: scene` gives the true depth
 
 encode:
-  input: srgb           # the enhanced frames (preview: the plain composite)
+  input: blend          # the final, temporally smoothed frames (srgb: enhanced, preview: plain)
   output: out/demo.mp4
   contact_sheet: out/demo_contact.png

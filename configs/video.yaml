@@ -40,6 +40,6 @@ depth:
   impl: proxy
 
 encode:
-  input: srgb
+  input: blend
   output: out/handpose3d_cam1.mp4
   contact_sheet: out/handpose3d_cam1_contact.png

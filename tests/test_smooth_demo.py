@@ -1,0 +1,35 @@
+"""Temporal smoothing on the demo: the final video flickers less than the enhanced one in the
+bracelet (warping error, Lai et al. 2018) and stays close to it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import dag
+from stages._metrics import warping_error
+
+SETS = ["scene.frames=96", "decode.end=24", "splat.n=12000"]  # the demo's motion, 24 frames
+
+
+@pytest.mark.slow
+def test_final_flickers_less_than_the_enhanced_frames(tmp_path):
+    p = dag.plan(dag.load_config(None, SETS), until="blend", store=tmp_path / "st")
+    dag.run(p, quiet=True, workers=2)
+
+    def a(stage, name):
+        return np.asarray(p.store.artifact(stage, p.nodes[stage].key).group()[name][...])
+
+    src = a("camera", "frames")
+    M = a("regions", "bracelet").astype(np.float32) > 0.5
+    enh, fin = a("srgb", "frames"), a("blend", "frames")
+    e_enh = np.nanmean(warping_error(enh, src, M))
+    e_fin = np.nanmean(warping_error(fin, src, M))
+    d = fin[M].astype(np.float64) - enh[M].astype(np.float64)
+    psnr = 10 * np.log10(255.0 ** 2 / np.mean(d ** 2))
+    print(f"warping error in M: enhanced {e_enh:.5f}, final {e_fin:.5f} "
+          f"(ratio {e_fin / e_enh:.2f}); final vs enhanced in M: PSNR {psnr:.1f} dB")
+    assert e_fin < 0.85 * e_enh
+    assert psnr > 26.0
+    bg = a("regions", "background").astype(bool)
+    assert np.array_equal(fin[bg], a("preview", "frames")[bg])     # still untouched
