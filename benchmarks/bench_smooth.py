@@ -1,0 +1,48 @@
+"""smooth-bracelet seconds per frame at W = 5 and 9, and the whole `flow run` on the default demo
+in frames per second (scene generation excluded).
+
+    python benchmarks/bench_smooth.py [--frames 48] [--workers N] [--steps 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import dag  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=48)
+    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--steps", type=int, default=3)
+    a = ap.parse_args()
+    base = [f"scene.frames={a.frames}", f"smooth-bracelet.steps={a.steps}"]
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = dag.load_config(None, base)
+        dag.run(dag.plan(cfg, until="scene", store=tmp), quiet=True, workers=a.workers)
+        t0 = time.perf_counter()
+        res = dag.run(dag.plan(cfg, store=tmp), quiet=True, workers=a.workers)
+        wall = time.perf_counter() - t0
+        rows = [(5, res.manifest["stages"]["smooth-bracelet"]["seconds"])]
+        for W in (9,):
+            c = dag.load_config(None, base + [f"smooth-bracelet.window={W}"])
+            r = dag.run(dag.plan(c, until="smooth-bracelet", store=tmp), quiet=True,
+                        workers=a.workers)
+            rows.append((W, r.manifest["stages"]["smooth-bracelet"]["seconds"]))
+    print(f"demo {a.frames} frames 640x480, {a.steps} Adam steps per frame, workers={a.workers}")
+    print(f"{'W':>3} {'s/frame':>8}")
+    for W, s in rows:
+        print(f"{W:>3} {s / a.frames:8.3f}")
+    print(f"whole flow run (decode -> encode): {wall:.1f} s, {a.frames / wall:.2f} frames/s")
+
+
+if __name__ == "__main__":
+    main()
