@@ -29,6 +29,10 @@ place:
 depth:
   impl: proxy           # the forearm proxy; `impl: scene` gives the true depth
 
+metrics:
+  truth: true           # the demo knows its poses (add `oracle: true` for PSNR/SSIM vs the oracle)
+  output: out/demo_metrics.json
+
 encode:
   input: blend          # the final, temporally smoothed frames (srgb: enhanced, preview: plain)
   output: out/demo.mp4

@@ -14,7 +14,9 @@ SETS = ["scene.frames=96", "decode.end=24", "splat.n=12000"]  # the demo's motio
 
 @pytest.mark.slow
 def test_final_flickers_less_than_the_enhanced_frames(tmp_path):
-    p = dag.plan(dag.load_config(None, SETS), until="blend", store=tmp_path / "st")
+    out = tmp_path / "metrics.json"
+    p = dag.plan(dag.load_config(None, SETS + [f"metrics.output={out}"]), until="metrics",
+                 store=tmp_path / "st")
     dag.run(p, quiet=True, workers=2)
 
     def a(stage, name):
@@ -33,3 +35,11 @@ def test_final_flickers_less_than_the_enhanced_frames(tmp_path):
     assert psnr > 26.0
     bg = a("regions", "background").astype(bool)
     assert np.array_equal(fin[bg], a("preview", "frames")[bg])     # still untouched
+    import json
+
+    m = json.loads(out.read_text())                            # the metrics stage agrees
+    assert m["frames"] == len(src)
+    assert abs(m["warping_error_in_M"]["final"] - e_fin) < 1e-9
+    # first 24 frames of the roll, proxy depth: measured 2.0 deg; the full clip gives 0.87 deg
+    assert m["pose"]["median_rotation_deg"] < 3.0 and m["pose"]["median_translation_mm"] < 6
+    assert m["clip"]["skipped"].startswith("no local CLIP model")

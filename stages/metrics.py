@@ -1,0 +1,117 @@
+"""Metrics of a run (whole clip): warping error (Lai et al. 2018) of the preview, enhanced and
+final videos in the bracelet's region, frame-to-frame consistency, the bracelet's fidelity to
+its plain render; on the demo also pose error and PSNR/SSIM against the oracle. Written as
+metrics.json (and per-frame arrays)."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from dag import stage
+
+
+class MetricsCfg(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    truth: bool = Field(False, description="the demo scene: also pose error against its truth")
+    oracle: bool = Field(False, description="the demo scene: also PSNR/SSIM against the oracle "
+                                            "(renders it)")
+    clip: str | None = Field(None, description="local CLIP model folder (open_clip or "
+                                               "transformers) for the CLIP metrics")
+    output: str | None = Field("out/metrics.json", description="where metrics.json is copied")
+
+
+def _inputs(c: MetricsCfg) -> dict:
+    d = {"camera": "camera", "preview": "preview", "srgb": "srgb", "blend": "blend",
+         "regions": "regions"}
+    if c.truth or c.oracle:
+        d.update({"scene": "scene", "pose": "pose", "decode": "decode"})
+    if c.oracle:
+        d["oracle"] = "oracle"
+    return d
+
+
+def _region_scores(a, b, region):
+    """(PSNR dB, SSIM) of two u8 frames over a region's pixels (SSIM map cropped to its box)."""
+    import numpy as np
+    from skimage.metrics import structural_similarity
+
+    ys, xs = np.nonzero(region)
+    if len(xs) == 0:
+        return float("nan"), float("nan")
+    c = (slice(ys.min(), ys.max() + 1), slice(xs.min(), xs.max() + 1))
+    m = region[c]
+    d = a[c].astype(np.float64) - b[c].astype(np.float64)
+    psnr = 10 * np.log10(255.0 ** 2 / max(float(np.mean(d[m] ** 2)), 1e-12))
+    if min(m.shape) < 7:
+        return psnr, float("nan")
+    _, smap = structural_similarity(a[c], b[c], channel_axis=2, full=True, data_range=255)
+    return psnr, float(smap[m].mean())
+
+
+def _mean(x):
+    import numpy as np
+
+    x = np.asarray(x, np.float64)
+    return float(np.nanmean(x)) if np.isfinite(x).any() else None
+
+
+@stage("metrics", impl="default", config=MetricsCfg, inputs=_inputs,
+       outputs={"warp_preview": "f64[S] warping error in M per frame pair",
+                "warp_enhanced": "f64[S] warping error in M per frame pair",
+                "warp_final": "f64[S] warping error in M per frame pair"},
+       files=("metrics.json",), nokey=("output",),
+       exports=lambda c: {"metrics.json": c.output}, default=True, version=1)
+def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode=None,
+            oracle=None, *, cfg: MetricsCfg, out_dir) -> dict:
+    """Warping error, consistency and fidelity of the videos; truth-based scores on the demo."""
+    import json
+    import math
+
+    import numpy as np
+
+    from ._metrics import warping_error
+
+    src = camera["frames"][:]
+    M = np.asarray(regions["bracelet"][:], np.float32) > 0.5
+    vids = {"preview": preview["frames"][:], "enhanced": srgb["frames"][:],
+            "final": blend["frames"][:]}
+    warp = {k: warping_error(v, src, M) for k, v in vids.items()}
+    both = M[1:] & M[:-1]
+    consistency = {k: _mean([np.abs(v[t + 1].astype(np.float32) - v[t].astype(np.float32))
+                             [both[t]].mean() / 255.0 if both[t].any() else np.nan
+                             for t in range(len(v) - 1)]) for k, v in vids.items()}
+    fidelity = np.array([_region_scores(vids["final"][t], vids["preview"][t], M[t])
+                         for t in range(len(src))])
+    report = {
+        "frames": int(len(src)),
+        "warping_error_in_M": {k: _mean(v) for k, v in warp.items()},
+        "frame_to_frame_abs_diff_in_M": consistency,
+        "final_vs_plain_render_in_M": {"psnr_db": _mean(fidelity[:, 0]),
+                                       "ssim": _mean(fidelity[:, 1])},
+        "clip": ({"skipped": "no local CLIP model given (metrics.clip)"} if cfg.clip is None
+                 else {"skipped": "the CLIP adapter is not written yet"}),
+    }
+    if scene is not None and pose is not None:
+        from scipy.spatial.transform import Rotation
+
+        est = pose["poses"][:]
+        idx = [int(i) for i in (decode.attrs.get("indices") or range(len(est)))]
+        truth = scene["bracelet_pose"].oindex[idx]
+        rot = [math.degrees(Rotation.from_matrix(a[:3, :3].T @ b[:3, :3]).magnitude())
+               for a, b in zip(est, truth)]
+        trans = np.linalg.norm(est[:, :3, 3] - truth[:, :3, 3], axis=1)
+        report["pose"] = {"median_rotation_deg": float(np.median(rot)),
+                          "median_translation_mm": float(1000 * np.median(trans)),
+                          "max_rotation_deg": float(np.max(rot)),
+                          "max_translation_mm": float(1000 * np.max(trans))}
+    if oracle is not None:
+        orc = oracle["frames"][:]
+        region = ~np.asarray(regions["background"][:], bool)
+        report["vs_oracle_in_M_and_M_surr"] = {}
+        for k, v in vids.items():
+            sc = np.array([_region_scores(v[t], orc[t], region[t]) for t in range(len(v))])
+            report["vs_oracle_in_M_and_M_surr"][k] = {"psnr_db": _mean(sc[:, 0]),
+                                                       "ssim": _mean(sc[:, 1])}
+    (out_dir / "metrics.json").write_text(json.dumps(report, indent=2))
+    return {"warp_preview": warp["preview"], "warp_enhanced": warp["enhanced"],
+            "warp_final": warp["final"], "attrs": {"summary": report}}
