@@ -37,3 +37,5 @@ encode:
   input: blend          # the final, temporally smoothed frames (srgb: enhanced, preview: plain)
   output: out/demo.mp4
   contact_sheet: out/demo_contact.png
+  sides: [camera, preview]   # out/demo_side_by_side.mp4: input | preview | final
+  side_by_side: out/demo_side_by_side.mp4
