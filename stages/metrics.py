@@ -24,7 +24,8 @@ def _inputs(c: MetricsCfg) -> dict:
     d = {"camera": "camera", "preview": "preview", "srgb": "srgb", "blend": "blend",
          "regions": "regions"}
     if c.truth or c.oracle:
-        d.update({"scene": "scene", "pose": "pose", "decode": "decode"})
+        d.update({"scene": "scene", "pose": "pose", "decode": "decode", "occlude": "occlude",
+                  "splat": "splat"})
     if c.oracle:
         d["oracle"] = "oracle"
     return d
@@ -62,7 +63,7 @@ def _mean(x):
        files=("metrics.json",), nokey=("output",),
        exports=lambda c: {"metrics.json": c.output}, default=True, version=1)
 def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode=None,
-            oracle=None, *, cfg: MetricsCfg, out_dir) -> dict:
+            occlude=None, splat=None, oracle=None, *, cfg: MetricsCfg, out_dir) -> dict:
     """Warping error, consistency and fidelity of the videos; truth-based scores on the demo."""
     import json
     import math
@@ -104,6 +105,7 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
                           "median_translation_mm": float(1000 * np.median(trans)),
                           "max_rotation_deg": float(np.max(rot)),
                           "max_translation_mm": float(1000 * np.max(trans))}
+        report["occlusion_iou"] = _occlusion_iou(occlude, splat, scene, truth, idx)
     if oracle is not None:
         orc = oracle["frames"][:]
         region = ~np.asarray(regions["background"][:], bool)
@@ -115,3 +117,26 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
     (out_dir / "metrics.json").write_text(json.dumps(report, indent=2))
     return {"warp_preview": warp["preview"], "warp_enhanced": warp["enhanced"],
             "warp_final": warp["final"], "attrs": {"summary": report}}
+
+
+def _occlusion_iou(occlude, splat, scene, truth, idx) -> float:
+    """IoU over the clip of the estimated visible bracelet (occlude.visible) and the true one:
+    the bracelet rendered at its true pose (alpha >= 0.5) where it is in front of the scene's
+    true depth."""
+    import numpy as np
+
+    from ._gaussians import from_view
+    from ._raster import render
+
+    g = from_view(splat)
+    K = np.asarray(scene["K"][:], np.float64)
+    D = scene["depth"].oindex[idx]
+    vis = np.asarray(occlude["visible"][:], bool)
+    H, W = D.shape[1:]
+    inter = union = 0
+    for t, P in enumerate(truth):
+        f = render(g, viewmat=P, K=K, width=W, height=H).finished(H, W)
+        true_vis = (f["alpha"] >= 0.5) & (f["depth"] <= D[t])
+        inter += int((true_vis & vis[t]).sum())
+        union += int((true_vis | vis[t]).sum())
+    return inter / union if union else float("nan")

@@ -43,3 +43,4 @@ def test_final_flickers_less_than_the_enhanced_frames(tmp_path):
     # first 24 frames of the roll, proxy depth: measured 2.0 deg; the full clip gives 0.87 deg
     assert m["pose"]["median_rotation_deg"] < 3.0 and m["pose"]["median_translation_mm"] < 6
     assert m["clip"]["skipped"].startswith("no local CLIP model")
+    assert m["occlusion_iou"] > 0.85
