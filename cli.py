@@ -166,6 +166,27 @@ def show(config, what, frame, output, overrides, store):
 
 
 @main.command()
+@click.argument("config", type=click.Path(dir_okay=False), required=False)
+@click.option("-o", "--output", type=click.Path(dir_okay=False), default="out/report.html",
+              show_default=True, help="Where the HTML page is written.")
+@click.option("--frames", type=click.IntRange(1, 12), default=3, show_default=True,
+              help="Frames pictured per stage.")
+@SET_OPT
+@STORE_OPT
+@_user_errors
+def report(config, output, frames, overrides, store):
+    """Write one self-contained HTML page for a computed run: videos, metrics, per-frame
+    plots, a picture of each stage's artifact and the stage graph with its times."""
+    from stages import _report
+
+    cfg = dag.load_config(config, list(overrides))
+    p = dag.plan(cfg, store=store, lenient=True)
+    if not any(p.store.artifact(n, node.key).is_done() for n, node in p.nodes.items()):
+        raise dag.FlowError("nothing of this config is computed yet; run `flow run` first")
+    click.echo(str(_report.build(p, Path(output), frames=frames)))
+
+
+@main.command()
 @STORE_OPT
 @click.option("--config", "config", type=click.Path(dir_okay=False), default=None,
               help="Take the store folder from this config.")

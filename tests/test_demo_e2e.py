@@ -121,3 +121,38 @@ def test_scene_ground_truth_is_self_consistent(demo):
             assert abs(d_uv - cam[2, i]) < 1e-3
             hits += 1
     assert hits > 100
+
+
+def test_flow_report_writes_a_self_contained_page(demo, tmp_path):
+    import shutil
+    from html.parser import HTMLParser
+
+    tmp, cfg, _ = demo
+    out = tmp_path / "report.html"
+    r = subprocess.run([sys.executable, "-m", "cli", "report", str(cfg), "-o", str(out)],
+                       cwd=tmp, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+
+    class Tags(HTMLParser):
+        def __init__(self):
+            super().__init__()
+            self.tags, self.srcs = [], []
+
+        def handle_starttag(self, tag, attrs):
+            self.tags.append(tag)
+            self.srcs += [v for k, v in attrs if k == "src"]
+
+    page = Tags()
+    page.feed(out.read_text())
+    assert page.tags.count("video") >= 1 and page.tags.count("img") >= 10
+    assert all(s.startswith("data:") for s in page.srcs)        # nothing outside the file
+    text = out.read_text()
+    assert "warping_error_in_M" in text and "PnP inliers" in text and "encode" in text
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        pytest.skip("headless Chromium (Debian's chromium package) is not installed here")
+    shot = tmp_path / "report.png"
+    r = subprocess.run([chromium, "--headless", "--no-sandbox", "--disable-gpu",
+                        f"--screenshot={shot}", "--window-size=1200,2000", out.as_uri()],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and shot.stat().st_size > 10000, r.stderr
