@@ -15,12 +15,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from dag import stage
 
+from ._frames import frame_dims as _dims
+
 DEPTH = {"depth": "f32[T,H,W] m z-depth (NaN = unknown)"}
-
-
-def _dims(camera) -> dict:
-    T, H, W, _ = camera["frames"].shape
-    return {"dims": {"T": T, "H": H, "W": W}}
 
 
 class ProxyCfg(BaseModel):

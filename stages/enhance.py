@@ -11,10 +11,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from dag import stage
 
-
-def _dims(camera) -> dict:
-    T, H, W, _ = camera["frames"].shape
-    return {"dims": {"T": T, "H": H, "W": W}}
+from ._frames import frame_dims as _dims
 
 
 def _f16(a):

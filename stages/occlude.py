@@ -17,6 +17,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from dag import stage
 
+from ._frames import frame_dims as _dims
+
 
 class OccludeCfg(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True)
@@ -24,11 +26,6 @@ class OccludeCfg(BaseModel):
     margin: float = Field(0.0, ge=0, description="m the bracelet may be behind the scene and "
                                                  "still show (depth noise)")
     min_points: int = Field(3, ge=1, description="anchors needed to estimate s_t")
-
-
-def _dims(camera) -> dict:
-    T, H, W, _ = camera["frames"].shape
-    return {"dims": {"T": T, "H": H, "W": W}}
 
 
 def depth_scale(D, pts, X_obj, P, min_points: int) -> float:
@@ -112,15 +109,7 @@ def preview(camera, render, occlude, *, cfg: PreviewCfg, t: slice) -> dict:
     """The preview composite: M x bracelet + (1 - M) x frame."""
     import numpy as np
 
+    from ._frames import blend_u8
+
     frames = np.array(camera["frames"][t])
-    masks = occlude["mask"][t]
-    rgb = render["rgb"][t]
-    for i in range(len(frames)):           # blend only where the mask is non-zero
-        ys, xs = np.nonzero(masks[i])
-        if len(xs) == 0:
-            continue
-        c = (slice(ys.min(), ys.max() + 1), slice(xs.min(), xs.max() + 1))
-        m = masks[i][c].astype(np.float32)[..., None]
-        out = m * rgb[i][c].astype(np.float32) + (1.0 - m) * (frames[i][c] / np.float32(255.0))
-        frames[i][c] = np.clip(np.rint(out * 255.0), 0, 255).astype(np.uint8)
-    return {"frames": frames}
+    return {"frames": blend_u8(frames, occlude["mask"][t], render["rgb"][t])}

@@ -15,17 +15,14 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from dag import stage
 
+from ._frames import frame_dims as _dims
+
 RENDER = {"rgb": "f16[T,H,W,3] sRGB 0..1, not premultiplied",
           "alpha": "f16[T,H,W] 0..1",
           "depth": "f32[T,H,W] m z-depth of the bracelet (0 = none)",
           "normals": "f16[T,H,W,3] unit camera-frame (0 = none)",
           "box": "i32[T,4] x0 y0 x1 y1 px rendered box (-1 = none)"}
 INPUTS = {"splat": "splat", "pose": "pose", "place": "place", "camera": "camera"}
-
-
-def _dims(camera) -> dict:
-    T, H, W, _ = camera["frames"].shape
-    return {"dims": {"T": T, "H": H, "W": W}}
 
 
 def _frames(splat, pose, place, camera, t: slice, draw) -> dict:

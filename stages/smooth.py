@@ -8,12 +8,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from dag import stage
 
+from ._frames import frame_dims as _dims
+
 REBRACELET = {"rgb": "f16[T,H,W,3] sRGB 0..1, the re-rendered bracelet (not premultiplied)"}
-
-
-def _dims(camera) -> dict:
-    T, H, W, _ = camera["frames"].shape
-    return {"dims": {"T": T, "H": H, "W": W}}
 
 
 class ShWindowCfg(BaseModel):
@@ -171,15 +168,8 @@ def blend(bracelet, shadow, regions, *, cfg: BlendCfg, t: slice) -> dict:
     """I_smooth = M * I_rerender + (1 - M) * I_interp."""
     import numpy as np
 
+    from ._frames import blend_u8
+
     base = np.array(shadow["frames"][t])
-    M = np.asarray(regions["bracelet"][t], np.float32)
-    rgb = bracelet["rgb"][t]
-    for i in range(len(base)):
-        ys, xs = np.nonzero(M[i] > 0)
-        if len(xs) == 0:
-            continue
-        c = (slice(ys.min(), ys.max() + 1), slice(xs.min(), xs.max() + 1))
-        m = M[i][c][..., None]
-        mix = m * rgb[i][c].astype(np.float32) + (1 - m) * (base[i][c] / np.float32(255.0))
-        base[i][c] = np.clip(np.rint(mix * 255.0), 0, 255).astype(np.uint8)
-    return {"frames": base}
+    return {"frames": blend_u8(base, np.asarray(regions["bracelet"][t], np.float32),
+                               bracelet["rgb"][t])}
