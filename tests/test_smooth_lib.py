@@ -1,6 +1,5 @@
 """Temporal smoothing maths: render weights, SH window optimisation, flow interpolation."""
 
-
 import cv2
 import numpy as np
 import pytest
