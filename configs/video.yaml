@@ -39,6 +39,9 @@ place:
 depth:
   impl: proxy
 
+metrics:
+  output: out/handpose3d_cam1_metrics.json
+
 encode:
   input: blend
   output: out/handpose3d_cam1.mp4
