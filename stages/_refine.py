@@ -138,32 +138,17 @@ class CropTexture:
         return tex[ys.start - a0:ys.stop - a0, xs.start - b0:xs.stop - b0]
 
 
-class _Group:
-    """Anchors sharing one reference frame: their template, pose and 3-D points."""
-
-    def __init__(self, frame, tex, P, X, Y, px, T):
-        self.frame, self.tex, self.P, self.X, self.Y = frame, tex, P, X, Y
-        self.px = np.asarray(px, np.float64)
-        self.usable = np.isfinite(X).all(1) & np.isfinite(Y).all(1)
-        self.tracks = np.full((T, len(X), 2), np.nan, np.float32)
-        self.visible = np.zeros((T, len(X)), bool)
-
-
 def refine_tracks(frames, start: int, K, P_ref, X, Y, radius: float, z_range, *,
                   fallback=None, highpass: float = 3.0, win: int = 21, iters: int = 2,
-                  ransac_px: float = 2.0, min_inliers: int = 6, progress=None) -> dict:
-    """Drift-free anchor tracks: every frame measured against a reference frame.
+                  ransac_px: float = 2.0, min_inliers: int = 6, progress=None):
+    """Drift-free anchor tracks: every frame measured against the placement frame.
 
     frames: len T, frames[t] -> u8[H,W,3]; X: f64[P,3] anchors in the bracelet frame (the
     lift PnP uses); Y: f64[P,3] the proxy's surface points under them; fallback: optional
     f64[T,4,4] pose guesses (from frame-to-frame KLT) tried when the motion model's guess fails.
     Frames are visited outward from `start`; each starts from a constant-velocity prediction of
     the two previous frames' poses and is re-measured `iters` times at the improved pose.
-
-    Returns {"tracks": f32[T,P',2] (NaN where not measured), "visible": bool[T,P'],
-    "anchors_obj": f64[P',3], "ref_frame": i32[P'], "ref_px": f64[P',2]}. P' = P: one anchor
-    group (the placement frame's); the structure allows groups with other reference frames
-    (keyframes), which were tried and are not in: chained keyframe anchors drifted badly.
+    Returns tracks f32[T,P,2] (NaN where not measured) and visible bool[T,P].
     """
     import cv2
 
@@ -173,28 +158,28 @@ def refine_tracks(frames, start: int, K, P_ref, X, Y, radius: float, z_range, *,
     def gray(t):
         return cv2.cvtColor(np.ascontiguousarray(frames[t]), cv2.COLOR_RGB2GRAY)
 
-    T = len(frames)
+    T, Pn = len(frames), len(X)
     P_ref = np.asarray(P_ref, np.float64)
-    g0 = _Group(start, shading_invariant(gray(start), highpass), P_ref, X, Y,
-                _project(K, P_ref, np.nan_to_num(X))[0], T)
-    g0.tracks[start, g0.usable] = g0.px[g0.usable]
-    g0.visible[start] = g0.usable
-    groups = [g0]
+    ref = shading_invariant(gray(start), highpass)
+    usable = np.isfinite(X).all(1) & np.isfinite(Y).all(1)
+    tracks = np.full((T, Pn, 2), np.nan, np.float32)
+    visible = np.zeros((T, Pn), bool)
+    tracks[start, usable] = _project(K, P_ref, X[usable])[0]
+    visible[start] = usable
     if progress is not None:
         progress(1)
 
-    def solve_at(t, cur, guess):
+    def solve_at(cur, guess):
         best = None
         for _ in range(iters):
-            ms = [measure(g.tex, cur, K, g.P, guess, g.Y, radius, z_range, win=win) for g in groups]
-            oks = [ok & g.usable for (m, ok), g in zip(ms, groups)]
-            Xa = np.concatenate([g.X[ok] for g, ok in zip(groups, oks)])
-            ma = np.concatenate([m[ok] for (m, _), ok in zip(ms, oks)]).astype(np.float64)
-            sol = _solve_frame(Xa, ma, K, ransac_px, min_inliers, 0.999, 200, MIN_SPREAD, guess)
+            m, ok = measure(ref, cur, K, P_ref, guess, Y, radius, z_range, win=win)
+            ok &= usable
+            sol = _solve_frame(X[ok], m[ok].astype(np.float64), K, ransac_px, min_inliers,
+                               0.999, 200, MIN_SPREAD, guess)
             if sol is None:
                 break
             moved = np.abs(sol[0][:3] - guess[:3]).max()
-            guess, best = sol[0], ([m for m, _ in ms], oks, sol[0])
+            guess, best = sol[0], (m, ok, sol[0])
             if moved < 1e-4:                       # the warp would not change: converged
                 break
         return best
@@ -203,27 +188,21 @@ def refine_tracks(frames, start: int, K, P_ref, X, Y, radius: float, z_range, *,
         hist = [P_ref]
         t = start + step
         while 0 <= t < T:
-            g_t = gray(t)
-            cur = CropTexture(g_t, highpass)
+            cur = CropTexture(gray(t), highpass)
             guesses = [hist[-1] if len(hist) < 2 else hist[-1] @ np.linalg.inv(hist[-2]) @ hist[-1]]
             if fallback is not None:
                 guesses.append(np.asarray(fallback[t], np.float64))
             best = None
             for guess in guesses:
-                best = solve_at(t, cur, guess)
+                best = solve_at(cur, guess)
                 if best is not None:
                     break
             if best is not None:
-                ms, oks, P = best
-                for g, m, ok in zip(groups, ms, oks):
-                    g.tracks[t, ok] = m[ok]
-                    g.visible[t] = ok
+                m, ok, P = best
+                tracks[t, ok] = m[ok]
+                visible[t] = ok
                 hist.append(P)
             t += step
             if progress is not None:
                 progress(1)
-    return {"tracks": np.concatenate([g.tracks for g in groups], axis=1),
-            "visible": np.concatenate([g.visible for g in groups], axis=1),
-            "anchors_obj": np.concatenate([g.X for g in groups]),
-            "ref_frame": np.concatenate([np.full(len(g.X), g.frame, np.int32) for g in groups]),
-            "ref_px": np.concatenate([g.px for g in groups])}
+    return tracks, visible

@@ -79,11 +79,6 @@ def _frame_of(cfg, camera):
     return camera["frames"][cfg.frame]
 
 
-def _band(cfg) -> dict:
-    return {"gap": cfg.band_gap, "elbow": cfg.band_elbow, "hand": cfg.band_hand,
-            "min_facing": cfg.min_facing}
-
-
 def _finish(cfg, P1, camera, splat, depth) -> dict:
     """Anchors, their lift, and the outputs shared by both implementations."""
     import numpy as np
@@ -119,7 +114,8 @@ def _finish(cfg, P1, camera, splat, depth) -> dict:
     else:
         import cv2
 
-        band = _band(cfg)
+        band = {"gap": cfg.band_gap, "elbow": cfg.band_elbow, "hand": cfg.band_hand,
+                "min_facing": cfg.min_facing}
         mask = _place.anchor_mask(K, P1, H, W, r_px, z_range, hz, band, fr.full(H, W)["alpha"],
                                   depth=D, r_in=r_in)
         gray = cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2GRAY)
@@ -141,9 +137,6 @@ def _finish(cfg, P1, camera, splat, depth) -> dict:
             "attrs": {"frame": cfg.frame, "scale": cfg.scale, "inner_radius": r_in,
                       "half_width": hz, "lift": cfg.lift, "box": list(fr.box),
                       "proxy": {"radius": r_px, "z_range": list(z_range)},
-                      "band": _band(cfg),
-                      "detect": {"max_anchors": cfg.max_anchors, "quality": cfg.quality,
-                                 "min_distance": cfg.min_distance},
                       "dropped_anchors": int((~good).sum())}}
 
 

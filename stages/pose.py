@@ -63,8 +63,7 @@ def pose_pnp(track, place, camera, *, cfg: PnpCfg) -> dict:
     tracks, visible = track["tracks"][:], track["visible"][:].astype(bool)
     res = solve(tracks, visible, X)
     if cfg.refine:
-        ref = _refined(cfg, camera, place, K, X, P1, f0, res["poses"])
-        tracks, visible, X = ref["tracks"], ref["visible"], ref["anchors_obj"]
+        tracks, visible = _refined(cfg, camera, place, K, X, P1, f0, res["poses"])
         res = solve(tracks, visible, X)
         if cfg.bundle:
             from ._bundle import refine_depths
@@ -98,7 +97,7 @@ def pose_pnp(track, place, camera, *, cfg: PnpCfg) -> dict:
                       "median_inliers": float(np.median(res["inliers"]))}}
 
 
-def _refined(cfg: PnpCfg, camera, place, K, X, P1, f0, guesses) -> dict:
+def _refined(cfg: PnpCfg, camera, place, K, X, P1, f0, guesses):
     """Anchor tracks re-measured against the placement frame (stages/_refine.py)."""
     from tqdm import tqdm
 

@@ -94,9 +94,8 @@ def test_measure_finds_the_true_positions_from_a_wrong_pose_guess(clip):
 
 def test_refined_tracks_do_not_drift(clip):
     frames, poses, pts, X = clip
-    out = refine_tracks(frames, 0, K, poses[0], X, X, R_CYL, ZR, win=15, highpass=2.0)
-    tr, vis = out["tracks"], out["visible"]
-    assert tr.shape == (len(frames), len(X), 2)      # no detector: no keyframe anchors
+    tr, vis = refine_tracks(frames, 0, K, poses[0], X, X, R_CYL, ZR, win=15, highpass=2.0)
+    assert tr.shape == (len(frames), len(X), 2)
     res = solve_poses(X, tr, vis, K, ref_frame=0, ref_pose=poses[0])
     rot = [math.degrees(Rotation.from_matrix(a[:3, :3].T @ b[:3, :3]).magnitude())
            for a, b in zip(res["poses"], poses)]
