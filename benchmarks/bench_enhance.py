@@ -50,8 +50,7 @@ def main() -> None:
                       f"{1000 * r['seconds'] / a.frames:9.1f}")
         print(f"decompose -> srgb: {a.frames / wall:.1f} frames/s")
         if a.oracle:
-            sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-            from test_enhance_demo import _region_scores
+            from stages._metrics import region_scores
 
             po = dag.plan(cfg, until="oracle", store=tmp)
             dag.run(po, quiet=True, workers=a.workers)
@@ -59,7 +58,7 @@ def main() -> None:
                 _arr(p, "srgb", "frames")
             region = ~_arr(p, "regions", "background").astype(bool)
             for name, x in (("preview", prev), ("enhanced", enh)):
-                s = np.array([_region_scores(x[t], oracle[t], region[t]) for t in range(len(x))])
+                s = np.array([region_scores(x[t], oracle[t], region[t]) for t in range(len(x))])
                 print(f"{name:<9} vs oracle in M+M_surr: PSNR {s[:, 0].mean():6.2f} dB  "
                       f"SSIM {s[:, 1].mean():.4f}")
 

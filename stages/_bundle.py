@@ -31,6 +31,7 @@ def refine_depths(K, P_ref, ref_px, depth0, tracks, use, poses0, ref_frame: int,
     import cv2
     from scipy.optimize import least_squares
     from scipy.sparse import lil_matrix
+    from scipy.spatial.transform import Rotation
 
     K = np.asarray(K, np.float64)
     Pn = len(depth0)
@@ -56,8 +57,6 @@ def refine_depths(K, P_ref, ref_px, depth0, tracks, use, poses0, ref_frame: int,
     def residuals(x):
         cam, d = unpack(x)
         Xo = (d[:, None] * rays) @ Pinv[:3, :3].T + Pinv[:3, 3]      # anchors, bracelet frame
-        from scipy.spatial.transform import Rotation
-
         R = Rotation.from_rotvec(cam[:, :3]).as_matrix()              # [nf,3,3]
         Xc = np.einsum("nij,nj->ni", R[ti], Xo[pi]) + cam[ti, 3:]
         z = np.maximum(Xc[:, 2], 1e-6)

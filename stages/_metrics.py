@@ -1,4 +1,4 @@
-"""Video metrics (issue 5): the warping error of Lai et al. 2018."""
+"""Video metrics: the warping error of Lai et al. 2018 and PSNR/SSIM over a region."""
 
 from __future__ import annotations
 
@@ -33,3 +33,20 @@ def warping_error(frames, source, region=None, *, occ_px: float = 1.0) -> np.nda
         d = f1 - warp(f0, back)
         out.append(float((d[ok] ** 2).sum(-1).mean()))
     return np.array(out)
+
+
+def region_scores(a, b, region) -> tuple[float, float]:
+    """(PSNR dB, SSIM) of two u8 frames over a region's pixels (SSIM map cropped to its box)."""
+    from skimage.metrics import structural_similarity
+
+    ys, xs = np.nonzero(region)
+    if len(xs) == 0:
+        return float("nan"), float("nan")
+    c = (slice(ys.min(), ys.max() + 1), slice(xs.min(), xs.max() + 1))
+    m = region[c]
+    d = a[c].astype(np.float64) - b[c].astype(np.float64)
+    psnr = 10 * np.log10(255.0 ** 2 / max(float(np.mean(d[m] ** 2)), 1e-12))
+    if min(m.shape) < 7:
+        return psnr, float("nan")
+    _, smap = structural_similarity(a[c], b[c], channel_axis=2, full=True, data_range=255)
+    return psnr, float(smap[m].mean())

@@ -31,24 +31,6 @@ def _inputs(c: MetricsCfg) -> dict:
     return d
 
 
-def _region_scores(a, b, region):
-    """(PSNR dB, SSIM) of two u8 frames over a region's pixels (SSIM map cropped to its box)."""
-    import numpy as np
-    from skimage.metrics import structural_similarity
-
-    ys, xs = np.nonzero(region)
-    if len(xs) == 0:
-        return float("nan"), float("nan")
-    c = (slice(ys.min(), ys.max() + 1), slice(xs.min(), xs.max() + 1))
-    m = region[c]
-    d = a[c].astype(np.float64) - b[c].astype(np.float64)
-    psnr = 10 * np.log10(255.0 ** 2 / max(float(np.mean(d[m] ** 2)), 1e-12))
-    if min(m.shape) < 7:
-        return psnr, float("nan")
-    _, smap = structural_similarity(a[c], b[c], channel_axis=2, full=True, data_range=255)
-    return psnr, float(smap[m].mean())
-
-
 def _mean(x):
     import numpy as np
 
@@ -70,7 +52,7 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
 
     import numpy as np
 
-    from ._metrics import warping_error
+    from ._metrics import region_scores, warping_error
 
     src = camera["frames"][:]
     M = np.asarray(regions["bracelet"][:], np.float32) > 0.5
@@ -81,7 +63,7 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
     consistency = {k: _mean([np.abs(v[t + 1].astype(np.float32) - v[t].astype(np.float32))
                              [both[t]].mean() / 255.0 if both[t].any() else np.nan
                              for t in range(len(v) - 1)]) for k, v in vids.items()}
-    fidelity = np.array([_region_scores(vids["final"][t], vids["preview"][t], M[t])
+    fidelity = np.array([region_scores(vids["final"][t], vids["preview"][t], M[t])
                          for t in range(len(src))])
     report = {
         "frames": int(len(src)),
@@ -111,7 +93,7 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
         region = ~np.asarray(regions["background"][:], bool)
         report["vs_oracle_in_M_and_M_surr"] = {}
         for k, v in vids.items():
-            sc = np.array([_region_scores(v[t], orc[t], region[t]) for t in range(len(v))])
+            sc = np.array([region_scores(v[t], orc[t], region[t]) for t in range(len(v))])
             report["vs_oracle_in_M_and_M_surr"][k] = {"psnr_db": _mean(sc[:, 0]),
                                                        "ssim": _mean(sc[:, 1])}
     (out_dir / "metrics.json").write_text(json.dumps(report, indent=2))

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import dag
+from stages._metrics import region_scores
 
 SETS = ["scene.frames=96", "decode.end=16", "splat.n=12000"]  # the demo's motion, 16 frames
 
@@ -86,19 +87,6 @@ def test_flow_show_draws_the_intrinsic_maps(run, tmp_path):
         assert r.returncode == 0 and out.stat().st_size > 1000, r.stderr
 
 
-def _region_scores(a, b, region):
-    """PSNR and SSIM over the region's pixels (SSIM map cropped to its box)."""
-    from skimage.metrics import structural_similarity
-
-    ys, xs = np.nonzero(region)
-    c = (slice(ys.min(), ys.max() + 1), slice(xs.min(), xs.max() + 1))
-    m = region[c]
-    d = a[c].astype(np.float64) - b[c].astype(np.float64)
-    psnr = 10 * np.log10(255.0 ** 2 / max(np.mean(d[m] ** 2), 1e-12))
-    _, smap = structural_similarity(a[c], b[c], channel_axis=2, full=True, data_range=255)
-    return psnr, float(smap[m].mean())
-
-
 @pytest.mark.slow
 def test_enhanced_frames_are_closer_to_the_oracle_than_the_preview(run):
     p = dag.plan(run.config, until="oracle", store=run.store.root)
@@ -106,8 +94,8 @@ def test_enhanced_frames_are_closer_to_the_oracle_than_the_preview(run):
     oracle = _a(p, "oracle", "frames")
     prev, enh = _a(run, "preview", "frames"), _a(run, "srgb", "frames")
     region = ~_a(run, "regions", "background").astype(bool)     # M and M_surr
-    s_prev = np.array([_region_scores(prev[t], oracle[t], region[t]) for t in range(len(prev))])
-    s_enh = np.array([_region_scores(enh[t], oracle[t], region[t]) for t in range(len(prev))])
+    s_prev = np.array([region_scores(prev[t], oracle[t], region[t]) for t in range(len(prev))])
+    s_enh = np.array([region_scores(enh[t], oracle[t], region[t]) for t in range(len(prev))])
     print(f"vs oracle in M+M_surr: preview PSNR {s_prev[:, 0].mean():.2f} dB SSIM "
           f"{s_prev[:, 1].mean():.4f}; enhanced PSNR {s_enh[:, 0].mean():.2f} dB SSIM "
           f"{s_enh[:, 1].mean():.4f}")
