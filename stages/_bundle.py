@@ -74,7 +74,16 @@ def refine_depths(K, P_ref, ref_px, depth0, tracks, use, poses0, ref_frame: int,
     sp[2 * rows + 1, 6 * nf + pi] = 1
     sp[2 * len(ti) + np.arange(Pn), 6 * nf + np.arange(Pn)] = 1
     sol = least_squares(residuals, x0, jac_sparsity=sp, loss="huber", f_scale=f_scale,
-                        x_scale="jac", max_nfev=max_nfev, method="trf")
+                        x_scale="jac", max_nfev=max_nfev, method="trf",
+                        # lsmr's default tolerances solve the trust-region step too loosely
+                        # here: the demo then stalled at max_nfev with 2.4 deg pose error
+                        # instead of converging in 6 evaluations to 0.86 deg
+                        tr_options={"atol": 1e-12, "btol": 1e-12, "maxiter": 5000})
+    if sol.status == 0:
+        import sys
+
+        print(f"pose: the anchor-depth bundle adjustment stopped after {sol.nfev} "
+              "evaluations without converging", file=sys.stderr)
     cam, d = unpack(sol.x)
     poses = np.array(poses0, np.float64, copy=True)
     for k, t in enumerate(frames):

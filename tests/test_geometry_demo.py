@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation
 import dag
 
 FRAMES = 96
-SETS = [f"scene.frames={FRAMES}", "splat.n=12000"]
+SETS = [f"scene.frames={FRAMES}"]    # the default demo (its splat once exposed a bundle-adjustment stall)
 
 
 def _arrays(p, stage, *names):
