@@ -42,6 +42,10 @@ def main() -> None:
     for W, s in rows:
         print(f"{W:>3} {s / a.frames:8.3f}")
     print(f"whole flow run (decode -> encode): {wall:.1f} s, {a.frames / wall:.2f} frames/s")
+    print(f"{'stage':>16} {'s':>6}")
+    for name, st in sorted(res.manifest["stages"].items(), key=lambda kv: -kv[1]["seconds"]):
+        if st["seconds"]:
+            print(f"{name:>16} {st['seconds']:6.2f}")
 
 
 if __name__ == "__main__":

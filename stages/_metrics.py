@@ -10,29 +10,51 @@ def warping_error(frames, source, region=None, *, occ_px: float = 1.0) -> np.nda
     t warped to it with the source video's optical flow (DIS), over the pixels of `region`
     (bool[T,H,W], e.g. the bracelet's region; default all) that are not occluded: the flow
     t+1 -> t and back must agree within `occ_px`."""
+    return warping_errors({"v": frames}, source, region, occ_px=occ_px)["v"]
+
+
+def warping_errors(videos: dict, source, region=None, *, occ_px: float = 1.0,
+                   margin: int = 32) -> dict:
+    """`warping_error` of several videos against one source: {name: f64[T-1]}. The flow is
+    computed once per frame pair, on the box around the region of both frames plus `margin`
+    px (the flow outside it never enters the score)."""
     import cv2
 
     from ._smooth import warp
 
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-    out = []
-    for t in range(len(frames) - 1):
-        g0 = cv2.cvtColor(np.asarray(source[t]), cv2.COLOR_RGB2GRAY)
-        g1 = cv2.cvtColor(np.asarray(source[t + 1]), cv2.COLOR_RGB2GRAY)
+    H, W = np.asarray(source[0]).shape[:2]
+    out = {k: [] for k in videos}
+    for t in range(len(source) - 1):
+        if region is not None:
+            r = np.asarray(region[t + 1], bool)
+            ys, xs = np.nonzero(r | np.asarray(region[t], bool))
+            if not r.any():
+                for k in videos:
+                    out[k].append(np.nan)
+                continue
+            c = (slice(max(0, ys.min() - margin), min(H, ys.max() + margin + 1)),
+                 slice(max(0, xs.min() - margin), min(W, xs.max() + margin + 1)))
+        else:
+            c = (slice(0, H), slice(0, W))
+        g0 = cv2.cvtColor(np.ascontiguousarray(np.asarray(source[t])[c]), cv2.COLOR_RGB2GRAY)
+        g1 = cv2.cvtColor(np.ascontiguousarray(np.asarray(source[t + 1])[c]),
+                          cv2.COLOR_RGB2GRAY)
         back = dis.calc(g1, g0, None)                    # pixel of t+1 -> where it is in t
         fwd = dis.calc(g0, g1, None)
         round_trip = back + warp(fwd, back)
         ok = np.linalg.norm(round_trip, axis=-1) < occ_px
         if region is not None:
-            ok &= np.asarray(region[t + 1], bool)
-        if not ok.any():
-            out.append(np.nan)
-            continue
-        f0 = np.asarray(frames[t], np.float32) / 255.0
-        f1 = np.asarray(frames[t + 1], np.float32) / 255.0
-        d = f1 - warp(f0, back)
-        out.append(float((d[ok] ** 2).sum(-1).mean()))
-    return np.array(out)
+            ok &= r[c]
+        for k, v in videos.items():
+            if not ok.any():
+                out[k].append(np.nan)
+                continue
+            f0 = np.asarray(v[t], np.float32)[c] / 255.0
+            f1 = np.asarray(v[t + 1], np.float32)[c] / 255.0
+            d = f1 - warp(np.ascontiguousarray(f0), back)
+            out[k].append(float((d[ok] ** 2).sum(-1).mean()))
+    return {k: np.array(v) for k, v in out.items()}
 
 
 def region_scores(a, b, region) -> tuple[float, float]:

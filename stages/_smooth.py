@@ -29,38 +29,55 @@ def window_weights(W: int, sigma: float | None = None) -> np.ndarray:
 
 
 class _Frame:
-    """What one window frame needs: sparse weights, SH basis, target and mask (torch). Only
-    the Gaussians that contribute to the frame (`used`) are evaluated."""
+    """What one window frame needs: the render restricted to the pixels that enter the loss
+    (bracelet mask, alpha >= 0.5) and the Gaussians that reach them, as a sparse matrix A
+    (un-premultiplied colour = A @ colours), with its SH basis, target and mask (torch)."""
 
-    def __init__(self, wts, basis, target, mask, torch):
+    def __init__(self, wts, basis, target, mask):
+        import torch
+        from scipy.sparse import csr_matrix
+
         h, w = wts.shape
-        self.n_pix = h * w
-        used, local = np.unique(wts.gid, return_inverse=True)
-        self.used = torch.as_tensor(used)
-        self.pix = torch.as_tensor(wts.pix)
-        self.gid = torch.as_tensor(local.reshape(-1))
-        self.w = torch.as_tensor(wts.w, dtype=torch.float32)
-        self.basis = torch.as_tensor(basis[used], dtype=torch.float32)    # [N_used,K]
-        alpha = torch.zeros(self.n_pix).index_add_(0, self.pix, self.w)
-        m = torch.as_tensor(mask.reshape(-1), dtype=torch.float32) * (alpha >= 0.5)
-        keep = m > 0                                    # only masked pixels enter the loss
-        self.sel = torch.nonzero(keep).squeeze(1)
-        self.alpha = alpha.clamp_min(1e-6)[self.sel]
-        self.mask = m[self.sel]
-        self.target = torch.as_tensor(target.reshape(-1, 3), dtype=torch.float32)[self.sel]
-        inside = keep[self.pix]                         # contributions to those pixels
-        remap = torch.full((self.n_pix,), -1, dtype=torch.long)
-        remap[self.sel] = torch.arange(len(self.sel))
-        self.cpix = remap[self.pix[inside]]
-        self.cgid = self.gid[inside]
-        self.cw = self.w[inside]
+        n_pix = h * w
+        alpha = np.bincount(wts.pix, weights=wts.w, minlength=n_pix)
+        m = mask.reshape(-1).astype(np.float64) * (alpha >= 0.5)
+        sel = np.flatnonzero(m > 0)                     # only masked pixels enter the loss
+        remap = np.full(n_pix, -1, np.int64)
+        remap[sel] = np.arange(len(sel))
+        inside = remap[wts.pix] >= 0
+        used, gid = np.unique(wts.gid[inside], return_inverse=True)
+        rows = remap[wts.pix[inside]]
+        vals = (wts.w[inside] / alpha[wts.pix[inside]]).astype(np.float32)
+        A = csr_matrix((vals, (rows, gid.reshape(-1))), shape=(len(sel), len(used)))
 
-    def render(self, sh, torch):
-        """f32[n_masked,3] un-premultiplied colour of the masked pixels for SH sh [N,K,3]."""
-        col = (torch.einsum("nk,nkc->nc", self.basis, sh[self.used]) + 0.5).clamp_min(0.0)
-        out = torch.zeros(len(self.sel), 3).index_add_(0, self.cpix,
-                                                         self.cw[:, None] * col[self.cgid])
-        return out / self.alpha[:, None]
+        def csr(a):
+            import warnings
+
+            with warnings.catch_warnings():         # "CSR support is in beta" and the like
+                warnings.simplefilter("ignore", UserWarning)
+                return torch.sparse_csr_tensor(torch.from_numpy(a.indptr.astype(np.int64)),
+                                               torch.from_numpy(a.indices.astype(np.int64)),
+                                               torch.from_numpy(a.data), size=a.shape,
+                                               check_invariants=False)
+
+        self.used = torch.from_numpy(used)
+        self.A, self.AT = csr(A), csr(A.T.tocsr())
+        self.basis = torch.as_tensor(np.asarray(basis[used], np.float32))    # [N_used,K]
+        self.mask = torch.as_tensor(m[sel].astype(np.float32))
+        self.msum = float(self.mask.sum())
+        self.target = torch.as_tensor(target.reshape(-1, 3)[sel].astype(np.float32))
+
+    def loss_grad(self, sh_used):
+        """(masked mean squared error, d loss / d sh_used f32[N_used,K,3]) for the SH
+        coefficients of the used Gaussians, sh_used f32[N_used,K,3] (torch)."""
+        import torch
+
+        lin = torch.bmm(self.basis[:, None, :], sh_used)[:, 0] + 0.5
+        col = lin.clamp_min(0.0)
+        r = self.A @ col - self.target
+        loss = float((self.mask * (r * r).sum(1)).sum()) / self.msum
+        g_col = (self.AT @ (self.mask[:, None] * r)) * (2.0 / self.msum) * (lin > 0)
+        return loss, self.basis[:, :, None] * g_col[:, None, :]
 
 
 def optimise_sh(sh0: np.ndarray, frames: list, window: int = 5, *, steps: int = 10,
@@ -72,6 +89,9 @@ def optimise_sh(sh0: np.ndarray, frames: list, window: int = 5, *, steps: int = 
     (weights: _splat_weights.Weights or None, basis f[N,K] SH basis of the view directions,
     target f[h,w,3] refined frame over the weights' box in the render's colour space,
     mask f[h,w] bracelet mask over that box), or None when the bracelet is off-screen.
+
+    The loss is quadratic in the (clamped) colours, so its gradient is two sparse products per
+    window frame, written out; torch's Adam takes the steps (tests compare with autograd).
     """
     import torch
 
@@ -82,37 +102,38 @@ def optimise_sh(sh0: np.ndarray, frames: list, window: int = 5, *, steps: int = 
 
     def get(k):
         if k not in cache and frames[k] is not None and frames[k][0] is not None:
-            wts, basis, target, mask = frames[k]
-            cache[k] = _Frame(wts, basis, target, mask, torch)
+            cache[k] = _Frame(*frames[k])
         return cache.get(k)
 
-    dc = torch.tensor(np.asarray(sh0[:, :1], np.float32), requires_grad=True)
-    rest = torch.tensor(np.asarray(sh0[:, 1:], np.float32), requires_grad=True)
+    dc = torch.tensor(np.asarray(sh0[:, :1], np.float32))
+    rest = torch.tensor(np.asarray(sh0[:, 1:], np.float32))
     params = [{"params": [dc], "lr": lr_dc}]
     if rest.shape[1]:
         params.append({"params": [rest], "lr": lr_rest})
-    opt = torch.optim.Adam(params)
+    opt = torch.optim.Adam(params, fused=True)    # one kernel: ~50x faster than the loop on CPU
+    dc.grad, rest.grad = torch.zeros_like(dc), torch.zeros_like(rest)
     out = []
     for t in range(T):
         for k in list(cache):
             if k < t - half:
                 del cache[k]
         win = [(g[o + half], get(t + o)) for o in range(-half, half + 1) if 0 <= t + o < T]
-        win = [(wk, f) for wk, f in win if f is not None and float(f.mask.sum()) > 0]
+        win = [(wk, f) for wk, f in win if f is not None and f.msum > 0]
         if get(t) is None or not win:
             out.append(None)
         else:
             norm = sum(wk for wk, _ in win)
             for _ in range(steps):
-                opt.zero_grad()
-                sh = torch.cat([dc, rest], dim=1)
-                loss = 0.0
+                dc.grad.zero_()
+                rest.grad.zero_()
                 for wk, f in win:
-                    err = ((f.render(sh, torch) - f.target) ** 2).sum(1)
-                    loss = loss + (wk / norm) * (err * f.mask).sum() / f.mask.sum()
-                loss.backward()
+                    _, gf = f.loss_grad(torch.cat([dc.index_select(0, f.used),
+                                                   rest.index_select(0, f.used)], 1))
+                    gf *= wk / norm
+                    dc.grad.index_add_(0, f.used, gf[:, :1])
+                    rest.grad.index_add_(0, f.used, gf[:, 1:])
                 opt.step()
-            out.append(torch.cat([dc, rest], dim=1).detach().numpy().copy())
+            out.append(torch.cat([dc, rest], dim=1).numpy().copy())
         if progress is not None:
             progress(1)
     return out

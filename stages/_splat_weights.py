@@ -151,6 +151,7 @@ def weights(g, *, viewmat, K, width, height, scale=1.0, near=0.01, far=100.0,
 def composite(wts: Weights, colors: np.ndarray) -> np.ndarray:
     """f32[h,w,3] premultiplied colour of the box for per-Gaussian colours f[N,3]."""
     h, w = wts.shape
-    out = np.zeros((h * w, 3), np.float64)
-    np.add.at(out, wts.pix, wts.w[:, None].astype(np.float64) * colors[wts.gid])
-    return out.reshape(h, w, 3).astype(np.float32)
+    wc = wts.w[:, None].astype(np.float64) * colors[wts.gid]
+    out = np.stack([np.bincount(wts.pix, weights=wc[:, c], minlength=h * w)
+                    for c in range(wc.shape[1])], 1)
+    return out.reshape(h, w, -1).astype(np.float32)

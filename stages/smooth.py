@@ -36,8 +36,10 @@ def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindow
     from ._gaussians import from_view, sh_basis
     from ._smooth import optimise_sh
     from ._splat_weights import composite, weights
+    from ._track import FrameCache
 
     g = from_view(splat)
+    SRGB, BR = FrameCache(srgb["frames"]), FrameCache(regions["bracelet"])
     K = np.asarray(camera["K"][:], np.float64)
     T, H, W, _ = camera["frames"].shape
     scale = float(place.attrs.get("scale", 1.0))
@@ -51,8 +53,8 @@ def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindow
             frames.append(None)
             continue
         x0, y0, x1, y1 = wt.box
-        target = np.asarray(srgb["frames"][t, y0:y1, x0:x1], np.float32) / 255.0
-        mask = np.asarray(regions["bracelet"][t, y0:y1, x0:x1], np.float32)
+        target = np.asarray(SRGB[t][y0:y1, x0:x1], np.float32) / 255.0
+        mask = np.asarray(BR[t][y0:y1, x0:x1], np.float32)
         frames.append((wt, sh_basis(wt.dirs, g.degree), target, mask))
     with tqdm(total=T, desc="smooth-bracelet (SH)", unit="frame", leave=False,
               disable=None) as bar:
@@ -104,6 +106,17 @@ def _ratio(enh, src, bg, eps):
     return r.astype(np.float32)
 
 
+def _box(backgrounds, H, W, margin):
+    """(slice, slice) around the pixels that are not background in any of the masks."""
+    import numpy as np
+
+    ys, xs = np.nonzero(~np.logical_and.reduce(backgrounds))
+    if len(xs) == 0:
+        return slice(0, 0), slice(0, 0)
+    return (slice(max(0, ys.min() - margin), min(H, ys.max() + margin + 1)),
+            slice(max(0, xs.min() - margin), min(W, xs.max() + margin + 1)))
+
+
 @stage("smooth-shadow", impl="flow", config=FlowCfg, per_frame=True,
        outputs={"frames": "u8[T,H,W,3] sRGB, I_interp"},
        inputs={"srgb": "srgb", "preview": "preview", "regions": "regions"},
@@ -117,32 +130,37 @@ def smooth_flow(srgb, preview, regions, *, cfg: FlowCfg, t: slice) -> dict:
     from ._enhance import to_linear, to_srgb, to_u8
     from ._smooth import interpolate_ratio, keyframes
 
-    T = preview["frames"].shape[0]
+    T, H, W = preview["frames"].shape[:3]
     ks = keyframes(T, cfg.every)
-    memo: dict = {}
-
-    def ratio_at(k):
-        if ("r", k) not in memo:
-            memo[("r", k)] = _ratio(srgb["frames"][k], preview["frames"][k],
-                                    regions["background"][k], cfg.eps)
-        return memo[("r", k)]
-
-    def gray_at(k):
-        if ("g", k) not in memo:
-            memo[("g", k)] = cv2.cvtColor(np.asarray(preview["frames"][k]), cv2.COLOR_RGB2GRAY)
-        return memo[("g", k)]
-
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    # whole chunks are read at once (a single frame of a zarr chunk decodes all of it)
+    SRC, ENH = np.asarray(preview["frames"][t]), np.asarray(srgb["frames"][t])
+    BG = np.asarray(regions["background"][t]).astype(bool)
+    key: dict = {}
+
+    def keyframe(k):
+        if k not in key:
+            key[k] = (np.asarray(srgb["frames"][k]), np.asarray(preview["frames"][k]),
+                      np.asarray(regions["background"][k]).astype(bool))
+        return key[k]
+
     out = []
     for i in range(t.start, t.stop):
-        src = np.asarray(preview["frames"][i])
-        enh = np.asarray(srgb["frames"][i])
-        bg = np.asarray(regions["background"][i]).astype(bool)
-        if i in ks:
+        src, enh, bg = SRC[i - t.start], ENH[i - t.start], BG[i - t.start]
+        if i in ks or bg.all():
             out.append(enh)
             continue
-        r = interpolate_ratio(i, ks, ratio_at, gray_at, dis)
-        frame = to_u8(to_srgb((to_linear(src) + cfg.eps) * r - cfg.eps))
+        j = int(np.searchsorted(ks, i))
+        near = (ks[j - 1], ks[j])
+        # only the region around the bracelet changes: flows and ratios on its box (the
+        # union over this frame and its two keyframes, plus a margin for the motion)
+        c = _box([bg] + [keyframe(k)[2] for k in near], H, W, margin=32)
+        r = interpolate_ratio(i, ks, lambda k: _ratio(*(a[c] for a in keyframe(k)), cfg.eps),
+                              lambda k: cv2.cvtColor(np.ascontiguousarray(
+                                  src[c] if k == i else keyframe(k)[1][c]), cv2.COLOR_RGB2GRAY),
+                              dis)
+        frame = enh.copy()
+        frame[c] = to_u8(to_srgb((to_linear(src[c]) + cfg.eps) * r - cfg.eps))
         frame[bg] = src[bg]
         out.append(frame)
     return {"frames": np.stack(out)}

@@ -102,3 +102,78 @@ def test_flow_interpolation_is_exact_at_keyframes_and_follows_a_translation():
     inner = (slice(85, 115), slice(int(100 + 4 * shift) + 4, int(100 + 4 * shift) + 26))
     assert np.abs(mid[inner] - 0.5).max() < 0.05         # the shadow is where it moved to
     assert np.abs(mid[40:60, 30:80] - 1.0).max() < 1e-3  # and nowhere else
+
+
+def _optimise_sh_reference(sh0, frames, window, steps, lr_dc, lr_rest):
+    """The SH window optimisation written plainly: dense torch renders of every window frame
+    from the weights, autograd, torch Adam."""
+    import torch
+
+    g = window_weights(window)
+    half = window // 2
+    dc = torch.tensor(sh0[:, :1], requires_grad=True)
+    rest = torch.tensor(sh0[:, 1:], requires_grad=True)
+    opt = torch.optim.Adam([{"params": [dc], "lr": lr_dc}, {"params": [rest], "lr": lr_rest}])
+    out = []
+    for t in range(len(frames)):
+        win = [(g[o + half], frames[t + o]) for o in range(-half, half + 1)
+               if 0 <= t + o < len(frames)]
+        norm = sum(w for w, _ in win)
+        for _ in range(steps):
+            opt.zero_grad()
+            sh = torch.cat([dc, rest], 1)
+            loss = 0.0
+            for wk, (wt, basis, target, mask) in win:
+                h, w = wt.shape
+                col = (torch.einsum("nk,nkc->nc", torch.tensor(basis, dtype=torch.float32), sh)
+                       + 0.5).clamp_min(0)
+                pix, gid = torch.tensor(wt.pix), torch.tensor(wt.gid)
+                wv = torch.tensor(wt.w)
+                prem = torch.zeros(h * w, 3).index_add(0, pix, wv[:, None] * col[gid])
+                a = torch.zeros(h * w).index_add(0, pix, wv)
+                m = torch.tensor(mask.reshape(-1)) * (a >= 0.5)
+                pred = prem / a.clamp_min(1e-6)[:, None]
+                e = ((pred - torch.tensor(target.reshape(-1, 3))) ** 2).sum(1)
+                loss = loss + (wk / norm) * (e * m).sum() / m.sum()
+            loss.backward()
+            opt.step()
+        out.append(torch.cat([dc, rest], 1).detach().numpy().copy())
+    return out
+
+
+def test_sh_optimisation_matches_a_plain_autograd_reference(bangle):
+    rng = np.random.default_rng(1)
+    frames = []
+    for t in range(4):
+        wt = weights(bangle, viewmat=_pose(3 * t), K=K, width=320, height=240)
+        h, w = wt.shape
+        target = rng.uniform(0.2, 0.9, (h, w, 3)).astype(np.float32)
+        mask = (rng.uniform(size=(h, w)) > 0.3).astype(np.float32)
+        frames.append((wt, sh_basis(wt.dirs, bangle.degree), target, mask))
+    sh0 = bangle.sh.astype(np.float32)
+    fast = optimise_sh(sh0, frames, window=3, steps=4, lr_dc=1e-2, lr_rest=1e-3)
+    ref = _optimise_sh_reference(sh0, frames, 3, 4, 1e-2, 1e-3)
+    for a, b in zip(fast, ref):
+        assert np.abs(a - b).max() < 1e-5                # float32 Adam on float64 gradients
+    assert np.abs(fast[-1] - sh0).max() > 1e-2            # and it did move
+
+
+def test_warping_error_is_zero_for_content_moving_with_the_flow_and_sees_flicker():
+    from stages._metrics import warping_error, warping_errors
+
+    rng = np.random.default_rng(2)
+    base = cv2.GaussianBlur(rng.uniform(0, 255, (120, 160, 3)).astype(np.float32), (0, 0), 3)
+    src = np.stack([np.clip(cv2.warpAffine(base, np.float32([[1, 0, 1.0 * t], [0, 1, 0.5 * t]]),
+                                           (160, 120), borderMode=cv2.BORDER_REFLECT), 0, 255)
+                    for t in range(6)]).astype(np.uint8)
+    gain = 1 + 0.1 * rng.standard_normal(6)[:, None, None, None]
+    flicker = np.clip(src * gain, 0, 255).astype(np.uint8)
+    region = np.zeros(src.shape[:3], bool)
+    region[:, 40:80, 50:110] = True
+    e = warping_errors({"same": src, "flicker": flicker}, src, region)
+    assert np.nanmean(e["same"]) < 2e-4                   # resampling error only
+    assert np.nanmean(e["flicker"]) > 20 * np.nanmean(e["same"])
+    # the region's box gives the same score as the whole frame, up to the flow's edge effects
+    full = warping_errors({"flicker": flicker}, src, region, margin=10_000)["flicker"]
+    assert np.allclose(full, e["flicker"], rtol=0.1)
+    assert np.array_equal(warping_error(flicker, src, region), e["flicker"])
