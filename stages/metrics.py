@@ -15,8 +15,13 @@ class MetricsCfg(BaseModel):
     truth: bool = Field(False, description="the demo scene: also pose error against its truth")
     oracle: bool = Field(False, description="the demo scene: also PSNR/SSIM against the oracle "
                                             "(renders it)")
-    clip: str | None = Field(None, description="local CLIP model folder (open_clip or "
-                                               "transformers) for the CLIP metrics")
+    clip: str | None = Field(None, description="local CLIP model folder (transformers, or "
+                                               "open_clip where it imports) for the CLIP "
+                                               "temporal consistency and CLIP score")
+    clip_reference: str | None = Field(None, description="reference image of the bracelet for "
+                                                         "the CLIP score (default: its plain "
+                                                         "render at the placement frame)")
+    clip_device: str = Field("cpu", description="torch device of the CLIP model")
     output: str | None = Field("out/metrics.json", description="where metrics.json is copied")
 
 
@@ -28,7 +33,14 @@ def _inputs(c: MetricsCfg) -> dict:
                   "splat": "splat"})
     if c.oracle:
         d["oracle"] = "oracle"
+    if c.clip is not None and c.clip_reference is None:
+        d.update({"render": "render", "place": "place"})
     return d
+
+
+def _external(c: MetricsCfg) -> dict:
+    return {k: v for k, v in (("clip", c.clip), ("clip_reference", c.clip_reference))
+            if v is not None}
 
 
 def _mean(x):
@@ -42,23 +54,24 @@ def _mean(x):
        outputs={"warp_preview": "f64[S] warping error in M per frame pair",
                 "warp_enhanced": "f64[S] warping error in M per frame pair",
                 "warp_final": "f64[S] warping error in M per frame pair"},
-       files=("metrics.json",), nokey=("output",),
+       files=("metrics.json",), nokey=("output", "clip_device"), external=_external,
        exports=lambda c: {"metrics.json": c.output}, default=True, version=1)
 def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode=None,
-            occlude=None, splat=None, oracle=None, *, cfg: MetricsCfg, out_dir) -> dict:
+            occlude=None, splat=None, oracle=None, render=None, place=None, *, cfg: MetricsCfg,
+            out_dir) -> dict:
     """Warping error, consistency and fidelity of the videos; truth-based scores on the demo."""
     import json
     import math
 
     import numpy as np
 
-    from ._metrics import region_scores, warping_error
+    from ._metrics import region_scores, warping_errors
 
     src = camera["frames"][:]
     M = np.asarray(regions["bracelet"][:], np.float32) > 0.5
     vids = {"preview": preview["frames"][:], "enhanced": srgb["frames"][:],
             "final": blend["frames"][:]}
-    warp = {k: warping_error(v, src, M) for k, v in vids.items()}
+    warp = warping_errors(vids, src, M)
     both = M[1:] & M[:-1]
     consistency = {k: _mean([np.abs(v[t + 1].astype(np.float32) - v[t].astype(np.float32))
                              [both[t]].mean() / 255.0 if both[t].any() else np.nan
@@ -72,7 +85,7 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
         "final_vs_plain_render_in_M": {"psnr_db": _mean(fidelity[:, 0]),
                                        "ssim": _mean(fidelity[:, 1])},
         "clip": ({"skipped": "no local CLIP model given (metrics.clip)"} if cfg.clip is None
-                 else {"skipped": "the CLIP adapter is not written yet"}),
+                 else _clip(cfg, vids, regions, render, place)),
     }
     if scene is not None and pose is not None:
         from scipy.spatial.transform import Rotation
@@ -99,6 +112,51 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
     (out_dir / "metrics.json").write_text(json.dumps(report, indent=2))
     return {"warp_preview": warp["preview"], "warp_enhanced": warp["enhanced"],
             "warp_final": warp["final"], "attrs": {"summary": report}}
+
+
+def _clip(cfg: MetricsCfg, vids, regions, render, place) -> dict:
+    """CLIP temporal consistency and CLIP score (stages/_clip.py) of each video, whole frames
+    and cropped to the bracelet's region; the reference is the user's image or the plain
+    render of the bracelet at the placement frame over white (a gallery picture)."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from ._clip import clip_metrics
+
+    if cfg.clip_reference is not None:
+        import cv2
+
+        img = cv2.imread(cfg.clip_reference, cv2.IMREAD_COLOR)
+        if img is None:
+            raise ValueError(f"metrics: cannot read the CLIP reference image "
+                             f"{cfg.clip_reference}")
+        ref = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    else:
+        f = int(place.attrs["frame"])
+        x0, y0, x1, y1 = (int(v) for v in render["box"][f])
+        if x0 < 0:
+            raise ValueError("metrics: the bracelet is not rendered at the placement frame; "
+                             "give metrics.clip_reference (an image of the bracelet)")
+        a = np.asarray(render["alpha"][f, y0:y1, x0:x1], np.float32)[..., None]
+        c = np.asarray(render["rgb"][f, y0:y1, x0:x1], np.float32)
+        ref = np.clip(255 * (a * c + (1 - a)), 0, 255).astype(np.uint8)
+    bg = np.asarray(regions["background"][:], bool)
+    T, H, W = bg.shape
+    boxes = np.tile([0, 0, W, H], (T, 1))
+    for t in range(T):
+        ys, xs = np.nonzero(~bg[t])
+        if len(xs):
+            boxes[t] = [xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]
+    with tqdm(total=2 * len(vids) * T, desc="metrics (CLIP)", unit="frame", leave=False,
+              disable=None) as bar:
+        whole = clip_metrics(vids, ref, cfg.clip, device=cfg.clip_device, progress=bar.update)
+        crop = clip_metrics(vids, ref, cfg.clip, device=cfg.clip_device, crop_boxes=boxes,
+                            progress=bar.update)
+    return {"model": whole["model"], "reference": cfg.clip_reference or "plain render",
+            **{k: {"temporal_consistency": whole[k]["temporal_consistency"],
+                   "clip_score": whole[k]["clip_score"],
+                   "temporal_consistency_bracelet_region": crop[k]["temporal_consistency"],
+                   "clip_score_bracelet_region": crop[k]["clip_score"]} for k in vids}}
 
 
 def _occlusion_iou(occlude, splat, scene, truth, idx) -> float:
