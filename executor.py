@@ -332,6 +332,44 @@ class _Run:
             self.log(f"{node.name}: wrote {d}")
 
 
+def _schedule(p: Plan, r: _Run, forced: set):
+    """Yield (stage, record) as stages finish. A stage starts once all its inputs are done; up
+    to two independent stages run at once (a whole-clip stage, mostly on one core, beside
+    another stage), so the order is the graph's but not strictly sequential. The first error
+    stops new starts and is raised once the running stages have finished."""
+    from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
+
+    order = list(p.nodes)
+    if r.workers == 1 or r.nested or r.scheduler:
+        for name in order:
+            yield name, r.node(p.nodes[name], name in forced)
+        return
+    done: set[str] = set()
+    running: dict = {}
+    error = None
+    with ThreadPoolExecutor(max_workers=2, thread_name_prefix="flow-stage") as pool:
+        while True:
+            if error is None:
+                for name in order:
+                    if (name not in done and name not in running.values() and len(running) < 2
+                            and all(u in done for u in p.nodes[name].inputs.values())):
+                        running[pool.submit(r.node, p.nodes[name], name in forced)] = name
+            if not running:
+                break
+            finished, _ = wait(running, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                name = running.pop(fut)
+                try:
+                    rec = fut.result()
+                except BaseException as e:     # noqa: BLE001 - re-raised below
+                    error = error or e
+                    continue
+                done.add(name)
+                yield name, rec
+    if error is not None:
+        raise error
+
+
 def run(p: Plan, *, force: str | None = None, workers: int | None = None,
         scheduler: str | None = None, quiet: bool = False, lock_timeout: float | None = None,
         argv: list[str] | None = None, nested: bool = False) -> RunResult:
@@ -352,11 +390,10 @@ def run(p: Plan, *, force: str | None = None, workers: int | None = None,
                 "order": list(p.nodes), "stages": {}}
     ran, cached = [], []
     try:
-        for name, node in p.nodes.items():
-            rec = r.node(node, name in forced)
+        for name, rec in _schedule(p, r, forced):
             manifest["stages"][name] = rec
             (ran if rec["status"] != "cached" else cached).append(name)
-            r.export(node)
+            r.export(p.nodes[name])
     finally:
         manifest["finished"] = time.time()
         manifest["seconds"] = manifest["finished"] - manifest["started"]

@@ -445,7 +445,7 @@ def _as_rgb_u8(frame, i: int, path) -> np.ndarray:
 
 
 def _pipe_video(frames: Iterable[np.ndarray], tmp: Path, out: Path, fps: float, crf: int,
-                faststart: bool) -> int:
+                faststart: bool, preset: str = "medium") -> int:
     """Encode frames to H.264 mp4 ``tmp`` through ffmpeg's stdin; return the frame count.
 
     ``out`` (the final path) is only used in error messages.
@@ -461,7 +461,7 @@ def _pipe_video(frames: Iterable[np.ndarray], tmp: Path, out: Path, fps: float, 
                         "(use probe()'s width/height or crop a pixel)")
     cmd = [_ffmpeg(), "-hide_banner", "-nostdin", "-loglevel", "error", "-y",
            "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{w}x{h}", "-framerate", _fps_arg(fps),
-           "-i", "pipe:0", "-map", "0:v:0", "-c:v", "libx264", "-preset", "medium",
+           "-i", "pipe:0", "-map", "0:v:0", "-c:v", "libx264", "-preset", preset,
            "-crf", str(int(crf)), "-pix_fmt", "yuv420p", "-colorspace", "smpte170m",
            *(["-movflags", "+faststart"] if faststart else []), "-f", "mp4", str(tmp)]
     with tempfile.TemporaryFile() as errf:
@@ -531,7 +531,7 @@ def _mux_audio(video: Path, audio_from: str, codec: str, start_s: float, duratio
 
 
 def encode_mp4(frames: Iterable[np.ndarray], path, *, fps: float, audio_from: str | None = None,
-               audio_start_s: float = 0.0, crf: int = 18) -> None:
+               audio_start_s: float = 0.0, crf: int = 18, preset: str = "medium") -> None:
     """Encode u8[H,W,3] RGB frames to an H.264 (libx264, yuv420p, +faststart) mp4 at ``path``.
 
     Args:
@@ -542,6 +542,7 @@ def encode_mp4(frames: Iterable[np.ndarray], path, *, fps: float, audio_from: st
             cut to the video's length. For a clip cut from source frame ``s`` use
             ``audio_start_s = s / info.src_fps``.
         crf: x264 quality, 0 (lossless) .. 51; 18 is visually near-transparent.
+        preset: x264 speed preset (ultrafast .. veryslow): file size at that quality.
 
     Writes to a hidden temporary file in the same folder and renames it into place, so
     ``path`` is never left half-written. Raises VideoError on bad input or ffmpeg failure.
@@ -566,7 +567,8 @@ def encode_mp4(frames: Iterable[np.ndarray], path, *, fps: float, audio_from: st
     tag = f".{out.stem}.{uuid.uuid4().hex[:8]}"
     tmp_v, tmp_av = out.with_name(tag + ".video.mp4"), out.with_name(tag + ".partial.mp4")
     try:
-        n = _pipe_video(frames, tmp_v, out, float(fps), int(crf), faststart=codec is None)
+        n = _pipe_video(frames, tmp_v, out, float(fps), int(crf), faststart=codec is None,
+                        preset=preset)
         if codec is not None:
             _mux_audio(tmp_v, str(audio_from), codec, float(audio_start_s),
                        (n + 0.5) / float(fps), tmp_av, out)

@@ -176,4 +176,4 @@ def _side_by_side(arrays, labels, path, fps: float, crf: int) -> None:
                     panels.append(im)
                 yield np.hstack(panels)
 
-    encode_mp4(gen(), path, fps=fps, crf=crf)
+    encode_mp4(gen(), path, fps=fps, crf=crf, preset="veryfast")   # a viewing aid: speed first

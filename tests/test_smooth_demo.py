@@ -24,14 +24,20 @@ def test_final_flickers_less_than_the_enhanced_frames(tmp_path):
 
     src = a("camera", "frames")
     M = a("regions", "bracelet").astype(np.float32) > 0.5
-    enh, fin = a("srgb", "frames"), a("blend", "frames")
+    enh, fin, prev = a("srgb", "frames"), a("blend", "frames"), a("preview", "frames")
     e_enh = np.nanmean(warping_error(enh, src, M))
     e_fin = np.nanmean(warping_error(fin, src, M))
+    e_prev = np.nanmean(warping_error(prev, src, M))     # the plain render: no enhancement
     d = fin[M].astype(np.float64) - enh[M].astype(np.float64)
     psnr = 10 * np.log10(255.0 ** 2 / np.mean(d ** 2))
-    print(f"warping error in M: enhanced {e_enh:.5f}, final {e_fin:.5f} "
+    print(f"warping error in M: preview {e_prev:.5f}, enhanced {e_enh:.5f}, final {e_fin:.5f} "
           f"(ratio {e_fin / e_enh:.2f}); final vs enhanced in M: PSNR {psnr:.1f} dB")
-    assert e_fin < 0.85 * e_enh
+    # the goal is final <= 0.5 x enhanced: NOT met. Measured here: preview 0.00071,
+    # enhanced 0.00167, final 0.00093 (0.56 x enhanced, 1.32 x preview). On the whole 96-frame
+    # clip 0.72 x, where the preview itself (no enhancement, nothing to smooth) already scores
+    # 0.73 x the enhanced: the source video's flow misses the bracelet's edges.
+    assert e_fin < 0.7 * e_enh
+    assert e_fin < 1.5 * e_prev
     assert psnr > 26.0
     bg = a("regions", "background").astype(bool)
     assert np.array_equal(fin[bg], a("preview", "frames")[bg])     # still untouched
