@@ -1,4 +1,4 @@
-"""The `flow` command line: run, status, graph, show, gc, sweep.
+"""The `flow` command line: run, status, graph, show, report, gui, gc, sweep.
 
 Logs and progress go to stderr, results to stdout. A user error exits 2 with one line.
 Every option can also come from the environment with the FLOW_ prefix (FLOW_STORE, ...).
@@ -221,6 +221,45 @@ def sweep(sweep_file, store, parallel, quiet):
     click.echo(_table(rows, ["point", "status", "ran", "cached", "seconds", "outputs"]))
     if failed:
         sys.exit(1)
+
+
+@main.command()
+@click.argument("config", type=click.Path(exists=True, dir_okay=False), required=False)
+@click.option("--point", default=None, help="For a sweep file: the point (run) to place, by "
+                                            "its name in `flow sweep`'s table.")
+@click.option("--port", type=click.IntRange(0, 65535), default=0, show_default=True,
+              help="Port on 127.0.0.1 (0: a free one). The server never listens elsewhere.")
+@SET_OPT
+@STORE_OPT
+@_user_errors
+def gui(config, point, port, overrides, store):
+    """Place the bracelet in the browser: click the wrist, drag toward the hand, fine-tune
+    position, rotation, scale and depth with live preview (with occlusion), edit the tracking
+    anchors, track, and save the placement into CONFIG (the demo when omitted).
+
+    Serves a local page on 127.0.0.1 with a random token and prints its URL; it opens
+    nothing by itself. Ctrl-C stops it."""
+    from stages import _gui
+
+    path = Path(config) if config else dag.default_config_path()
+    click.echo("gui: preparing the frames (runs decode, camera and splat if needed)…",
+               err=True)
+    try:
+        session = _gui.Session(path, list(overrides), store, point)
+    except ValueError as e:
+        raise dag.FlowError(f"gui: {e}") from None
+    try:
+        server, url = _gui.serve(session, port=port)
+    except OSError as e:
+        raise dag.FlowError(f"gui: cannot listen on 127.0.0.1:{port}: {e}") from None
+    click.echo(url)
+    click.echo("gui: open the URL above in a browser; Ctrl-C stops the server", err=True)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -421,11 +421,12 @@ def sweep_points(spec: dict, base_dir: Path) -> list[tuple[str, dict]]:
     """Expand a sweep spec into (point name, config values) pairs: the product of `grid` lists.
 
     spec keys: base (config path relative to the sweep file; default the demo), set (fixed
-    overrides), grid ({dotted key: [values]}), until, store. Strings may use {point}, {index}.
+    overrides), grid ({dotted key: [values]}), points ({point name: {dotted key: value}}, what
+    `flow gui --point` saves for one point), until, store. Strings may use {point}, {index}.
     """
     import itertools
 
-    allowed = {"base", "set", "grid", "until", "store"}
+    allowed = {"base", "set", "grid", "points", "until", "store"}
     for k in spec:
         if k not in allowed:
             raise ConfigError(f"sweep error: {k}: unknown key; valid keys: {', '.join(sorted(allowed))}")
@@ -446,8 +447,14 @@ def sweep_points(spec: dict, base_dir: Path) -> list[tuple[str, dict]]:
         for k, v in zip(keys, combo):
             _apply_set(values, k, v)
         name = ",".join(f"{k}={v}" for k, v in zip(keys, combo)) or "base"
+        for k, v in ((spec.get("points") or {}).get(name) or {}).items():
+            _apply_set(values, k, v)
         slug = re.sub(r"[^A-Za-z0-9._=-]+", "_", name.replace(",", "__").replace("=", "-"))
         points.append((name, _substitute(values, {"point": slug, "index": str(i)})))
+    unknown = set(spec.get("points") or {}) - {n for n, _ in points}
+    if unknown:
+        raise ConfigError(f"sweep error: points: no such point {sorted(unknown)[0]!r}; points: "
+                          f"{', '.join(n for n, _ in points)}")
     return points
 
 
