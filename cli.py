@@ -235,13 +235,22 @@ def sweep(sweep_file, store, parallel, quiet):
 def gui(config, point, port, overrides, store):
     """Place the bracelet in the browser: click the wrist, drag toward the hand, fine-tune
     position, rotation, scale and depth with live preview (with occlusion), edit the tracking
-    anchors, track, and save the placement into CONFIG (the demo when omitted).
+    anchors, track, and save the placement into CONFIG (without one: a copy of the demo,
+    ./demo_placed.yaml). For a sweep file, --point names the run to place.
 
     Serves a local page on 127.0.0.1 with a random token and prints its URL; it opens
     nothing by itself. Ctrl-C stops it."""
     from stages import _gui
 
-    path = Path(config) if config else dag.default_config_path()
+    if config:
+        path = Path(config)
+    else:                    # never edit the packaged demo: place a copy in the working folder
+        import shutil
+
+        path = Path("demo_placed.yaml")
+        if not path.exists():
+            shutil.copyfile(dag.default_config_path(), path)
+        click.echo(f"gui: no CONFIG given: placing the demo; saving writes {path}", err=True)
     click.echo("gui: preparing the frames (runs decode, camera and splat if needed)…",
                err=True)
     try:
