@@ -1,10 +1,11 @@
 """Initial bracelet pose P1 on one frame, and the skin anchors that tracking follows.
 
 `manual` (default) takes the placement a person gives (or the GUI writes): wrist centre, two
-points along the forearm, depth, roll, pitch, scale. `scene` takes the demo scene's true pose.
-Both then pick the anchors (good features on the skin in a band around the bracelet, or the
-config's own list) and lift them to 3-D in the bracelet frame (supplement Sec. A) with either
-the forearm proxy (a cylinder coaxial with the bracelet) or the depth stage.
+points along the forearm, depth, roll, pitch, scale. `hand` derives that placement from
+MediaPipe's hand landmarks on the placement frame, then goes on as `manual`. `scene` takes the
+demo scene's true pose. All then pick the anchors (good features on the skin in a band around
+the bracelet, or the config's own list) and lift them to 3-D in the bracelet frame (supplement
+Sec. A) with either the forearm proxy (a cylinder coaxial with the bracelet) or the depth stage.
 """
 
 from __future__ import annotations
@@ -51,6 +52,16 @@ class ManualCfg(_Common):
     depth: float | None = Field(None, gt=0, description="camera z of the bracelet centre, m")
     width_px: float | None = Field(None, gt=0, description="apparent wrist width, px "
                                                            "(gives the depth when depth is unset)")
+    roll_deg: float = 0.0
+    pitch_deg: float = Field(0.0, ge=-89, le=89, description="hand end toward the camera")
+
+
+class HandCfg(_Common):
+    hand_index: int = Field(0, ge=0, description="which detected hand, best score first")
+    min_score: float = Field(0.5, ge=0, le=1, description="least MediaPipe hand confidence")
+    depth: float | None = Field(None, gt=0, description="camera z of the bracelet centre, m")
+    width_px: float | None = Field(None, gt=0, description="apparent wrist width, px (default: "
+                                                           "from the palm width)")
     roll_deg: float = 0.0
     pitch_deg: float = Field(0.0, ge=-89, le=89, description="hand end toward the camera")
 
@@ -140,10 +151,7 @@ def _finish(cfg, P1, camera, splat, depth) -> dict:
                       "dropped_anchors": int((~good).sum())}}
 
 
-@stage("place", impl="manual", config=ManualCfg, outputs=PLACE, inputs=_inputs_manual,
-       default=True, version=1)
-def place_manual(camera, splat, depth=None, *, cfg: ManualCfg) -> dict:
-    """Initial pose from the wrist centre, two forearm points, depth, roll, pitch and scale."""
+def _manual(cfg: ManualCfg, camera, splat, depth) -> dict:
     import numpy as np
 
     from . import _place
@@ -169,6 +177,50 @@ def place_manual(camera, splat, depth=None, *, cfg: ManualCfg) -> dict:
     except _place.PlaceError as e:
         raise ValueError(str(e)) from None
     return _finish(cfg, P1, camera, splat, depth)
+
+
+@stage("place", impl="manual", config=ManualCfg, outputs=PLACE, inputs=_inputs_manual,
+       default=True, version=1)
+def place_manual(camera, splat, depth=None, *, cfg: ManualCfg) -> dict:
+    """Initial pose from the wrist centre, two forearm points, depth, roll, pitch and scale."""
+    return _manual(cfg, camera, splat, depth)
+
+
+def _mediapipe_missing() -> str | None:
+    from ._hand import missing
+
+    return missing()
+
+
+@stage("place", impl="hand", config=HandCfg, outputs=PLACE, inputs=_inputs_manual,
+       available=_mediapipe_missing, version=1)
+def place_hand(camera, splat, depth=None, *, cfg: HandCfg) -> dict:
+    """`manual` with the centre, forearm points and wrist width from MediaPipe's hand landmarks
+    on the placement frame; attrs["placement"] holds them (and the hand's score, handedness)."""
+    import numpy as np
+
+    from . import _hand
+
+    frame = np.asarray(_frame_of(cfg, camera))
+    H, W = frame.shape[:2]
+    hands = _hand.detect_hands(frame, max_hands=max(2, cfg.hand_index + 1),
+                               min_score=cfg.min_score)
+    if len(hands) <= cfg.hand_index:
+        found = (f"only {len(hands)} hand(s) found, so no place.hand_index {cfg.hand_index}"
+                 if hands else "no hand found")
+        raise ValueError(f"place: {found} on frame {cfg.frame} (MediaPipe, score >= "
+                         f"{cfg.min_score}); place the bracelet by hand (place.impl: manual, "
+                         f"or flow gui)")
+    h = hands[cfg.hand_index]
+    pl = _hand.placement_from_hand(h, W, H)
+    if cfg.width_px is not None:
+        pl["width_px"] = cfg.width_px
+    common = cfg.model_dump(include=set(_Common.model_fields))
+    man = ManualCfg(**common, **pl, depth=cfg.depth, roll_deg=cfg.roll_deg,
+                    pitch_deg=cfg.pitch_deg)
+    out = _manual(man, camera, splat, depth)
+    out["attrs"]["placement"] = {**pl, "score": h.score, "handedness": h.handedness}
+    return out
 
 
 @stage("place", impl="scene", config=ScenePlaceCfg, outputs=PLACE, inputs=_inputs_scene,
