@@ -1,4 +1,4 @@
-"""The `flow` command line: run, status, graph, show, report, gui, gc, sweep.
+"""The `flow` command line: run, status, graph, show, report, gui, train, gc, sweep.
 
 Logs and progress go to stderr, results to stdout. A user error exits 2 with one line.
 Every option can also come from the environment with the FLOW_ prefix (FLOW_STORE, ...).
@@ -269,6 +269,46 @@ def gui(config, point, port, overrides, store):
         pass
     finally:
         server.server_close()
+
+
+@main.command()
+@click.argument("net", type=click.Choice(["f_br", "f_sh", "f_srgb", "all"]))
+@click.argument("config", type=click.Path(exists=True, dir_okay=False))
+@click.option("-o", "--out", "out_dir", type=click.Path(file_okay=False), default="out/train",
+              show_default=True, help="Folder of one subfolder per network (checkpoint, "
+                                      "state.pt, loss.csv, loss.png).")
+@click.option("--base", type=click.Path(exists=True, file_okay=False), default=None,
+              help="Local Stable Diffusion folder (diffusers layout: unet/, vae/) to start from.")
+@click.option("--tiny", is_flag=True, help="The tiny test network instead (CPU-sized).")
+@click.option("--steps", type=click.IntRange(1), default=1000, show_default=True)
+@click.option("--batch", type=click.IntRange(1), default=16, show_default=True)
+@click.option("--micro-batch", type=click.IntRange(1), default=4, show_default=True,
+              help="Samples per forward pass; gradients accumulate to --batch.")
+@click.option("--lr", type=float, default=3e-5, show_default=True, help="AdamW learning rate.")
+@click.option("--every", type=click.IntRange(1), default=100, show_default=True,
+              help="Steps between checkpoints.")
+@click.option("--device", default="cpu", show_default=True, help="torch device, e.g. cuda.")
+@STORE_OPT
+@_user_errors
+def train(net, config, out_dir, base, tiny, steps, batch, micro_batch, lr, every, device, store):
+    """Train an enhancement network (or all three, in the paper's order f_br, f_sh, f_srgb) on
+    the datagen samples of CONFIG: a datagen sweep (configs/datagen.yaml, run it first with
+    `flow sweep`) or a config with a computed datagen stage. A run that finds a checkpoint in
+    OUT/NET resumes from it."""
+    from stages import _train
+
+    if not base and not tiny:
+        raise dag.FlowError("train: give --base SD_FOLDER (a local Stable Diffusion) or --tiny")
+    o = _train.TrainOpts(steps=steps, batch=batch, micro_batch=micro_batch, lr=lr, every=every,
+                         device=device, base=base, tiny=tiny)
+    for n in (_train.ORDER if net == "all" else (net,)):
+        conds, targets = _train.load_samples(Path(config), store, n)
+        try:
+            res = _train.train(n, conds, targets, Path(out_dir) / n, o)
+        except ValueError as e:
+            raise dag.FlowError(str(e)) from None
+        click.echo(f"{n}: {res['steps']} steps, loss {res['first_loss']:.4f} -> "
+                   f"{res['last_loss']:.4f}, checkpoint {res['checkpoint']}")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -30,7 +30,8 @@ from store.hashing import UnhashableError
 ENGINE_VERSION = 1
 BUILTIN_MODULES = ("stages.scene", "stages.video", "stages.splat", "stages.camera", "stages.depth",
                    "stages.place", "stages.track", "stages.pose", "stages.render", "stages.occlude",
-                   "stages.enhance", "stages.oracle", "stages.smooth", "stages.metrics")
+                   "stages.enhance", "stages.enhance_diffusion", "stages.oracle", "stages.datagen",
+                   "stages.smooth", "stages.metrics")
 ALIASES = {"enhance": "srgb"}  # `--until enhance`: the last step of relight -> shadow -> srgb
 PROJECT_PACKAGES = ("stages", "store")
 HERE = Path(__file__).resolve().parent
