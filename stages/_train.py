@@ -193,7 +193,7 @@ def train(net: str, conds: np.ndarray, targets: np.ndarray, out: Path, o: TrainO
                 pred = model(c[:, 0], c[:, 1], c[:, 2])
                 loss = loss_fn(net, pred, y, o) / accum
                 loss.backward()
-                total += float(loss)
+                total += float(loss.detach())
             opt.step()
             step += 1
             log.append({"step": step, "loss": total})
