@@ -180,3 +180,19 @@ def test_datagen_from_a_folder_of_photos_with_masks(tmp_path):
         dag.run(dag.plan(dag.load_config(None, ["datagen.impl=folder",
                                                 f"datagen.path={tmp_path / 'st'}"]),
                          until="datagen", store=tmp_path / "st2"), quiet=True)
+
+
+@pytest.mark.slow
+def test_flow_train_command(data, tmp_path):
+    r = subprocess.run([sys.executable, "-m", "cli", "train", "f_br",
+                        str(data["tmp"] / "datagen.yaml"), "--tiny", "--steps", "2",
+                        "--batch", "2", "--micro-batch", "1", "--every", "1", "-o",
+                        str(tmp_path), "--store", data["store"]],
+                       capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("f_br: 2 steps, loss")
+    assert (tmp_path / "f_br" / "checkpoint" / "model.safetensors").is_file()
+    r = subprocess.run([sys.executable, "-m", "cli", "train", "f_br",
+                        str(data["tmp"] / "datagen.yaml"), "--store", data["store"]],
+                       capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert r.returncode == 2 and "--base" in r.stderr and "--tiny" in r.stderr
