@@ -39,6 +39,12 @@ class RetinexCfg(BaseModel):
     albedo_max: float = Field(1.0, gt=0, description="albedo cap; the excess is residual")
 
 
+RELIGHT_OUT = {"shading": "f16[T,H,W,3] linear, bracelet relit",
+               "sh": "f32[T,9,3] order-2 SH irradiance (camera frame)",
+               "light_dir": "f32[T,3] unit camera-frame, toward the dominant light"}
+SHADOW_OUT = {"shading": "f16[T,H,W,3] linear S_enhanced",
+              "visibility": "f16[T,H,W] mask: light reaching the scene past the bracelet"}
+SRGB_OUT = {"frames": "u8[T,H,W,3] sRGB, I_refined"}
 INTRINSICS = {"albedo": "f16[T,H,W,3] linear reflectance",
               "shading": "f16[T,H,W,3] linear RGB shading",
               "residual": "f16[T,H,W,3] linear non-Lambertian residual"}
@@ -156,9 +162,7 @@ class RelightCfg(BaseModel):
 
 
 @stage("relight", impl="physical", config=RelightCfg, per_frame=True,
-       outputs={"shading": "f16[T,H,W,3] linear, bracelet relit",
-                "sh": "f32[T,9,3] order-2 SH irradiance (camera frame)",
-                "light_dir": "f32[T,3] unit camera-frame, toward the dominant light"},
+       outputs=RELIGHT_OUT,
        inputs={"decompose": "decompose", "normals": "normals", "render": "render",
                "regions": "regions", "pose": "pose", "place": "place", "camera": "camera"},
        prepare=lambda c, decompose, normals, render, regions, pose, place, camera: _dims(camera),
@@ -208,8 +212,7 @@ class ShadowCfg(BaseModel):
 
 
 @stage("shadow", impl="physical", config=ShadowCfg, per_frame=True,
-       outputs={"shading": "f16[T,H,W,3] linear S_enhanced",
-                "visibility": "f16[T,H,W] mask: light reaching the scene past the bracelet"},
+       outputs=SHADOW_OUT,
        inputs={"relight": "relight", "regions": "regions", "depth": "depth",
                "normals": "normals", "occlude": "occlude", "pose": "pose", "splat": "splat",
                "place": "place", "camera": "camera"},
@@ -277,8 +280,7 @@ class SrgbCfg(BaseModel):
                                                                         "highlight scaling")
 
 
-@stage("srgb", impl="physical", config=SrgbCfg, per_frame=True,
-       outputs={"frames": "u8[T,H,W,3] sRGB, I_refined"},
+@stage("srgb", impl="physical", config=SrgbCfg, per_frame=True, outputs=SRGB_OUT,
        inputs={"decompose": "decompose", "shadow": "shadow", "regions": "regions",
                "preview": "preview"},
        prepare=lambda c, decompose, shadow, regions, preview: _dims(preview), default=True,

@@ -19,6 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from dag import stage
 
 from ._frames import frame_dims as _dims
+from .enhance import RELIGHT_OUT, SHADOW_OUT, SRGB_OUT
 
 _NETS: dict = {}
 
@@ -87,9 +88,7 @@ def _rep(g):
 
 
 @stage("relight", impl="diffusion", config=DiffusionCfg, per_frame=True,
-       outputs={"shading": "f16[T,H,W,3] linear, bracelet relit",
-                "sh": "f32[T,9,3] order-2 SH irradiance (camera frame)",
-                "light_dir": "f32[T,3] unit camera-frame, toward the dominant light"},
+       outputs=RELIGHT_OUT,
        inputs={"decompose": "decompose", "normals": "normals", "render": "render",
                "regions": "regions", "pose": "pose", "place": "place", "camera": "camera"},
        prepare=lambda c, decompose, normals, render, regions, pose, place, camera: _dims(camera),
@@ -137,8 +136,7 @@ def relight_diffusion(decompose, normals, render, regions, pose, place, camera, 
 
 
 @stage("shadow", impl="diffusion", config=DiffusionCfg, per_frame=True,
-       outputs={"shading": "f16[T,H,W,3] linear S_enhanced",
-                "visibility": "f16[T,H,W] mask: light reaching the scene past the bracelet"},
+       outputs=SHADOW_OUT,
        inputs={"relight": "relight", "decompose": "decompose", "regions": "regions",
                "camera": "camera"},
        prepare=lambda c, relight, decompose, regions, camera: _dims(camera),
@@ -172,8 +170,7 @@ def shadow_diffusion(relight, decompose, regions, camera, *, cfg: DiffusionCfg,
     return {"shading": _f16(out), "visibility": _f16(vis)}
 
 
-@stage("srgb", impl="diffusion", config=DiffusionCfg, per_frame=True,
-       outputs={"frames": "u8[T,H,W,3] sRGB, I_refined"},
+@stage("srgb", impl="diffusion", config=DiffusionCfg, per_frame=True, outputs=SRGB_OUT,
        inputs={"decompose": "decompose", "shadow": "shadow", "regions": "regions",
                "preview": "preview"},
        prepare=lambda c, decompose, shadow, regions, preview: _dims(preview),
