@@ -216,7 +216,16 @@ def test_the_page_in_headless_chromium(server):
         page.mouse.down()
         page.mouse.move(*at(hx, hy), steps=5)
         page.mouse.up()
-        page.locator("#s-roll").fill("20")
+        sl = page.locator("#s-roll").bounding_box()        # drag the roll slider's thumb
+        y_mid = sl["y"] + sl["height"] / 2
+        v0 = float(page.locator("#s-roll").input_value())
+        x0 = sl["x"] + sl["width"] * (v0 + 180) / 360
+        page.mouse.move(x0, y_mid)
+        page.mouse.down()
+        page.mouse.move(sl["x"] + sl["width"] * 0.75, y_mid, steps=8)
+        page.mouse.up()
+        roll = float(page.locator("#s-roll").input_value())
+        assert abs(roll - 90) < 5 and float(page.locator("#v-roll").inner_text()) == roll
         page.check("input[name=mode][value=anchors]")
         page.click("#detect")
         page.wait_for_function("document.getElementById('status').textContent"
@@ -234,6 +243,6 @@ def test_the_page_in_headless_chromium(server):
     assert np.allclose(sec["center"], [cx, cy], atol=1.5)
     d = np.subtract(sec["hand"], sec["elbow"])
     assert abs(np.degrees(np.arctan2(d[1], d[0])) - np.degrees(np.arctan2(hy - cy, hx - cx))) < 2
-    assert sec["roll_deg"] == 20.0
+    assert sec["roll_deg"] == roll
     assert any(np.hypot(x - ax, y - ay) < 1.5 for x, y in sec["anchors"])
     assert (ARTIFACTS / "gui.png").stat().st_size > 20_000
