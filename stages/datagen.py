@@ -10,7 +10,8 @@ depth-to-normals) and their shading degraded with the paper's two augmentation p
 Each sample is a square crop around the bracelet, resized to `size`. A dataset is a sweep over
 `datagen.shard` (configs/datagen.yaml): every shard is its own keyed artifact, and sample i of
 shard k is drawn with the generator seeded by (seed, k, i), so a stopped sweep resumes at the
-shards it lacks and a larger sweep reuses the shards it already has. Values are stored as they
+shards it lacks and a larger sweep reuses the shards it already has; each shard's files/
+samples.png pictures its first samples. Values are stored as they
 are (linear shading and albedo, sRGB 0..1, normals as (n + 1) / 2); `flow train` maps them to
 the networks' [-1, 1].
 
@@ -105,6 +106,41 @@ def make_sample(img_u8, M, N, rng, *, size: int) -> dict:
             "mask": M, "params": {"relight": p_br, "shadow": p_sh}}
 
 
+def _sheet(samples: list, path, n: int = 6) -> None:
+    """A picture of the first n samples: per row, each network's three conditions and its
+    target (shading shown as sRGB of its value, clipped), with labels."""
+    import cv2
+    import numpy as np
+
+    from ._enhance import to_srgb
+
+    def show(a, is_srgb):
+        a = np.clip(np.asarray(a, np.float32), 0, 1)
+        return (255 * (a if is_srgb else to_srgb(a))).astype(np.uint8)
+
+    raw = {"br": (False, False, True), "sh": (False, False, False),
+           "srgb": (True, False, False)}          # True: already display values (sRGB, N)
+    rows = []
+    for smp in samples[:n]:
+        tiles = []
+        for k in NETS:
+            c, tgt = smp[f"{k}_cond"], smp[f"{k}_target"]
+            tiles += [show(c[j], raw[k][j]) for j in range(3)]
+            tiles += [show(tgt, k == "srgb"), np.zeros((c.shape[1], 4, 3), np.uint8)]
+        rows.append(np.concatenate(tiles, 1))
+    img = np.concatenate(rows, 0)
+    scale = max(1, int(np.ceil(96 / samples[0]["mask"].shape[0])))
+    img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+    bar = np.full((18, img.shape[1], 3), 32, np.uint8)
+    w = img.shape[1] / 3
+    labels = ("f_br: M.S_aug | M_bg.S | N -> M.S", "f_sh: M.S | M_bg.S | M_surr.S_aug -> S",
+              "f_srgb: sRGB(A.S) | A | S -> image")
+    for i, k in enumerate(labels):
+        cv2.putText(bar, k, (int(i * w) + 4, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                    (230, 230, 230), 1, cv2.LINE_AA)
+    cv2.imwrite(str(path), cv2.cvtColor(np.concatenate([bar, img], 0), cv2.COLOR_RGB2BGR))
+
+
 def _stack(samples: list, source: list) -> dict:
     import numpy as np
 
@@ -130,8 +166,9 @@ def _jsonable(obj):
 
 
 @stage("datagen", impl="oracle", config=DatagenOracleCfg, outputs=DATA, auto=False,
-       inputs={"oracle": "oracle", "camera": "camera"}, default=True, version=1)
-def datagen_oracle(oracle, camera, *, cfg: DatagenOracleCfg) -> dict:
+       inputs={"oracle": "oracle", "camera": "camera"}, files=("samples.png",), default=True,
+       version=1)
+def datagen_oracle(oracle, camera, *, cfg: DatagenOracleCfg, out_dir) -> dict:
     """One shard of training samples from the demo's oracle frames (the physically rendered
     bangle: exact mask; normals from the oracle's depth)."""
     import numpy as np
@@ -160,6 +197,7 @@ def datagen_oracle(oracle, camera, *, cfg: DatagenOracleCfg) -> dict:
         samples.append(make_sample(np.asarray(oracle["frames"][t])[c], M[c], N[c], rng,
                                    size=cfg.size))
         source.append(t)
+    _sheet(samples, out_dir / "samples.png")
     return _stack(samples, source)
 
 
@@ -192,8 +230,8 @@ def _folder_items(path: str) -> list:
 
 
 @stage("datagen", impl="folder", config=DatagenFolderCfg, outputs=DATA, auto=False,
-       inputs={}, external=lambda c: {"path": c.path}, version=1)
-def datagen_folder(*, cfg: DatagenFolderCfg) -> dict:
+       inputs={}, external=lambda c: {"path": c.path}, files=("samples.png",), version=1)
+def datagen_folder(*, cfg: DatagenFolderCfg, out_dir) -> dict:
     """One shard of training samples from real photos with bracelet masks. Without a normals
     map the normals are unknown (0), which f_br then sees as a flat 0.5 condition."""
     import cv2
@@ -221,4 +259,5 @@ def datagen_folder(*, cfg: DatagenFolderCfg) -> dict:
         c = (slice(y0, y0 + s), slice(x0, x0 + s))
         samples.append(make_sample(img[c], M[c], N[c], rng, size=cfg.size))
         source.append(j)
+    _sheet(samples, out_dir / "samples.png")
     return _stack(samples, source)

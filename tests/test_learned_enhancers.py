@@ -176,6 +176,9 @@ def test_datagen_from_a_folder_of_photos_with_masks(tmp_path):
     g = p.store.artifact("datagen", p.nodes["datagen"].key).group()
     assert g["srgb_cond"].shape == (2, 3, 32, 32, 3)
     assert np.asarray(g["mask"][...]).max() > 0.5
+    sheet = cv2.imread(str(p.store.artifact("datagen", p.nodes["datagen"].key).dir / "files"
+                           / "samples.png"))
+    assert sheet is not None and sheet.shape[1] > 3 * 4 * 96      # 3 nets x 4 tiles, >= 96 px
     with pytest.raises(dag.FlowError, match="no NAME"):
         dag.run(dag.plan(dag.load_config(None, ["datagen.impl=folder",
                                                 f"datagen.path={tmp_path / 'st'}"]),
