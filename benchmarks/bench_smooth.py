@@ -1,7 +1,7 @@
 """smooth-bracelet seconds per frame at W = 5 and 9, and the whole `flow run` on the default demo
 in frames per second (scene generation excluded).
 
-    python benchmarks/bench_smooth.py [--frames 48] [--workers N] [--steps 3]
+    python benchmarks/bench_smooth.py [--frames 48] [--workers N] [--steps 2]
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=48)
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
-    ap.add_argument("--steps", type=int, default=3)
+    ap.add_argument("--steps", type=int, default=2)
     a = ap.parse_args()
     base = [f"scene.frames={a.frames}", f"smooth-bracelet.steps={a.steps}"]
     with tempfile.TemporaryDirectory() as tmp:

@@ -18,9 +18,10 @@ class ShWindowCfg(BaseModel):
     window: int = Field(5, ge=1, le=31, description="W frames (odd) around each frame")
     sigma: float | None = Field(None, gt=0, description="Gaussian window std-dev, frames "
                                                         "(default W/4)")
-    steps: int = Field(3, ge=1, le=1000, description="Adam steps per frame (warm-started; "
+    steps: int = Field(2, ge=1, le=1000, description="Adam steps per frame (warm-started; "
                                                      "fewer = smoother, more = closer to "
-                                                     "each refined frame)")
+                                                     "each refined frame; see "
+                                                     "tests/test_smooth_demo.py)")
     lr_dc: float = Field(1e-2, gt=0)
     lr_rest: float = Field(1e-4, gt=0)
 

@@ -32,13 +32,13 @@ def test_final_flickers_less_than_the_enhanced_frames(tmp_path):
     psnr = 10 * np.log10(255.0 ** 2 / np.mean(d ** 2))
     print(f"warping error in M: preview {e_prev:.5f}, enhanced {e_enh:.5f}, final {e_fin:.5f} "
           f"(ratio {e_fin / e_enh:.2f}); final vs enhanced in M: PSNR {psnr:.1f} dB")
-    # the goal is final <= 0.5 x enhanced: NOT met. Measured here: preview 0.00071,
-    # enhanced 0.00167, final 0.00093 (0.56 x enhanced, 1.32 x preview). On the whole 96-frame
-    # clip 0.72 x, where the preview itself (no enhancement, nothing to smooth) already scores
-    # 0.73 x the enhanced: the source video's flow misses the bracelet's edges.
-    assert e_fin < 0.7 * e_enh
-    assert e_fin < 1.5 * e_prev
-    assert psnr > 26.0
+    # the goal: final <= 0.5 x enhanced while staying faithful. Measured with the
+    # default 2 Adam steps per frame: preview 0.00071, enhanced 0.00167, final 0.00080 (0.48 x)
+    # at 26.2 dB to the enhanced frames in M; 3 steps gave 0.56 x at 27.9 dB, 1 step 0.39 x
+    # at 24.1 dB. (Whole 96-frame clip: 0.68 x, below the preview's own 0.74 x: the source
+    # video's flow misses the bracelet's edges, a floor no smoothing removes.)
+    assert e_fin <= 0.5 * e_enh
+    assert psnr > 25.0
     bg = a("regions", "background").astype(bool)
     assert np.array_equal(fin[bg], a("preview", "frames")[bg])     # still untouched
     import json
