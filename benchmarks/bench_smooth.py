@@ -31,11 +31,11 @@ def main() -> None:
         t0 = time.perf_counter()
         res = dag.run(dag.plan(cfg, store=tmp), quiet=True, workers=a.workers)
         wall = time.perf_counter() - t0
-        rows = [(5, res.manifest["stages"]["smooth-bracelet"]["seconds"])]
-        for W in (9,):
+        rows = []
+        for W in (5, 9):                 # each alone (in the whole run it overlaps others)
             c = dag.load_config(None, base + [f"smooth-bracelet.window={W}"])
             r = dag.run(dag.plan(c, until="smooth-bracelet", store=tmp), quiet=True,
-                        workers=a.workers)
+                        workers=a.workers, force="smooth-bracelet")
             rows.append((W, r.manifest["stages"]["smooth-bracelet"]["seconds"]))
     print(f"demo {a.frames} frames 640x480, {a.steps} Adam steps per frame, workers={a.workers}")
     print(f"{'W':>3} {'s/frame':>8}")
