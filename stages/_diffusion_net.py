@@ -135,7 +135,8 @@ class ConditionEncoder(nn.Module):
 
     def __init__(self, config: dict):
         super().__init__()
-        Encoder = _diffusers().models.autoencoders.vae.Encoder
+        _diffusers()
+        from diffusers.models.autoencoders.vae import Encoder   # not loaded by `import diffusers`
         bad = [t for t in config["down_block_types"] if t != "DownEncoderBlock2D"]
         if bad:
             raise NetError(f"E_f: only DownEncoderBlock2D VAE encoders are supported, got "

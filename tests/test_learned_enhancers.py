@@ -199,3 +199,13 @@ def test_flow_train_command(data, tmp_path):
                         str(data["tmp"] / "datagen.yaml"), "--store", data["store"]],
                        capture_output=True, text=True, cwd=ROOT, timeout=600)
     assert r.returncode == 2 and "--base" in r.stderr and "--tiny" in r.stderr
+
+
+def test_a_checkpoint_loads_in_a_fresh_process(tmp_path):
+    """What `flow run` does: load a checkpoint before anything else imported diffusers'
+    submodules (a lazily imported module once made this fail only outside the test run)."""
+    ck = _tiny_checkpoints(tmp_path)["f_br"]
+    r = subprocess.run([sys.executable, "-c", "from stages._diffusion_net import "
+                        f"load_checkpoint; print(load_checkpoint({str(ck)!r})[1]['net'])"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert r.returncode == 0 and r.stdout.strip() == "f_br", r.stderr
