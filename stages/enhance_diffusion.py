@@ -14,6 +14,8 @@ pasted into the crop. The checkpoint's bytes enter the stage key.
 
 from __future__ import annotations
 
+import threading
+
 from pydantic import BaseModel, ConfigDict, Field
 
 from dag import stage
@@ -22,6 +24,7 @@ from ._frames import frame_dims as _dims
 from .enhance import RELIGHT_OUT, SHADOW_OUT, SRGB_OUT
 
 _NETS: dict = {}
+_LOCK = threading.Lock()        # frame chunks run on threads: load each checkpoint once
 
 
 class DiffusionCfg(BaseModel):
@@ -48,11 +51,12 @@ def _net(cfg: DiffusionCfg, kind: str):
     from ._diffusion_net import load_checkpoint
 
     key = (str(Path(cfg.checkpoint).resolve()), cfg.device)
-    if key not in _NETS:
-        net, extra = load_checkpoint(cfg.checkpoint, device=cfg.device)
-        net.eval()
-        _NETS[key] = (net, extra)
-    net, extra = _NETS[key]
+    with _LOCK:       # (two threads importing diffusers' lazy modules at once also fails)
+        if key not in _NETS:
+            net, extra = load_checkpoint(cfg.checkpoint, device=cfg.device)
+            net.eval()
+            _NETS[key] = (net, extra)
+        net, extra = _NETS[key]
     if extra.get("net") not in (None, kind):
         raise ValueError(f"{cfg.checkpoint} is a checkpoint of {extra.get('net')}, not {kind}")
     return net, int(cfg.size or extra.get("size") or 64)

@@ -112,9 +112,9 @@ def _tiny_checkpoints(folder: Path, seed: int = 0) -> dict:
 @pytest.mark.slow
 def test_diffusion_enhancers_run_end_to_end_on_a_short_demo(tmp_path):
     ck = _tiny_checkpoints(tmp_path / "ck")
-    sets = DEMO + [f"relight.impl=diffusion", f"relight.checkpoint={ck['f_br']}",
-                   f"shadow.impl=diffusion", f"shadow.checkpoint={ck['f_sh']}",
-                   f"srgb.impl=diffusion", f"srgb.checkpoint={ck['f_srgb']}"]
+    sets = DEMO + ["relight.impl=diffusion", f"relight.checkpoint={ck['f_br']}",
+                   "shadow.impl=diffusion", f"shadow.checkpoint={ck['f_sh']}",
+                   "srgb.impl=diffusion", f"srgb.checkpoint={ck['f_srgb']}"]
     p = dag.plan(dag.load_config(None, sets), until="srgb", store=tmp_path / "st")
     dag.run(p, quiet=True, workers=2)
 
@@ -201,11 +201,15 @@ def test_flow_train_command(data, tmp_path):
     assert r.returncode == 2 and "--base" in r.stderr and "--tiny" in r.stderr
 
 
-def test_a_checkpoint_loads_in_a_fresh_process(tmp_path):
-    """What `flow run` does: load a checkpoint before anything else imported diffusers'
-    submodules (a lazily imported module once made this fail only outside the test run)."""
+@pytest.mark.slow
+def test_flow_run_with_a_diffusion_enhancer_in_a_fresh_process(tmp_path):
+    """What a user runs: a fresh `flow run` whose frame chunks load the checkpoint on two
+    threads at once (this once failed with "diffusers.models has no attribute
+    autoencoders": diffusers' lazy imports are not thread safe)."""
     ck = _tiny_checkpoints(tmp_path)["f_br"]
-    r = subprocess.run([sys.executable, "-c", "from stages._diffusion_net import "
-                        f"load_checkpoint; print(load_checkpoint({str(ck)!r})[1]['net'])"],
-                       capture_output=True, text=True, cwd=ROOT, timeout=300)
-    assert r.returncode == 0 and r.stdout.strip() == "f_br", r.stderr
+    r = subprocess.run([sys.executable, "-m", "cli", "run", "--until", "relight", "--workers",
+                        "2", "--set", "chunk=2", "--set", "scene.frames=4", "--set",
+                        "splat.n=2000", "--set", "relight.impl=diffusion", "--set",
+                        f"relight.checkpoint={ck}", "--store", str(tmp_path / "st"), "-q"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert r.returncode == 0, r.stderr
