@@ -9,6 +9,8 @@ rescales it per frame by s_t). `scene`: the demo's true depth.
 
 from __future__ import annotations
 
+import threading
+
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -84,15 +86,17 @@ class TransformersCfg(BaseModel):
 
 
 _MODELS: dict = {}
+_LOCK = threading.Lock()   # frame chunks run on threads: load once (lazy imports race)
 
 
 def _model(cfg: TransformersCfg):
     from ._depth import TransformersDepth
 
     key = (cfg.path, cfg.device, cfg.output)
-    if key not in _MODELS:
-        _MODELS[key] = TransformersDepth(cfg.path, device=cfg.device, output=cfg.output)
-    return _MODELS[key]
+    with _LOCK:
+        if key not in _MODELS:
+            _MODELS[key] = TransformersDepth(cfg.path, device=cfg.device, output=cfg.output)
+        return _MODELS[key]
 
 
 @stage("depth", impl="transformers", config=TransformersCfg, outputs=DEPTH, per_frame=True,
