@@ -11,16 +11,26 @@ def frame_dims(view) -> dict:
     return {"dims": {"T": T, "H": H, "W": W}}
 
 
+def mask_box(mask: np.ndarray, margin: int = 0):
+    """(rows, cols) slices of the box around the True pixels of bool mask [H,W], grown by
+    `margin` px and clipped to the frame; None when the mask is empty."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return None
+    H, W = mask.shape[:2]
+    return (slice(max(0, ys.min() - margin), min(H, ys.max() + margin + 1)),
+            slice(max(0, xs.min() - margin), min(W, xs.max() + margin + 1)))
+
+
 def blend_u8(base: np.ndarray, weight: np.ndarray, rgb: np.ndarray) -> np.ndarray:
     """u8[n,H,W,3] base frames with weight * rgb + (1 - weight) * base, in place of base.
 
     base u8[n,H,W,3] sRGB; weight f[n,H,W] 0..1; rgb f[n,H,W,3] sRGB 0..1. Only the box where
     weight > 0 is computed, so the other pixels keep their bytes exactly."""
     for i in range(len(base)):
-        ys, xs = np.nonzero(weight[i] > 0)
-        if len(xs) == 0:
+        c = mask_box(weight[i] > 0)
+        if c is None:
             continue
-        c = (slice(ys.min(), ys.max() + 1), slice(xs.min(), xs.max() + 1))
         m = np.asarray(weight[i][c], np.float32)[..., None]
         mix = m * np.asarray(rgb[i][c], np.float32) + (1.0 - m) * (base[i][c] / np.float32(255.0))
         base[i][c] = np.clip(np.rint(mix * 255.0), 0, 255).astype(np.uint8)

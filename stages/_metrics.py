@@ -20,6 +20,7 @@ def warping_errors(videos: dict, source, region=None, *, occ_px: float = 1.0,
     px (the flow outside it never enters the score)."""
     import cv2
 
+    from ._frames import mask_box
     from ._smooth import warp
 
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
@@ -28,13 +29,11 @@ def warping_errors(videos: dict, source, region=None, *, occ_px: float = 1.0,
     for t in range(len(source) - 1):
         if region is not None:
             r = np.asarray(region[t + 1], bool)
-            ys, xs = np.nonzero(r | np.asarray(region[t], bool))
             if not r.any():
                 for k in videos:
                     out[k].append(np.nan)
                 continue
-            c = (slice(max(0, ys.min() - margin), min(H, ys.max() + margin + 1)),
-                 slice(max(0, xs.min() - margin), min(W, xs.max() + margin + 1)))
+            c = mask_box(r | np.asarray(region[t], bool), margin)
         else:
             c = (slice(0, H), slice(0, W))
         g0 = cv2.cvtColor(np.ascontiguousarray(np.asarray(source[t])[c]), cv2.COLOR_RGB2GRAY)

@@ -122,6 +122,7 @@ def _clip(cfg: MetricsCfg, vids, regions, render, place) -> dict:
     from tqdm import tqdm
 
     from ._clip import clip_metrics
+    from ._frames import mask_box
 
     if cfg.clip_reference is not None:
         import cv2
@@ -144,9 +145,9 @@ def _clip(cfg: MetricsCfg, vids, regions, render, place) -> dict:
     T, H, W = bg.shape
     boxes = np.tile([0, 0, W, H], (T, 1))
     for t in range(T):
-        ys, xs = np.nonzero(~bg[t])
-        if len(xs):
-            boxes[t] = [xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]
+        c = mask_box(~bg[t])
+        if c is not None:
+            boxes[t] = [c[1].start, c[0].start, c[1].stop, c[0].stop]
     with tqdm(total=2 * len(vids) * T, desc="metrics (CLIP)", unit="frame", leave=False,
               disable=None) as bar:
         whole = clip_metrics(vids, ref, cfg.clip, device=cfg.clip_device, progress=bar.update)

@@ -107,17 +107,6 @@ def _ratio(enh, src, bg, eps):
     return r.astype(np.float32)
 
 
-def _box(backgrounds, H, W, margin):
-    """(slice, slice) around the pixels that are not background in any of the masks."""
-    import numpy as np
-
-    ys, xs = np.nonzero(~np.logical_and.reduce(backgrounds))
-    if len(xs) == 0:
-        return slice(0, 0), slice(0, 0)
-    return (slice(max(0, ys.min() - margin), min(H, ys.max() + margin + 1)),
-            slice(max(0, xs.min() - margin), min(W, xs.max() + margin + 1)))
-
-
 @stage("smooth-shadow", impl="flow", config=FlowCfg, per_frame=True,
        outputs={"frames": "u8[T,H,W,3] sRGB, I_interp"},
        inputs={"srgb": "srgb", "preview": "preview", "regions": "regions"},
@@ -129,9 +118,10 @@ def smooth_flow(srgb, preview, regions, *, cfg: FlowCfg, t: slice) -> dict:
     import numpy as np
 
     from ._enhance import to_linear, to_srgb, to_u8
+    from ._frames import mask_box
     from ._smooth import interpolate_ratio, keyframes
 
-    T, H, W = preview["frames"].shape[:3]
+    T = preview["frames"].shape[0]
     ks = keyframes(T, cfg.every)
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
     # whole chunks are read at once (a single frame of a zarr chunk decodes all of it)
@@ -155,7 +145,7 @@ def smooth_flow(srgb, preview, regions, *, cfg: FlowCfg, t: slice) -> dict:
         near = (ks[j - 1], ks[j])
         # only the region around the bracelet changes: flows and ratios on its box (the
         # union over this frame and its two keyframes, plus a margin for the motion)
-        c = _box([bg] + [keyframe(k)[2] for k in near], H, W, margin=32)
+        c = mask_box(~np.logical_and.reduce([bg] + [keyframe(k)[2] for k in near]), 32)
         r = interpolate_ratio(i, ks, lambda k: _ratio(*(a[c] for a in keyframe(k)), cfg.eps),
                               lambda k: cv2.cvtColor(np.ascontiguousarray(
                                   src[c] if k == i else keyframe(k)[1][c]), cv2.COLOR_RGB2GRAY),
