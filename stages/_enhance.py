@@ -316,3 +316,20 @@ def normals_from_depth(D: np.ndarray, K: np.ndarray, *, smooth: float = 1.0,
     n[flip] *= -1
     n[bad] = 0
     return n.astype(np.float32)
+
+
+def region_masks(M: np.ndarray, expand: float, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """(M_bg u8[H,W], M_surr f[H,W]) of a bracelet mask M f[H,W] (paper Sec. 3.2.1): the
+    background outside the box of M > 0.01 scaled by `expand` about its centre plus `margin`
+    px, and the surround between it and M."""
+    H, W = M.shape
+    bg = np.ones((H, W), np.uint8)
+    ys, xs = np.nonzero(M > 0.01)
+    if len(xs):
+        cx, cy = (xs.min() + xs.max()) / 2, (ys.min() + ys.max()) / 2
+        hw = (xs.max() - xs.min() + 1) / 2 * expand + margin
+        hh = (ys.max() - ys.min() + 1) / 2 * expand + margin
+        x0, x1 = int(max(0, np.floor(cx - hw))), int(min(W, np.ceil(cx + hw) + 1))
+        y0, y1 = int(max(0, np.floor(cy - hh))), int(min(H, np.ceil(cy + hh) + 1))
+        bg[y0:y1, x0:x1] = 0
+    return bg, np.clip(1.0 - bg - M, 0.0, 1.0)

@@ -54,19 +54,14 @@ def _crop_box(M, expand, H, W):
 
 
 def _regions(M):
-    """(M_bg, M_surr) in a crop: the background outside the bracelet's box expanded 1.6x, as
-    the regions stage does, and the surround between."""
+    """(M_bg, M_surr) f32 in a crop, as the regions stage makes them (box scaled 1.6x; a 2 px
+    margin, for crops of a few dozen px)."""
     import numpy as np
 
-    bg = np.ones_like(M, dtype=np.float32)
-    ys, xs = np.nonzero(M > 0.01)
-    if len(xs):
-        cy, cx = (ys.min() + ys.max()) / 2, (xs.min() + xs.max()) / 2
-        hh, hw = (np.ptp(ys) + 1) * 0.8 + 2, (np.ptp(xs) + 1) * 0.8 + 2
-        y0, y1 = int(max(0, np.floor(cy - hh))), int(np.ceil(cy + hh) + 1)
-        x0, x1 = int(max(0, np.floor(cx - hw))), int(np.ceil(cx + hw) + 1)
-        bg[y0:y1, x0:x1] = 0
-    return bg, np.clip(1.0 - bg - M, 0.0, 1.0)
+    from ._enhance import region_masks
+
+    bg, surr = region_masks(M, 1.6, 2)
+    return bg.astype(np.float32), surr.astype(np.float32)
 
 
 def make_sample(img_u8, M, N, rng, *, size: int) -> dict:

@@ -135,20 +135,11 @@ def regions(occlude, camera, *, cfg: RegionsCfg, t: slice) -> dict:
     """The paper's three regions: bracelet M, background M_bg, surrounding M_surr."""
     import numpy as np
 
+    from ._enhance import region_masks
+
     M = np.asarray(occlude["mask"][t], np.float32)
-    n, H, W = M.shape
-    bg = np.ones((n, H, W), np.uint8)
-    for i in range(n):
-        ys, xs = np.nonzero(M[i] > 0.01)
-        if len(xs) == 0:
-            continue
-        cx, cy = (xs.min() + xs.max()) / 2, (ys.min() + ys.max()) / 2
-        hw = (xs.max() - xs.min() + 1) / 2 * cfg.expand + cfg.margin
-        hh = (ys.max() - ys.min() + 1) / 2 * cfg.expand + cfg.margin
-        x0, x1 = int(max(0, np.floor(cx - hw))), int(min(W, np.ceil(cx + hw) + 1))
-        y0, y1 = int(max(0, np.floor(cy - hh))), int(min(H, np.ceil(cy + hh) + 1))
-        bg[i, y0:y1, x0:x1] = 0
-    surr = np.clip(1.0 - bg - M, 0.0, 1.0)
+    bg, surr = (np.stack(a) for a in zip(*(region_masks(m, cfg.expand, cfg.margin)
+                                            for m in M)))
     return {"bracelet": _f16(M), "surround": _f16(surr), "background": bg}
 
 
@@ -174,30 +165,37 @@ def relight_physical(decompose, normals, render, regions, pose, place, camera, *
     evaluated at the bracelet's normals."""
     import numpy as np
 
+    shading, sh, ld = relight_frames(
+        np.asarray(decompose["shading"][t], np.float32),
+        np.asarray(normals["normals"][t], np.float32),
+        np.asarray(render["normals"][t], np.float32),
+        np.asarray(regions["bracelet"][t], np.float32),
+        np.asarray(camera["K"][:], np.float64), pose["poses"][t], place.attrs["proxy"], cfg)
+    return {"shading": _f16(shading), "sh": sh, "light_dir": ld}
+
+
+def relight_frames(S, Ns, Nb, M, K, poses, proxy: dict, cfg: RelightCfg):
+    """(shading f32[n,H,W,3], sh f32[n,9,3], light_dir f32[n,3]): the physical relight of n
+    frames of shading S, scene normals Ns, bracelet normals Nb and bracelet mask M at poses
+    [n,4,4] with the place stage's forearm proxy (also the light the `diffusion` relight hands
+    to the shadow stage)."""
+    import numpy as np
+
+    from ._depth import cylinder_depth
     from ._enhance import relight
 
-    S = np.asarray(decompose["shading"][t], np.float32)
-    Ns = np.asarray(normals["normals"][t], np.float32)
-    Nb = np.asarray(render["normals"][t], np.float32)
-    M = np.asarray(regions["bracelet"][t], np.float32)
-    from ._depth import cylinder_depth
-
-    K = np.asarray(camera["K"][:], np.float64)
-    px = place.attrs["proxy"]
-    poses = pose["poses"][t]
     H, W = M.shape[1:]
     out, sh, ld = [], [], []
     for i in range(len(S)):
-        arm = np.isfinite(cylinder_depth(K, poses[i], px["radius"], tuple(px["z_range"]), H, W,
-                                         far=np.inf))
+        arm = np.isfinite(cylinder_depth(K, poses[i], proxy["radius"], tuple(proxy["z_range"]),
+                                         H, W, far=np.inf))
         ctx = arm & (M[i] <= 0.01)
         s, c, d = relight(S[i], Ns[i], Nb[i], M[i], ctx, beta=cfg.beta, near_px=cfg.near_px,
                           step=cfg.step)
         out.append(s)
         sh.append(c)
         ld.append(d)
-    return {"shading": _f16(np.stack(out)), "sh": np.stack(sh).astype(np.float32),
-            "light_dir": np.stack(ld).astype(np.float32)}
+    return np.stack(out), np.stack(sh).astype(np.float32), np.stack(ld).astype(np.float32)
 
 
 # ----------------------------------------------------------------------------- shadow

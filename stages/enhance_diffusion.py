@@ -105,9 +105,7 @@ def relight_diffusion(decompose, normals, render, regions, pose, place, camera, 
     import numpy as np
 
     from ._augment import grayscale
-    from ._depth import cylinder_depth
-    from ._enhance import relight
-    from .enhance import RelightCfg, _f16
+    from .enhance import RelightCfg, _f16, relight_frames
 
     net, size = _net(cfg, "f_br")
     S = np.asarray(decompose["shading"][t], np.float32)
@@ -115,17 +113,12 @@ def relight_diffusion(decompose, normals, render, regions, pose, place, camera, 
     Nb = np.asarray(render["normals"][t], np.float32)
     M = np.asarray(regions["bracelet"][t], np.float32)
     BG = np.asarray(regions["background"][t], np.float32)
-    K = np.asarray(camera["K"][:], np.float64)
-    px = place.attrs["proxy"]
-    poses = pose["poses"][t]
+    # the physical fit's light, for the shadow stage (its shading is replaced in M below)
+    _, sh, ld = relight_frames(S, Ns, Nb, M, np.asarray(camera["K"][:], np.float64),
+                               pose["poses"][t], place.attrs["proxy"], RelightCfg())
     n, H, W = M.shape
-    out, sh, ld = S.copy(), np.zeros((n, 9, 3), np.float32), np.zeros((n, 3), np.float32)
+    out = S.copy()
     for i in range(n):
-        arm = np.isfinite(cylinder_depth(K, poses[i], px["radius"], tuple(px["z_range"]), H, W,
-                                         far=np.inf))
-        d = RelightCfg()               # the physical fit, for the shadow stage's light
-        _, sh[i], ld[i] = relight(S[i], Ns[i], Nb[i], M[i], arm & (M[i] <= 0.01), beta=d.beta,
-                                  near_px=d.near_px, step=d.step)
         if M[i].max() <= 0.01:
             continue
         c = _crop(M[i], cfg.expand, H, W)
