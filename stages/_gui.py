@@ -160,7 +160,7 @@ class Session:
         if c is not None and si.impl == "manual":
             width = c.width_px
             if width is None and c.depth is not None:
-                width = float(self.K[0, 0]) * 2 * r_in / c.depth
+                width = _place.width_at_depth(self.K, r_in, c.depth)
             if width is not None:
                 return Placement(c.frame, list(c.center), list(c.elbow), list(c.hand),
                                  float(width), c.roll_deg, c.pitch_deg, c.scale)
@@ -175,7 +175,7 @@ class Session:
                     return Placement.from_dict(d, self.T, self.W, self.H)
                 P1 = np.asarray(art["pose"][:], np.float64)
                 d = _place.placement_from_pose(self.K, P1)
-                width = float(self.K[0, 0]) * 2 * r_in / float(P1[2, 3])
+                width = _place.width_at_depth(self.K, r_in, float(P1[2, 3]))
                 return Placement(c.frame, d["center"], d["elbow"], d["hand"], width,
                                  float(d.get("roll_deg", 0.0)), float(d.get("pitch_deg", 0.0)),
                                  c.scale)
@@ -195,8 +195,8 @@ class Session:
     def pose_of(self, pl: Placement) -> np.ndarray:
         from . import _place
 
-        r_in = _place.inner_radius(self.gauss.means, pl.scale)
-        z = float(self.K[0, 0]) * 2.0 * r_in / pl.width_px
+        z = _place.depth_from_width(self.K, _place.inner_radius(self.gauss.means, pl.scale),
+                                    pl.width_px)
         try:
             return _place.pose_from_placement(self.K, pl.center, pl.elbow, pl.hand, z,
                                               roll_deg=pl.roll_deg, pitch_deg=pl.pitch_deg)
@@ -215,7 +215,9 @@ class Session:
         tracked, else at the placement's pose (info["posed_by"] says which)."""
         from . import _place
         from ._depth import cylinder_depth
+        from ._frames import blend_u8
         from ._raster import render
+        from .place import _Common
 
         if not 0 <= t < self.T:
             raise GuiError(f"preview: frame {t} is outside the clip's {self.T} frames")
@@ -226,22 +228,16 @@ class Session:
         if t != pl.frame and tr is not None:
             P, posed_by = tr["poses"][t], "tracking"
         frame = np.array(self.frames[t])
-        c = self.place_cfg
-        r_px = (getattr(c, "proxy_radius", 0.95) if c else 0.95) * _place.inner_radius(
-            self.gauss.means, pl.scale)
-        z_range = (-(getattr(c, "proxy_elbow", 7.0) if c else 7.0) * r_px,
-                   (getattr(c, "proxy_hand", 2.0) if c else 2.0) * r_px)
+        r_px, z_range = _place.forearm_proxy(self.place_cfg or _Common(),
+                                             _place.inner_radius(self.gauss.means, pl.scale))
         fr = render(self.gauss, viewmat=P, K=self.K, width=self.W, height=self.H, scale=pl.scale)
         if fr.box is not None:
             x0, y0, x1, y1 = fr.box
+            c = (slice(y0, y1), slice(x0, x1))
             full = fr.full(self.H, self.W)
             D = cylinder_depth(self.K, P, r_px, z_range, self.H, self.W, far=np.inf)
-            a = full["alpha"][y0:y1, x0:x1]
-            hidden = full["depth"][y0:y1, x0:x1] > D[y0:y1, x0:x1] + 1e-4
-            m = (a * ~hidden)[..., None]
-            col = np.clip(full["color"][y0:y1, x0:x1], 0, 1) * 255.0
-            frame[y0:y1, x0:x1] = np.clip(m * col + (1 - m) * frame[y0:y1, x0:x1], 0,
-                                          255).astype(np.uint8)
+            m = full["alpha"][c] * ~(full["depth"][c] > D[c] + 1e-4)   # behind the forearm
+            blend_u8(frame[None, y0:y1, x0:x1], m[None], np.clip(full["color"][c], 0, 1)[None])
         info = {"posed_by": posed_by, "box": list(fr.box) if fr.box else None,
                 "ms": round(1000 * (time.perf_counter() - t0), 1)}
         if tr is not None:

@@ -114,6 +114,23 @@ def half_width(means: np.ndarray, scale: float = 1.0) -> float:
     return 0.5 * float(np.percentile(z, 99.5) - np.percentile(z, 0.5)) * scale
 
 
+def forearm_proxy(cfg, r_in: float) -> tuple[float, tuple[float, float]]:
+    """(radius m, z_range m) of the forearm proxy cylinder for a place config's proxy_radius,
+    proxy_elbow, proxy_hand (in inner radii / proxy radii) and the bracelet's inner radius."""
+    r = cfg.proxy_radius * r_in
+    return r, (-cfg.proxy_elbow * r, cfg.proxy_hand * r)
+
+
+def depth_from_width(K, r_in: float, width_px: float) -> float:
+    """Camera z (m) at which the bracelet's inner diameter 2 r_in spans width_px pixels."""
+    return float(np.asarray(K)[0, 0]) * 2.0 * r_in / width_px
+
+
+def width_at_depth(K, r_in: float, depth: float) -> float:
+    """Pixels the bracelet's inner diameter 2 r_in spans at camera z `depth` (m)."""
+    return float(np.asarray(K)[0, 0]) * 2.0 * r_in / depth
+
+
 def depth_at_center(depth: np.ndarray, center, radius: float, win: int = 2) -> float:
     """Camera z of the bracelet centre from a depth map: the median skin depth in a small
     window around the centre pixel plus the wrist radius (the axis lies behind the skin)."""

@@ -109,8 +109,7 @@ def _finish(cfg, P1, camera, splat, depth) -> dict:
     g = from_view(splat)
     r_in = _place.inner_radius(g.means, cfg.scale)
     hz = _place.half_width(g.means, cfg.scale)
-    r_px = cfg.proxy_radius * r_in
-    z_range = (-cfg.proxy_elbow * r_px, cfg.proxy_hand * r_px)
+    r_px, z_range = _place.forearm_proxy(cfg, r_in)
     fr = render(g, viewmat=P1, K=K, width=W, height=H, scale=cfg.scale)
     if fr.box is None:
         raise ValueError("place: the bracelet is entirely off-screen at the placement frame; "
@@ -168,7 +167,7 @@ def _manual(cfg: ManualCfg, camera, splat, depth) -> dict:
 
         r = _place.inner_radius(from_view(splat).means, cfg.scale)
         if cfg.width_px is not None:
-            z = float(K[0, 0]) * 2.0 * r / cfg.width_px
+            z = _place.depth_from_width(K, r, cfg.width_px)
         else:
             z = _place.depth_at_center(np.asarray(depth["depth"][cfg.frame]), cfg.center, r)
     try:
