@@ -458,6 +458,15 @@ def sweep_points(spec: dict, base_dir: Path) -> list[tuple[str, dict]]:
     return points
 
 
+def config_points(path: Path) -> tuple[bool, list[tuple[str, dict]]]:
+    """(is_sweep, [(point name, config values)]) of a file that is either a sweep (it has a
+    `grid`) or one config (a single point named "config")."""
+    spec = read_yaml(Path(path), "config")
+    if isinstance(spec, dict) and "grid" in spec:
+        return True, sweep_points(spec, Path(path).resolve().parent)
+    return False, [("config", spec)]
+
+
 def run_sweep(path: Path, *, store: str | None = None, parallel: int = 2,
               quiet: bool = False) -> tuple[list[list[str]], int]:
     """Run every point of a sweep over one store, `parallel` points at a time on dask threads.

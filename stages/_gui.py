@@ -124,19 +124,17 @@ class Session:
 
     # -- config -----------------------------------------------------------------------------
     def _read_values(self) -> dict:
-        from dag import ConfigError, read_yaml
-        from executor import sweep_points
+        from dag import ConfigError
+        from executor import config_points
 
-        spec = read_yaml(self.config_path, "config")
-        if isinstance(spec, dict) and "grid" in spec:
-            points = dict(sweep_points(spec, self.config_path.resolve().parent))
-            if self.point is None or self.point not in points:
-                raise ConfigError(f"gui: {self.config_path} is a sweep; choose a point with "
-                                  f"--point, one of: {', '.join(points)}")
-            self.sweep = True
-            return points[self.point]
-        self.sweep = False
-        return spec
+        self.sweep, pts = config_points(self.config_path)
+        if not self.sweep:
+            return pts[0][1]
+        points = dict(pts)
+        if self.point is None or self.point not in points:
+            raise ConfigError(f"gui: {self.config_path} is a sweep; choose a point with "
+                              f"--point, one of: {', '.join(points)}")
+        return points[self.point]
 
     def _run(self, p) -> None:
         import dag

@@ -44,14 +44,10 @@ def load_samples(config: Path, store: str | None, net: str) -> tuple[np.ndarray,
     """(conditions f16[N,3,S,S,3], targets f16[N,S,S,3]) for a network from every shard of a
     datagen sweep (or the one datagen artifact of a config); all must be computed."""
     import dag
-    from executor import sweep_points
+    from executor import config_points
 
-    spec = dag.read_yaml(config, "config")
-    if isinstance(spec, dict) and "grid" in spec:
-        points = sweep_points(spec, config.resolve().parent)
-        configs = [(name, dag.load_config(values=v)) for name, v in points]
-    else:
-        configs = [("config", dag.load_config(config))]
+    sweep, points = config_points(config)
+    configs = [(name, dag.load_config(values=v)) for name, v in points]
     conds, targets, missing = [], [], []
     k = NETS[net]
     for name, cfg in configs:
@@ -64,7 +60,7 @@ def load_samples(config: Path, store: str | None, net: str) -> tuple[np.ndarray,
         conds.append(np.asarray(g[f"{k}_cond"][...]))
         targets.append(np.asarray(g[f"{k}_target"][...]))
     if missing:
-        how = f"flow sweep {config}" if len(configs) > 1 else f"flow run {config} --until datagen"
+        how = f"flow sweep {config}" if sweep else f"flow run {config} --until datagen"
         raise dag.FlowError(f"train: {len(missing)} of {len(configs)} datagen shard(s) are not "
                             f"computed (e.g. {missing[0]}); run `{how}` first")
     return np.concatenate(conds), np.concatenate(targets)
