@@ -45,11 +45,10 @@ def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindow
     T, H, W, _ = camera["frames"].shape
     scale = float(place.attrs.get("scale", 1.0))
     poses = pose["poses"][:]
-    frames, wts = [], []
+    frames = []
     for t in tqdm(range(T), desc="smooth-bracelet (raster)", unit="frame", leave=False,
                   disable=None):
         wt = weights(g, viewmat=poses[t], K=K, width=W, height=H, scale=scale)
-        wts.append(wt)
         if wt is None:
             frames.append(None)
             continue
@@ -63,14 +62,14 @@ def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindow
                           lr_rest=cfg.lr_rest, sigma=cfg.sigma, progress=bar.update)
     rgb = np.zeros((T, H, W, 3), np.float16)
     change = []
-    for t, (wt, sh) in enumerate(zip(wts, shs)):
-        if wt is None or sh is None:
+    for t, (fr, sh) in enumerate(zip(frames, shs)):
+        if fr is None or sh is None:
             continue
-        basis = sh_basis(wt.dirs, g.degree)
+        wt, basis = fr[0], fr[1]                # the weights and basis the fit used
         col = np.maximum(np.einsum("nk,nkc->nc", basis, sh.astype(np.float64)) + 0.5, 0.0)
         x0, y0, x1, y1 = wt.box
         prem = composite(wt, col)
-        alpha = composite(wt, np.ones_like(col))[..., :1]
+        alpha = composite(wt, np.ones((len(col), 1)))
         rgb[t, y0:y1, x0:x1] = np.clip(prem / np.maximum(alpha, 1e-6), 0, 1) * (alpha > 1e-4)
         change.append(float(np.abs(sh[:, 0] - g.sh[:, 0]).mean()))
     return {"rgb": rgb, "attrs": {"mean_dc_change": change}}
