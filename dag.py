@@ -28,10 +28,6 @@ from store import FileHashCache, Store, tokenize
 from store.hashing import UnhashableError
 
 ENGINE_VERSION = 1
-BUILTIN_MODULES = ("stages.scene", "stages.video", "stages.splat", "stages.camera", "stages.depth",
-                   "stages.place", "stages.track", "stages.pose", "stages.render", "stages.occlude",
-                   "stages.enhance", "stages.enhance_diffusion", "stages.oracle", "stages.datagen",
-                   "stages.smooth", "stages.metrics")
 ALIASES = {"enhance": "srgb"}  # `--until enhance`: the last step of relight -> shadow -> srgb
 PROJECT_PACKAGES = ("stages", "store")
 HERE = Path(__file__).resolve().parent
@@ -156,7 +152,9 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
 
 def load_modules(extra: tuple[str, ...] | list[str] = ()) -> None:
     """Import the built-in stage modules, entry-point plug-ins and `extra` modules."""
-    for m in BUILTIN_MODULES + tuple(extra):
+    from stages import BUILTIN
+
+    for m in BUILTIN + tuple(extra):
         if m not in sys.modules:
             try:
                 importlib.import_module(m)

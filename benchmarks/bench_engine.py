@@ -115,7 +115,7 @@ def bench_store(tmp: Path, frames: int) -> list[tuple[str, str]]:
 
 
 def bench_scene(tmp: Path, frames: int) -> list[tuple[str, str]]:
-    from stages import _scene
+    from stages.demo import _scene
 
     rows = []
     for ss in (1, 2):

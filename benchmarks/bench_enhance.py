@@ -50,7 +50,7 @@ def main() -> None:
                       f"{1000 * r['seconds'] / a.frames:9.1f}")
         print(f"decompose -> srgb: {a.frames / wall:.1f} frames/s")
         if a.oracle:
-            from stages._metrics import region_scores
+            from stages.evaluate._scores import region_scores
 
             po = dag.plan(cfg, until="oracle", store=tmp)
             dag.run(po, quiet=True, workers=a.workers)

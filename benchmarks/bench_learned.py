@@ -34,8 +34,8 @@ def bench(unet_cfg, vae_cfg, size, steps, device, batch):
     import numpy as np
     import torch
 
-    from stages._diffusion_net import EnhanceNet
-    from stages._train import TrainOpts, loss_fn
+    from stages.enhance._diffusion_net import EnhanceNet
+    from cli.train import TrainOpts, loss_fn
 
     net = EnhanceNet.from_configs(unet_cfg, vae_cfg, seed=0).to(device)
     c = [torch.rand(1, 3, size, size, device=device) * 2 - 1 for _ in range(3)]
@@ -83,7 +83,7 @@ def main() -> None:
     a = ap.parse_args()
     import torch
 
-    from stages._diffusion_net import tiny_configs
+    from stages.enhance._diffusion_net import tiny_configs
 
     rows = [("tiny", a.size, *bench(*tiny_configs(), a.size, a.steps, a.device, a.batch))]
     if a.sd:

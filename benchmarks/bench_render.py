@@ -1,4 +1,4 @@
-"""Renderer speed: ms per frame of stages/_raster.py on a procedural gold bangle.
+"""Renderer speed: ms per frame of stages/splat/raster/__init__.py on a procedural gold bangle.
 
     python benchmarks/bench_render.py            # 640x480 and 1280x720, 20k / 50k / 200k
     python benchmarks/bench_render.py --quick    # 640x480, 20k and 50k, fewer repeats
@@ -30,8 +30,8 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from stages import _raster as R  # noqa: E402
-from stages._bracelets import procedural_bracelet  # noqa: E402
+from stages.splat import raster as R  # noqa: E402
+from stages.splat._bracelets import procedural_bracelet  # noqa: E402
 
 FIELDS = ("means", "log_scales", "quats", "opacity_logit", "sh")
 
@@ -98,7 +98,7 @@ def bench_reference(g, w, h, args, box, backends):
     """Dense reference vs the fast path on the same crop and Gaussian subset."""
     import torch
 
-    from stages._raster_ref import render_reference
+    from stages.splat.raster.reference import render_reference
 
     V, K = camera(w, h)
     cam = dict(viewmat=V, K=K, width=w, height=h)

@@ -1,4 +1,4 @@
-"""The training-data augmentation formulas (stages/_augment.py) and their two pipelines."""
+"""The training-data augmentation formulas (stages/enhance/_augment.py) and their two pipelines."""
 
 import json
 import math
@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from stages import _augment as A
+from stages.enhance import _augment as A
 
 H, W = 40, 56
 _vals = st.floats(-10.0, 10.0, allow_nan=False, allow_infinity=False)

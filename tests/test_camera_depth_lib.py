@@ -1,4 +1,4 @@
-"""Tests for stages/_camera.py and stages/_depth.py (fast, CPU only).
+"""Tests for stages/io/_calibration.py and stages/geometry/_depth.py (fast, CPU only).
 
 Benchmark (2-core dev machine, numpy f64): ``cylinder_depth`` at 640x480 with the cylinder
 covering the whole frame (no culling possible) takes about 4-5 ms; a typical forearm view is
@@ -17,10 +17,9 @@ import numpy as np
 import pytest
 import yaml
 
-from stages._camera import (CameraError, k_from_fov, read_camera_file, read_opencv_dat,
-                            scale_intrinsics, undistorter)
-from stages._depth import (DepthError, DepthFile, TransformersDepth, cylinder_depth,
-                           cylinder_hits)
+from stages.common.camera import CameraError, k_from_fov, scale_intrinsics
+from stages.io._calibration import read_camera_file, read_opencv_dat, undistorter
+from stages.geometry._depth import DepthError, DepthFile, TransformersDepth, cylinder_depth, cylinder_hits
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 R_ = 0.04

@@ -1,4 +1,4 @@
-"""stages._clip: CLIP embeddings, Temporal Consistency and CLIP Score on a tiny random CLIP model
+"""stages.evaluate.clip: CLIP embeddings, Temporal Consistency and CLIP Score on a tiny random CLIP model
 saved with save_pretrained (the real loading path, no stubs), and the loader's error messages."""
 
 from __future__ import annotations
@@ -12,9 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stages import _clip
-from stages._clip import (ClipModelError, clip_metrics, clip_score, load_clip,
-                          temporal_consistency)
+from stages.evaluate import clip as _clip
+from stages.evaluate.clip import ClipModelError, clip_metrics, clip_score, load_clip, temporal_consistency
 
 tr = pytest.importorskip("transformers")
 torch = pytest.importorskip("torch")

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import dag
-from stages import _video
+from stages.io import _video
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""stages._diffusion_net: the single-step SD UNet + enhanced decoder network on tiny random
+"""stages.enhance._diffusion_net: the single-step SD UNet + enhanced decoder network on tiny random
 diffusers models (real UNet2DConditionModel / AutoencoderKL, no stubs): the widened conv_in,
 the enhanced decoder's zero start, gradients, loading a diffusers folder, checkpoints and the
 one-line errors."""
@@ -15,9 +15,7 @@ import pytest
 torch = pytest.importorskip("torch")
 diffusers = pytest.importorskip("diffusers")
 
-from stages._diffusion_net import (CONFIG_FILE, WEIGHTS_FILE, ConditionEncoder,  # noqa: E402
-                                   EnhancedDecoder, EnhanceNet, NetError, load_checkpoint,
-                                   save_checkpoint, tiny_configs, widen_conv_in)
+from stages.enhance._diffusion_net import CONFIG_FILE, WEIGHTS_FILE, ConditionEncoder, EnhancedDecoder, EnhanceNet, NetError, load_checkpoint, save_checkpoint, tiny_configs, widen_conv_in
 
 S = 32          # image side; the tiny VAE's latent is 16x16
 

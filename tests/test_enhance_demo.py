@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import dag
-from stages._metrics import region_scores
+from stages.evaluate._scores import region_scores
 
 SETS = ["scene.frames=96", "decode.end=16", "splat.n=12000"]  # the demo's motion, 16 frames
 

@@ -1,4 +1,4 @@
-"""Tests of stages/_gaussians.py (container, PLY I/O) and stages/_bracelets.py (mesh ->
+"""Tests of stages/splat/gaussians.py (container, PLY I/O) and stages/splat/_bracelets.py (mesh ->
 Gaussians, procedural bracelets). CPU only, fast. Real sample data is read (never copied)
 from ../shared/data/ next to the repository; those tests skip when it is absent."""
 
@@ -15,12 +15,8 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from stages._bracelets import (  # noqa: E402
-    BRACELET_KINDS, GOLD, LIGHT_DIR, BAND_THICKNESS, bracelet_axis, convert_mesh, linear_to_srgb,
-    load_mesh, load_parts, lobe, mesh_to_gaussians, procedural_bracelet, specular_sh, srgb_to_linear)
-from stages._gaussians import (  # noqa: E402
-    SH_C0, Gaussians, SplatError, content_fingerprint, eval_sh_rgb, ply_property_names,
-    read_ply, sh_basis, sh_dc_to_rgb, write_ply)
+from stages.splat._bracelets import BRACELET_KINDS, GOLD, LIGHT_DIR, BAND_THICKNESS, bracelet_axis, convert_mesh, linear_to_srgb, load_mesh, load_parts, lobe, mesh_to_gaussians, procedural_bracelet, specular_sh, srgb_to_linear
+from stages.splat.gaussians import SH_C0, Gaussians, SplatError, content_fingerprint, eval_sh_rgb, ply_property_names, read_ply, sh_basis, sh_dc_to_rgb, write_ply
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 DONUT = DATA / "splats" / "gshairlod_donut_fused_sh0.ply"

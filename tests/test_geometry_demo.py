@@ -56,8 +56,8 @@ def _pose_errors(p):
 
 
 def _true_visibility(p):
-    from stages._gaussians import from_view
-    from stages._raster import render
+    from stages.splat.gaussians import from_view
+    from stages.splat.raster import render
 
     g = from_view(p.store.artifact("splat", p.nodes["splat"].key).group())
     truth, D, K = _arrays(p, "scene", "bracelet_pose", "depth", "K")

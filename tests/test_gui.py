@@ -17,7 +17,7 @@ import pytest
 import yaml
 
 import dag
-from stages import _gui
+from cli import gui as _gui
 
 ROOT = Path(__file__).resolve().parents[1]
 SETS = ["scene.frames=48", "decode.end=12", "splat.n=3000"]   # 12 frames at 2x the demo speed
@@ -75,7 +75,7 @@ def test_requests_without_the_token_are_refused_and_it_binds_only_localhost(serv
 
 def _true_visibility(srv):
     """The demo's truth at frame 0: the bracelet at its true pose in front of the true depth."""
-    from stages._raster import render
+    from stages.splat.raster import render
 
     s = srv["session"]
     p = dag.plan(dag.load_config(srv["cfg"], SETS), until="scene", store=srv["tmp"] / "store")

@@ -1,4 +1,4 @@
-"""Tests for stages/_hand.py and `place.impl: hand` (CPU, a few seconds).
+"""Tests for stages/geometry/_hand.py and `place.impl: hand` (CPU, a few seconds).
 
 The placement maths runs on synthetic landmarks and needs nothing extra. Detection needs
 MediaPipe (see _hand.INSTALL); those tests skip without it. They run on the real photos in
@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import dag
-from stages import _hand, _place
+from stages.geometry import _hand, _place
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 PHOTOS = DATA / "photos"
@@ -71,7 +71,7 @@ def test_axis_runs_from_the_middle_knuckle_through_the_wrist(deg):
 def test_placement_feeds_manual_and_points_the_bracelet_at_the_fingers():
     h = _hand_at((300.0, 200.0), 30.0)
     p = _hand.placement_from_hand(h, 640, 480)
-    from stages.place import ManualCfg
+    from stages.geometry.place import ManualCfg
 
     cfg = ManualCfg(**p)                       # exactly manual's keys and types
     assert cfg.width_px == p["width_px"]
@@ -217,7 +217,7 @@ def test_no_hand_in_a_blank_frame():
 
 @needs_mp
 def test_place_hand_without_a_hand_is_one_line():
-    from stages.place import HandCfg, place_hand
+    from stages.geometry.place import HandCfg, place_hand
 
     K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
     camera = {"frames": np.zeros((1, 240, 320, 3), np.uint8), "K": K}
@@ -264,7 +264,7 @@ def test_place_hand_through_the_engine_on_the_pillow_clip(tmp_path):
 @pytest.mark.skipif(not PILLOW.is_file(), reason=f"sample video not available: {PILLOW}")
 def test_the_gui_starts_from_the_detected_hand(tmp_path):
     """`flow gui` on a `place: hand` config opens with the detected placement."""
-    from stages import _gui
+    from cli import gui as _gui
 
     cfg = tmp_path / "hand.yaml"
     cfg.write_text(f"decode: {{impl: file, path: {PILLOW}, end: 4}}\ncamera: {{impl: fov}}\n"

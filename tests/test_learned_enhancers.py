@@ -47,7 +47,7 @@ def test_datagen_sweep_resumes_and_a_larger_sweep_reuses_its_shards(data):
     ran = {r[0]: int(r[2]) for r in rows}
     assert ran["datagen.shard=0"] == 0 and ran["datagen.shard=1"] == 0   # reused
     assert ran["datagen.shard=2"] >= 1                                   # only the new one
-    from stages import _train
+    from cli import train as _train
 
     conds, targets = _train.load_samples(data["tmp"] / "datagen.yaml", data["store"], "f_br")
     assert conds.shape == (9, 3, 32, 32, 3) and targets.shape == (9, 32, 32, 3)
@@ -65,7 +65,7 @@ def test_datagen_sweep_resumes_and_a_larger_sweep_reuses_its_shards(data):
 
 
 def test_train_missing_shards_is_one_line(tmp_path):
-    from stages import _train
+    from cli import train as _train
 
     with pytest.raises(dag.FlowError, match="not computed") as e:
         _train.load_samples(_sweep(tmp_path, 2), str(tmp_path / "empty"), "f_br")
@@ -74,7 +74,7 @@ def test_train_missing_shards_is_one_line(tmp_path):
 
 @pytest.mark.slow
 def test_tiny_network_overfits_a_handful_of_samples_and_resumes(data, tmp_path):
-    from stages import _train
+    from cli import train as _train
 
     conds, targets = _train.load_samples(data["tmp"] / "datagen.yaml", data["store"], "f_sh")
     conds, targets = conds[:4], targets[:4]
@@ -91,14 +91,14 @@ def test_tiny_network_overfits_a_handful_of_samples_and_resumes(data, tmp_path):
     res2 = _train.train("f_sh", conds, targets, tmp_path / "f_sh", o2, progress=False)
     assert res2["steps"] == 50 and len((tmp_path / "f_sh" / "loss.csv").read_text()
                                        .splitlines()) == 51
-    from stages._diffusion_net import load_checkpoint
+    from stages.enhance._diffusion_net import load_checkpoint
 
     net, extra = load_checkpoint(tmp_path / "f_sh" / "checkpoint")
     assert extra["net"] == "f_sh" and extra["step"] == 50 and extra["size"] == 32
 
 
 def _tiny_checkpoints(folder: Path, seed: int = 0) -> dict:
-    from stages._diffusion_net import EnhanceNet, save_checkpoint, tiny_configs
+    from stages.enhance._diffusion_net import EnhanceNet, save_checkpoint, tiny_configs
 
     out = {}
     for i, n in enumerate(("f_br", "f_sh", "f_srgb")):
@@ -152,7 +152,7 @@ def test_bad_checkpoint_paths_are_one_line(tmp_path):
     bad = tmp_path / "notack"
     bad.mkdir()
     (bad / "config.json").write_text(json.dumps({"_class_name": "UNet2DConditionModel"}))
-    from stages._diffusion_net import NetError, load_checkpoint
+    from stages.enhance._diffusion_net import NetError, load_checkpoint
 
     with pytest.raises(NetError) as e:
         load_checkpoint(bad)

@@ -5,7 +5,7 @@ the bracelet exactly where it is hidden."""
 import numpy as np
 import pytest
 
-from stages.occlude import depth_scale, soft_mask
+from stages.geometry.occlude import depth_scale, soft_mask
 
 
 def test_weight_is_alpha_in_front_and_zero_behind():
@@ -49,7 +49,7 @@ def test_depth_scale_is_the_closed_form_least_squares():
     rng = np.random.default_rng(0)
     D = rng.uniform(1.0, 2.0, (50, 60)).astype(np.float32)
     pts = np.stack([rng.uniform(5, 55, 30), rng.uniform(5, 45, 30)], 1)
-    from stages._pose import sample_depth
+    from stages.geometry._pose import sample_depth
 
     d = sample_depth(D, pts)
     P = np.eye(4)

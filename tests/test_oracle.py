@@ -1,13 +1,13 @@
-"""Tests of the oracle renderer (stages/_oracle.py): the demo scene with the gold bangle
+"""Tests of the oracle renderer (stages/demo/_oracle.py): the demo scene with the gold bangle
 physically present, checked against _scene.render, the Gaussian bracelet and the light."""
 import cv2
 import numpy as np
 import pytest
 
-from stages import _oracle as O
-from stages import _raster
-from stages import _scene as S
-from stages._bracelets import BAND_THICKNESS, BAND_WIDTH, procedural_bracelet
+from stages.demo import _oracle as O
+from stages.splat import raster as _raster
+from stages.demo import _scene as S
+from stages.splat._bracelets import BAND_THICKNESS, BAND_WIDTH, procedural_bracelet
 
 MID = S.SceneParams(frames=8, width=320, height=240, seed=1)
 BIG = S.SceneParams(frames=8, width=960, height=720, seed=1)

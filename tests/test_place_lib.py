@@ -1,4 +1,4 @@
-"""The placement maths (stages/_place.py): pixels + depth + roll/pitch <-> the pose P1."""
+"""The placement maths (stages/geometry/_place.py): pixels + depth + roll/pitch <-> the pose P1."""
 
 import math
 
@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from stages import _place
+from stages.geometry import _place
 
 K = np.array([[554.3, 0.0, 319.5], [0.0, 554.3, 239.5], [0.0, 0.0, 1.0]])
 

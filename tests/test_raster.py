@@ -1,5 +1,5 @@
-"""Tests of the 3DGS renderer (stages/_raster.py) against the dense float64 reference
-(stages/_raster_ref.py, which shares no code with it), plus convention checks with known
+"""Tests of the 3DGS renderer (stages/splat/raster/__init__.py) against the dense float64 reference
+(stages/splat/raster/reference.py, which shares no code with it), plus convention checks with known
 answers. CPU only.
 
 Tolerances. The reference runs in float64 and applies the compositing rules literally, one
@@ -28,10 +28,10 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from stages import _raster as R  # noqa: E402
-from stages._bracelets import procedural_bracelet  # noqa: E402
-from stages._gaussians import Gaussians, logit, sh_basis  # noqa: E402
-from stages._raster_ref import _real_sh, render_reference  # noqa: E402
+from stages.splat import raster as R  # noqa: E402
+from stages.splat._bracelets import procedural_bracelet  # noqa: E402
+from stages.splat.gaussians import Gaussians, logit, sh_basis  # noqa: E402
+from stages.splat.raster.reference import _real_sh, render_reference  # noqa: E402
 
 KEYS = ("color", "alpha", "depth", "normal")
 HAVE_NUMBA = R.numba_status()[0]
@@ -383,7 +383,7 @@ def test_concurrent_renders_from_threads(bracelet_case):
 def test_import_is_cheap():
     import subprocess
 
-    code = ("import sys; import stages._raster; "
+    code = ("import sys; import stages.splat.raster; "
             "print('torch' in sys.modules, 'numba' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
                          check=True).stdout.split()

@@ -1,5 +1,5 @@
-"""Drift-free anchor measurement (stages/_refine.py) and the anchor-depth bundle adjustment
-(stages/_bundle.py) on synthetic ground truth: a textured cylinder turning about its axis."""
+"""Drift-free anchor measurement (stages/geometry/_refine.py) and the anchor-depth bundle adjustment
+(stages/geometry/_bundle.py) on synthetic ground truth: a textured cylinder turning about its axis."""
 
 import math
 
@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from stages._bundle import refine_depths
-from stages._depth import cylinder_hits
-from stages._pose import lift, project, solve_poses
-from stages._refine import CropTexture, measure, refine_tracks
-from stages._track import shading_invariant
+from stages.geometry._bundle import refine_depths
+from stages.geometry._depth import cylinder_hits
+from stages.geometry._pose import lift, project, solve_poses
+from stages.geometry._refine import CropTexture, measure, refine_tracks
+from stages.geometry._track import shading_invariant
 
 K = np.array([[900.0, 0, 319.5], [0, 900.0, 239.5], [0, 0, 1]])
 R_CYL, ZR = 0.03, (-0.12, 0.04)

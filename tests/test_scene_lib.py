@@ -1,4 +1,4 @@
-"""Tests of the procedural demo scene (stages/_scene.py) against its exact ground truth."""
+"""Tests of the procedural demo scene (stages/demo/_scene.py) against its exact ground truth."""
 import hashlib
 import subprocess
 import sys
@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from stages import _scene as S
+from stages.demo import _scene as S
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = S.SceneParams(frames=8, width=160, height=120, seed=0)

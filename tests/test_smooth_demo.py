@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import dag
-from stages._metrics import warping_error
+from stages.evaluate._scores import warping_error
 
 SETS = ["scene.frames=96", "decode.end=24", "splat.n=12000"]  # the demo's motion, 24 frames
 

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from stages._bracelets import procedural_bracelet
-from stages._gaussians import eval_sh_rgb, sh_basis
-from stages._raster import render
-from stages._smooth import interpolate_ratio, keyframes, optimise_sh, window_weights
-from stages._splat_weights import composite, weights
+from stages.splat._bracelets import procedural_bracelet
+from stages.splat.gaussians import eval_sh_rgb, sh_basis
+from stages.splat.raster import render
+from stages.temporal._smooth import interpolate_ratio, keyframes, optimise_sh, window_weights
+from stages.splat.raster.weights import composite, weights
 
 K = np.array([[554.3, 0, 319.5], [0, 554.3, 239.5], [0, 0, 1.0]])
 
@@ -159,7 +159,7 @@ def test_sh_optimisation_matches_a_plain_autograd_reference(bangle):
 
 
 def test_warping_error_is_zero_for_content_moving_with_the_flow_and_sees_flicker():
-    from stages._metrics import warping_error, warping_errors
+    from stages.evaluate._scores import warping_error, warping_errors
 
     rng = np.random.default_rng(2)
     base = cv2.GaussianBlur(rng.uniform(0, 255, (120, 160, 3)).astype(np.float32), (0, 0), 3)

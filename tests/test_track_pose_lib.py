@@ -1,4 +1,4 @@
-"""Tests of stages/_track.py (anchors, KLT, CoTracker adapter) and stages/_pose.py (lift, PnP,
+"""Tests of stages/geometry/_track.py (anchors, KLT, CoTracker adapter) and stages/geometry/_pose.py (lift, PnP,
 fill-in, bilateral filter) against seeded synthetic ground truth. CPU only, a few seconds."""
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation, Slerp
 
-from stages import _pose as PO
-from stages import _track as TR
+from stages.geometry import _pose as PO
+from stages.geometry import _track as TR
 
 W, H = 640, 480
 K = np.array([[554.26, 0, 319.5], [0, 554.26, 239.5], [0, 0, 1]])   # ~60 deg horizontal FOV

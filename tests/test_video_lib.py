@@ -1,4 +1,4 @@
-"""Tests for stages/_video.py (CPU only, a few seconds).
+"""Tests for stages/io/_video.py (CPU only, a few seconds).
 
 Real clips are read from the shared data folder (never copied into the repo); tests that need
 them skip when it is absent. Synthetic clips are made with the bundled ffmpeg's lavfi sources.
@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stages import _video as V
+from stages.io import _video as V
 
 VIDEOS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "videos"
 CAM1 = VIDEOS / "handpose3d_cam1_test.mp4"

@@ -1,0 +1,5 @@
+"""`python -m cli`: the `flow` command."""
+
+from cli import main
+
+main()

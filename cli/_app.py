@@ -1,0 +1,176 @@
+"""The `flow` command group and its engine verbs: run, status, graph, gc, sweep (show, report,
+gui and train live in their own modules of this package).
+
+Logs and progress go to stderr, results to stdout. A user error exits 2 with one line.
+Every option can also come from the environment with the FLOW_ prefix (FLOW_STORE, ...).
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+from pathlib import Path
+
+import click
+
+import dag
+
+CONFIG_ARG = click.argument("config", required=False, type=click.Path(dir_okay=False))
+SET_OPT = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+                       help="Override a config key, e.g. --set scene.frames=16 (repeatable).")
+STORE_OPT = click.option("--store", envvar="FLOW_STORE", type=click.Path(file_okay=False),
+                         help="Artifact store folder (default: the config's `store`, .flow).")
+
+
+def _user_errors(fn):
+    @functools.wraps(fn)
+    def wrapper(*a, **k):
+        try:
+            return fn(*a, **k)
+        except dag.FlowError as e:
+            click.echo(f"flow: error: {e}", err=True)
+            sys.exit(2)
+    return wrapper
+
+
+def _fmt_size(n: int) -> str:
+    for unit in ("B", "KB", "MB", "GB"):
+        if n < 1024 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return str(n)
+
+
+def _table(rows: list[list[str]], header: list[str]) -> str:
+    widths = [max(len(str(r[i])) for r in rows + [header]) for i in range(len(header))]
+    line = lambda r: "  ".join(str(c).ljust(w) for c, w in zip(r, widths)).rstrip()
+    return "\n".join([line(header), line(["-" * w for w in widths])] + [line(r) for r in rows])
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"],
+                               "auto_envvar_prefix": "FLOW"})
+@click.version_option(package_name="wristflow")
+def main():
+    """wristflow: insert a virtual 3D bracelet onto a wrist in a video.
+
+    The pipeline is a graph of cached stages. Each stage's result is stored under a key made
+    from its code, parameters and inputs, so only what changed runs again and a stopped run
+    resumes where it was. With no CONFIG, commands use the built-in demo (configs/demo.yaml).
+
+    \b
+    Examples:
+      flow run                          # the demo: writes out/demo.mp4
+      flow run my.yaml --until decode   # one stage and what it needs
+      flow status my.yaml               # what is done, partial, missing
+      flow show my.yaml scene.depth --frame 10 -o depth.png
+    """
+
+
+@main.command()
+@CONFIG_ARG
+@click.option("--until", metavar="STAGE", help="Run STAGE and what it needs, nothing downstream.")
+@click.option("--force", metavar="STAGE", help="Recompute STAGE and everything downstream.")
+@SET_OPT
+@STORE_OPT
+@click.option("--workers", type=click.IntRange(1, 256), default=None,
+              help="Threads for per-frame stages (default: CPU count).")
+@click.option("--scheduler", metavar="ADDR", help="dask.distributed scheduler, e.g. tcp://host:8786.")
+@click.option("--quiet", "-q", is_flag=True, help="No progress bars or logs.")
+@_user_errors
+def run(config, until, force, overrides, store, workers, scheduler, quiet):
+    """Run the pipeline of CONFIG (default: the built-in demo)."""
+    cfg = dag.load_config(config, list(overrides))
+    p = dag.plan(cfg, until=until, store=store)
+    res = dag.run(p, force=force, workers=workers, scheduler=scheduler, quiet=quiet,
+                  argv=sys.argv[1:])
+    m = res.manifest
+    if not quiet:
+        click.echo(f"ran {len(res.ran)} stage(s) ({', '.join(res.ran) or 'none'}), "
+                   f"{len(res.cached)} cached, in {m['seconds']:.2f} s; manifest "
+                   f"{res.manifest_path}", err=True)
+
+
+def _status_rows(p: dag.Plan) -> list[list[str]]:
+    rows = []
+    for name, node in p.nodes.items():
+        st = dag.state_of(p, name)
+        secs = "" if st["seconds"] is None else f"{st['seconds']:.2f}"
+        rows.append([name, node.impl.impl, node.key[:12], st["state"],
+                     _fmt_size(st["size"]) if st["size"] else "", secs])
+    return rows
+
+
+@main.command()
+@CONFIG_ARG
+@click.option("--until", metavar="STAGE", help="Only STAGE and what it needs.")
+@SET_OPT
+@STORE_OPT
+@_user_errors
+def status(config, until, overrides, store):
+    """Show each stage of CONFIG: key, done / partial n/m chunks / missing / stale, size, time."""
+    cfg = dag.load_config(config, list(overrides))
+    p = dag.plan(cfg, until=until, store=store, lenient=True)
+    click.echo(_table(_status_rows(p), ["stage", "impl", "key", "state", "size", "seconds"]))
+
+
+@main.command()
+@CONFIG_ARG
+@SET_OPT
+@click.option("--dot", is_flag=True, help="Print Graphviz dot instead of text.")
+@_user_errors
+def graph(config, overrides, dot):
+    """Print the stage graph of CONFIG (text, or Graphviz with --dot)."""
+    cfg = dag.load_config(config, list(overrides))
+    p = dag.plan(cfg, keys=False, lenient=True)
+    if dot:
+        lines = ["digraph wristflow {", "  rankdir=LR;", "  node [shape=box, fontname=Helvetica];"]
+        for name, n in p.nodes.items():
+            lines.append(f'  "{name}" [label="{name}\\n{n.impl.impl}"];')
+            for role, up in n.inputs.items():
+                lines.append(f'  "{up}" -> "{name}" [label="{role}"];')
+        lines.append("}")
+        click.echo("\n".join(lines))
+        return
+    for name, n in p.nodes.items():
+        ins = ", ".join(f"{up}" if up == r else f"{r}={up}" for r, up in n.inputs.items())
+        outs = ", ".join(list(n.impl.outputs) + list(n.impl.files))
+        doc = (n.impl.fn.__doc__ or "").strip().splitlines()[:1]
+        click.echo(f"{name} [{n.impl.impl}]" + (f" <- {ins}" if ins else "") + f" -> {outs}"
+                   + (f"\n    {doc[0]}" if doc else ""))
+
+
+@main.command()
+@STORE_OPT
+@click.option("--config", "config", type=click.Path(dir_okay=False), default=None,
+              help="Take the store folder from this config.")
+@click.option("--keep-runs", type=click.IntRange(0), default=None,
+              help="Keep only the newest N run manifests (default: keep all).")
+@click.option("--dry-run", "-n", is_flag=True, help="Only say what would be removed.")
+@_user_errors
+def gc(store, config, keep_runs, dry_run):
+    """Remove artifacts that no run manifest refers to, and leftovers of killed runs."""
+    import store as st
+
+    root = store or (dag.load_config(config).store if config else dag.GLOBAL_DEFAULTS["store"])
+    rep = st.collect(st.Store(root), keep_runs=keep_runs, dry_run=dry_run)
+    verb = "would remove" if dry_run else "removed"
+    for r in rep.removed:
+        click.echo(f"{verb} {r}")
+    click.echo(f"{verb} {len(rep.removed)} artifact(s), {_fmt_size(rep.bytes_freed)}, "
+               f"{rep.partial_files} partial file(s), {rep.manifests_removed} manifest(s); "
+               f"kept {rep.kept}", err=True)
+
+
+@main.command()
+@click.argument("sweep_file", type=click.Path(exists=True, dir_okay=False))
+@STORE_OPT
+@click.option("--parallel", type=click.IntRange(1, 64), default=2,
+              help="Points run at once (dask threads).")
+@click.option("--quiet", "-q", is_flag=True, help="No progress bars or logs.")
+@_user_errors
+def sweep(sweep_file, store, parallel, quiet):
+    """Run a grid of configs (SWEEP.yaml) over one store; shared stages run once."""
+    rows, failed = dag.run_sweep(Path(sweep_file), store=store, parallel=parallel, quiet=quiet)
+    click.echo(_table(rows, ["point", "status", "ran", "cached", "seconds", "outputs"]))
+    if failed:
+        sys.exit(1)

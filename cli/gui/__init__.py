@@ -1,0 +1,566 @@
+"""`flow gui`: place the bracelet in the browser (paper Fig. 3).
+
+A local HTTP server (bound to 127.0.0.1 only, a free port, a random token that every request
+must carry) serves one page of plain JavaScript (stages/_gui_page.html, no build step) and a
+small JSON API over a `Session`:
+
+    GET  /?token=T                  the page
+    GET  /api/state                 clip size, placement, anchors, whether it is tracked
+    POST /api/preview   {placement, t}     JPEG: frame t with the bracelet rendered at the
+                                    placement (t = placement frame) or at the tracked pose,
+                                    hidden behind the forearm proxy
+    GET  /api/anchors               the anchors and where they come from
+    POST /api/anchors   {op: add|move|delete|set|detect, ...}
+    POST /api/track     {placement}        runs the flow until `pose` with this placement
+    POST /api/save      {placement}        writes the placement into the config (the keys
+                                    `place: manual` reads), so the next `flow run` re-runs
+                                    only what it invalidates
+
+The token goes in the query (`?token=`) or the `X-Flow-Token` header. viser (nerfstudio's
+viewer) was considered: its gizmos and splat view are built in, but its React client draws in
+WebGL, which headless test browsers render poorly, and its widgets are hard to drive from a
+test; a page of plain JavaScript over a small API is tested end to end in Chromium.
+"""
+
+from __future__ import annotations
+
+import hmac
+import json
+import math
+import secrets
+import threading
+import time
+from dataclasses import dataclass, field
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+from urllib.parse import parse_qs, urlparse
+
+import numpy as np
+
+PAGE = Path(__file__).with_name("page.html")
+PLACEMENT_KEYS = ("frame", "center", "elbow", "hand", "width_px", "roll_deg", "pitch_deg",
+                  "scale")
+
+
+class GuiError(ValueError):
+    """A request or a config the GUI cannot use (one line)."""
+
+
+@dataclass
+class Placement:
+    """What `place: manual` reads: wrist centre, two forearm points, apparent wrist width (the
+    depth follows from it and the bracelet's inner radius), roll, pitch, scale, frame."""
+
+    frame: int
+    center: list
+    elbow: list
+    hand: list
+    width_px: float
+    roll_deg: float = 0.0
+    pitch_deg: float = 0.0
+    scale: float = 1.0
+
+    @classmethod
+    def from_dict(cls, d: dict, T: int, W: int, H: int) -> "Placement":
+        try:
+            p = cls(frame=int(d["frame"]), center=[float(v) for v in d["center"]],
+                    elbow=[float(v) for v in d["elbow"]], hand=[float(v) for v in d["hand"]],
+                    width_px=float(d["width_px"]), roll_deg=float(d.get("roll_deg", 0.0)),
+                    pitch_deg=float(d.get("pitch_deg", 0.0)), scale=float(d.get("scale", 1.0)))
+        except (KeyError, TypeError, ValueError) as e:
+            raise GuiError(f"placement: expected keys {', '.join(PLACEMENT_KEYS)} with numbers "
+                           f"({type(e).__name__}: {e})") from None
+        if not 0 <= p.frame < T:
+            raise GuiError(f"placement: frame {p.frame} is outside the clip's {T} frames")
+        for k in ("center", "elbow", "hand"):
+            v = getattr(p, k)
+            if len(v) != 2 or not all(math.isfinite(x) for x in v):
+                raise GuiError(f"placement: {k} must be [x, y]")
+        if not (0 <= p.center[0] < W and 0 <= p.center[1] < H):
+            raise GuiError(f"placement: center {p.center} is outside the {W}x{H} frame")
+        if not (p.width_px > 0 and 0 < p.scale <= 100 and -89 <= p.pitch_deg <= 89):
+            raise GuiError("placement: width_px and scale must be positive, pitch_deg within "
+                           "+-89")
+        return p
+
+    def as_dict(self) -> dict:
+        return {k: getattr(self, k) for k in PLACEMENT_KEYS}
+
+
+@dataclass
+class Session:
+    """The GUI's state for one config (or one point of a sweep) and the work behind the API."""
+
+    config_path: Path
+    overrides: list = field(default_factory=list)
+    store: str | None = None
+    point: str | None = None
+
+    def __post_init__(self):
+        import dag
+
+        self.config_path = Path(self.config_path)
+        self.lock = threading.RLock()
+        self._values = self._read_values()
+        self.cfg = dag.load_config(values=self._values, overrides=list(self.overrides))
+        p = dag.plan(self.cfg, until="camera", store=self.store)
+        self.plan_store = p.store
+        self._run(p)
+        self.camera = self._group(p, "camera")
+        self.frames = self.camera["frames"]
+        self.T, self.H, self.W = self.frames.shape[:3]
+        self.K = np.asarray(self.camera["K"][:], np.float64)
+        ps = dag.plan(self.cfg, until="splat", store=self.store)
+        self._run(ps)
+        from stages.splat.gaussians import from_view
+
+        self.gauss = from_view(self._group(ps, "splat"))
+        self.place_cfg = self.cfg.stages["place"][1]
+        self.placement = self._initial_placement()
+        self.anchors: list | None = (None if getattr(self.place_cfg, "anchors", None) is None
+                                     else [list(map(float, a)) for a in self.place_cfg.anchors])
+        self.anchors_source = "auto" if self.anchors is None else "config"
+        self.tracked: dict | None = None        # {"placement": dict, "anchors", poses, tracks}
+
+    # -- config -----------------------------------------------------------------------------
+    def _read_values(self) -> dict:
+        from dag import ConfigError
+        from executor import config_points
+
+        self.sweep, pts = config_points(self.config_path)
+        if not self.sweep:
+            return pts[0][1]
+        points = dict(pts)
+        if self.point is None or self.point not in points:
+            raise ConfigError(f"gui: {self.config_path} is a sweep; choose a point with "
+                              f"--point, one of: {', '.join(points)}")
+        return points[self.point]
+
+    def _run(self, p) -> None:
+        import dag
+
+        dag.run(p, quiet=True)
+
+    @staticmethod
+    def _group(p, name):
+        return p.store.artifact(name, p.nodes[name].key).group()
+
+    def _initial_placement(self) -> Placement:
+        """From the config's manual keys; else from what its `place` stage finds (the demo's
+        true pose, the hand detector); else the frame's centre, forearm left to right."""
+        import dag
+
+        from stages.geometry import _place
+
+        c = self.place_cfg
+        si = self.cfg.stages["place"][0]
+        r_in = _place.inner_radius(self.gauss.means, getattr(c, "scale", 1.0) if c else 1.0)
+        if c is not None and si.impl == "manual":
+            width = c.width_px
+            if width is None and c.depth is not None:
+                width = _place.width_at_depth(self.K, r_in, c.depth)
+            if width is not None:
+                return Placement(c.frame, list(c.center), list(c.elbow), list(c.hand),
+                                 float(width), c.roll_deg, c.pitch_deg, c.scale)
+        if c is not None and si.impl != "manual":
+            try:
+                p = dag.plan(self.cfg, until="place", store=self.store)
+                self._run(p)
+                art = self._group(p, "place")
+                if "placement" in art.attrs:            # e.g. `place: hand`
+                    d = dict(art.attrs["placement"])
+                    d.setdefault("frame", c.frame)
+                    return Placement.from_dict(d, self.T, self.W, self.H)
+                P1 = np.asarray(art["pose"][:], np.float64)
+                d = _place.placement_from_pose(self.K, P1)
+                width = _place.width_at_depth(self.K, r_in, float(P1[2, 3]))
+                return Placement(c.frame, d["center"], d["elbow"], d["hand"], width,
+                                 float(d.get("roll_deg", 0.0)), float(d.get("pitch_deg", 0.0)),
+                                 c.scale)
+            except (dag.FlowError, ValueError):
+                pass
+        cx, cy = self.W / 2, self.H / 2
+        return Placement(0, [cx, cy], [cx - self.W / 6, cy], [cx + self.W / 6, cy], self.W / 8)
+
+    def state(self) -> dict:
+        with self.lock:
+            return {"frames": self.T, "width": self.W, "height": self.H,
+                    "placement": self.placement.as_dict(), "anchors": self.anchors,
+                    "anchors_source": self.anchors_source, "config": str(self.config_path),
+                    "point": self.point, "tracked": self._tracked_for(self.placement) is not None}
+
+    # -- rendering --------------------------------------------------------------------------
+    def pose_of(self, pl: Placement) -> np.ndarray:
+        from stages.geometry import _place
+
+        z = _place.depth_from_width(self.K, _place.inner_radius(self.gauss.means, pl.scale),
+                                    pl.width_px)
+        try:
+            return _place.pose_from_placement(self.K, pl.center, pl.elbow, pl.hand, z,
+                                              roll_deg=pl.roll_deg, pitch_deg=pl.pitch_deg)
+        except _place.PlaceError as e:
+            raise GuiError(str(e)) from None
+
+    def _tracked_for(self, pl: Placement):
+        tr = self.tracked
+        if tr is None or tr["placement"] != pl.as_dict() or tr["anchors"] != self.anchors:
+            return None
+        return tr
+
+    def preview(self, pl: Placement, t: int) -> tuple[np.ndarray, dict]:
+        """(u8[H,W,3] frame t with the bracelet, info): at the placement frame the bracelet
+        sits at the placement's pose; elsewhere at the tracked pose when this placement was
+        tracked, else at the placement's pose (info["posed_by"] says which)."""
+        from stages.geometry import _place
+        from stages.geometry._depth import cylinder_depth
+        from stages.common.frames import blend_u8
+        from stages.splat.raster import render
+        from stages.geometry.place import _Common
+
+        if not 0 <= t < self.T:
+            raise GuiError(f"preview: frame {t} is outside the clip's {self.T} frames")
+        t0 = time.perf_counter()
+        P = self.pose_of(pl)
+        posed_by = "placement"
+        tr = self._tracked_for(pl)
+        if t != pl.frame and tr is not None:
+            P, posed_by = tr["poses"][t], "tracking"
+        frame = np.array(self.frames[t])
+        r_px, z_range = _place.forearm_proxy(self.place_cfg or _Common(),
+                                             _place.inner_radius(self.gauss.means, pl.scale))
+        fr = render(self.gauss, viewmat=P, K=self.K, width=self.W, height=self.H, scale=pl.scale)
+        if fr.box is not None:
+            x0, y0, x1, y1 = fr.box
+            c = (slice(y0, y1), slice(x0, x1))
+            full = fr.full(self.H, self.W)
+            D = cylinder_depth(self.K, P, r_px, z_range, self.H, self.W, far=np.inf)
+            m = full["alpha"][c] * ~(full["depth"][c] > D[c] + 1e-4)   # behind the forearm
+            blend_u8(frame[None, y0:y1, x0:x1], m[None], np.clip(full["color"][c], 0, 1)[None])
+        info = {"posed_by": posed_by, "box": list(fr.box) if fr.box else None,
+                "ms": round(1000 * (time.perf_counter() - t0), 1)}
+        if tr is not None:
+            info["tracks"] = tr["tracks"][t].tolist()
+            info["visible"] = tr["visible"][t].astype(bool).tolist()
+        return frame, info
+
+    # -- anchors ----------------------------------------------------------------------------
+    def _check_px(self, p) -> list:
+        try:
+            x, y = float(p[0]), float(p[1])
+        except (TypeError, ValueError, IndexError):
+            raise GuiError(f"anchors: expected a point [x, y], got {p!r}") from None
+        if not (0 <= x < self.W and 0 <= y < self.H):
+            raise GuiError(f"anchors: point [{x:.1f}, {y:.1f}] is outside the "
+                           f"{self.W}x{self.H} frame")
+        return [x, y]
+
+    def edit_anchors(self, req: dict) -> dict:
+        """op add {point} | move {index, point} | delete {index} | set {anchors} | detect
+        {placement} (the `place` stage's own choice for this placement) | auto (back to it)."""
+        op = req.get("op")
+        with self.lock:
+            if op == "detect":
+                pl = Placement.from_dict(req.get("placement") or self.placement.as_dict(),
+                                         self.T, self.W, self.H)
+                self.anchors = self._detect(pl)
+                self.anchors_source = "detected"
+            elif op == "auto":
+                self.anchors, self.anchors_source = None, "auto"
+            elif op == "set":
+                self.anchors = [self._check_px(p) for p in req.get("anchors") or []]
+                self.anchors_source = "edited"
+            elif op in ("add", "move", "delete"):
+                if self.anchors is None:
+                    self.anchors = self._detect(self.placement)
+                if op == "add":
+                    self.anchors.append(self._check_px(req.get("point")))
+                else:
+                    i = req.get("index")
+                    if not isinstance(i, int) or not 0 <= i < len(self.anchors):
+                        raise GuiError(f"anchors: no anchor {i!r} (there are "
+                                       f"{len(self.anchors)})")
+                    if op == "move":
+                        self.anchors[i] = self._check_px(req.get("point"))
+                    else:
+                        del self.anchors[i]
+                self.anchors_source = "edited"
+            else:
+                raise GuiError(f"anchors: unknown op {op!r}; use add, move, delete, set, "
+                               "detect or auto")
+            return {"anchors": self.anchors, "anchors_source": self.anchors_source}
+
+    def _config_for(self, pl: Placement, anchors):
+        """The config with `place: manual` at this placement (the place section's other keys
+        that manual knows are kept), then the command line's overrides."""
+        import dag
+
+        from stages.geometry.place import ManualCfg
+
+        values = json.loads(json.dumps(self._values))
+        sec = {k: v for k, v in (values.get("place") or {}).items()
+               if k in ManualCfg.model_fields and k not in PLACEMENT_KEYS
+               and k not in ("depth", "anchors")}
+        sec.update(impl="manual", depth=None, anchors=anchors, **pl.as_dict())
+        values["place"] = sec
+        return dag.load_config(values=values, overrides=list(self.overrides))
+
+    def _detect(self, pl: Placement) -> list:
+        import dag
+
+        p = dag.plan(self._config_for(pl, None), until="place", store=self.store)
+        try:
+            self._run(p)
+        except dag.FlowError as e:
+            raise GuiError(str(e)) from None
+        return np.asarray(self._group(p, "place")["anchors"][:], np.float64).tolist()
+
+    # -- tracking ---------------------------------------------------------------------------
+    def track(self, pl: Placement) -> dict:
+        """Run the flow until `pose` with this placement (and the current anchors), in the
+        config's store: what `flow run` will reuse once the placement is saved."""
+        import dag
+
+        with self.lock:
+            anchors = None if self.anchors is None else [list(a) for a in self.anchors]
+        p = dag.plan(self._config_for(pl, anchors), until="pose", store=self.store)
+        t0 = time.perf_counter()
+        try:
+            self._run(p)
+        except dag.FlowError as e:
+            raise GuiError(str(e)) from None
+        g = self._group(p, "pose")
+        tr = {"placement": pl.as_dict(), "anchors": anchors,
+              "poses": np.asarray(g["poses"][:], np.float64),
+              "tracks": np.asarray(g["tracks"][:], np.float32),
+              "visible": np.asarray(g["visible"][:]).astype(bool)}
+        flag = np.asarray(g["flag"][:])
+        with self.lock:
+            self.tracked = tr
+            self.placement = pl
+        return {"frames": self.T, "flagged": int((flag != 0).sum()),
+                "median_reproj_px": g.attrs.get("median_reproj_px"),
+                "seconds": round(time.perf_counter() - t0, 2)}
+
+    # -- save -------------------------------------------------------------------------------
+    def save(self, pl: Placement) -> dict:
+        """Write `place: manual` with this placement (and edited anchors) into the config
+        file, keeping its other keys and comments; a sweep point's keys go under the sweep's
+        `points: {name: {...}}`."""
+        from ruamel.yaml import YAML
+        from ruamel.yaml.comments import CommentedSeq
+
+        def flow_list(v):
+            seq = CommentedSeq(v)
+            seq.fa.set_flow_style()
+            return seq
+
+        self._config_for(pl, self.anchors)          # validates before anything is written
+        yaml = YAML()
+        yaml.preserve_quotes = True
+        doc = yaml.load(self.config_path.read_text()) or {}
+        d = pl.as_dict()
+        d["center"], d["elbow"], d["hand"] = (flow_list([round(float(v), 2) for v in d[k]])
+                                              for k in ("center", "elbow", "hand"))
+        for k in ("width_px", "roll_deg", "pitch_deg", "scale"):
+            d[k] = round(float(d[k]), 4)
+        anchors = None if self.anchors is None else [
+            flow_list([round(float(x), 2), round(float(y), 2)]) for x, y in self.anchors]
+        if self.sweep:
+            pts = doc.setdefault("points", {})
+            sec = pts.setdefault(self.point, {})
+            sec["place.impl"] = "manual"
+            for k, v in d.items():
+                sec[f"place.{k}"] = v
+            sec["place.anchors"] = anchors
+        else:
+            sec = doc.get("place")
+            if sec is None:
+                doc["place"] = sec = {}
+            if sec.get("impl", "manual") != "manual":
+                from stages.geometry.place import ManualCfg
+
+                for k in list(sec):                   # keys the manual impl does not know
+                    if k != "impl" and k not in ManualCfg.model_fields:
+                        del sec[k]
+            sec["impl"] = "manual"
+            for k in ("depth",):
+                if k in sec:
+                    del sec[k]
+            for k, v in d.items():
+                sec[k] = v
+            if anchors is None:
+                if "anchors" in sec:
+                    del sec["anchors"]
+            else:
+                sec["anchors"] = anchors
+        tmp = self.config_path.with_name(f".{self.config_path.name}.partial")
+        with open(tmp, "w") as f:
+            yaml.dump(doc, f)
+        tmp.replace(self.config_path)
+        with self.lock:
+            self.placement = pl
+            self._values = self._read_values()
+        return {"saved": str(self.config_path), "placement": json.loads(json.dumps(d)),
+                "anchors": json.loads(json.dumps(anchors)), "point": self.point}
+
+
+# ------------------------------------------------------------------------------- the server
+def _jpeg(img: np.ndarray, quality: int = 88) -> bytes:
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR),
+                           [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise GuiError("could not encode the preview")
+    return buf.tobytes()
+
+
+def make_handler(session: Session, token: str):
+    class Handler(BaseHTTPRequestHandler):
+        server_version = "wristflow-gui"
+
+        def log_message(self, fmt, *args):          # quiet: the terminal shows the URL only
+            pass
+
+        def _authorised(self) -> bool:
+            q = parse_qs(urlparse(self.path).query)
+            given = self.headers.get("X-Flow-Token") or (q.get("token") or [""])[0]
+            return hmac.compare_digest(given.encode(), token.encode())
+
+        def _send(self, code: int, body: bytes, ctype: str, extra: dict | None = None):
+            self.send_response(code)
+            self.send_header("Content-Type", ctype)
+            self.send_header("Content-Length", str(len(body)))
+            self.send_header("Cache-Control", "no-store")
+            for k, v in (extra or {}).items():
+                self.send_header(k, v)
+            self.end_headers()
+            self.wfile.write(body)
+
+        def _json(self, code: int, obj) -> None:
+            self._send(code, json.dumps(obj).encode(), "application/json")
+
+        def _body(self) -> dict:
+            n = int(self.headers.get("Content-Length") or 0)
+            if n > 10_000_000:
+                raise GuiError("request too large")
+            try:
+                d = json.loads(self.rfile.read(n) or b"{}")
+            except json.JSONDecodeError as e:
+                raise GuiError(f"request body is not JSON ({e})") from None
+            if not isinstance(d, dict):
+                raise GuiError("request body must be a JSON object")
+            return d
+
+        def _dispatch(self, method: str) -> None:
+            if not self._authorised():
+                self._json(403, {"error": "missing or wrong token (open the URL flow gui "
+                                          "printed)"})
+                return
+            path = urlparse(self.path).path
+            try:
+                if method == "GET" and path in ("/", "/index.html"):
+                    self._send(200, PAGE.read_bytes(), "text/html; charset=utf-8")
+                elif method == "GET" and path == "/api/state":
+                    self._json(200, session.state())
+                elif method == "GET" and path == "/api/anchors":
+                    st = session.state()
+                    self._json(200, {"anchors": st["anchors"],
+                                     "anchors_source": st["anchors_source"]})
+                elif method == "POST" and path == "/api/preview":
+                    d = self._body()
+                    pl = Placement.from_dict(d.get("placement") or {}, session.T, session.W,
+                                             session.H)
+                    img, info = session.preview(pl, int(d.get("t", pl.frame)))
+                    self._send(200, _jpeg(img), "image/jpeg",
+                               {"X-Preview-Info": json.dumps(info)})
+                elif method == "POST" and path == "/api/anchors":
+                    self._json(200, session.edit_anchors(self._body()))
+                elif method == "POST" and path == "/api/track":
+                    d = self._body()
+                    pl = Placement.from_dict(d.get("placement") or {}, session.T, session.W,
+                                             session.H)
+                    self._json(200, session.track(pl))
+                elif method == "POST" and path == "/api/save":
+                    d = self._body()
+                    pl = Placement.from_dict(d.get("placement") or {}, session.T, session.W,
+                                             session.H)
+                    self._json(200, session.save(pl))
+                else:
+                    self._json(404, {"error": f"no such endpoint: {method} {path}"})
+            except ValueError as e:                 # GuiError, config and stage errors
+                self._json(400, {"error": str(e).splitlines()[0] if str(e) else repr(e)})
+            except Exception as e:                  # noqa: BLE001 - reported to the page
+                self._json(500, {"error": f"{type(e).__name__}: {e}"})
+
+        def do_GET(self):
+            self._dispatch("GET")
+
+        def do_POST(self):
+            self._dispatch("POST")
+
+    return Handler
+
+
+def serve(session: Session, *, port: int = 0, token: str | None = None):
+    """(server, url): a ThreadingHTTPServer on 127.0.0.1 (never another interface) at `port`
+    (0: a free one) requiring `token` (default: a random one). Call serve_forever()."""
+    token = token or secrets.token_urlsafe(24)
+    server = ThreadingHTTPServer(("127.0.0.1", port), make_handler(session, token))
+    server.daemon_threads = True
+    host, prt = server.server_address[:2]
+    return server, f"http://{host}:{prt}/?token={token}"
+
+
+# ------------------------------------------------------------------ the `flow gui` verb
+import click  # noqa: E402
+
+import dag  # noqa: E402
+from cli._app import SET_OPT, STORE_OPT, _user_errors, main  # noqa: E402
+
+
+@main.command("gui")
+@click.argument("config", type=click.Path(exists=True, dir_okay=False), required=False)
+@click.option("--point", default=None, help="For a sweep file: the point (run) to place, by "
+                                            "its name in `flow sweep`'s table.")
+@click.option("--port", type=click.IntRange(0, 65535), default=0, show_default=True,
+              help="Port on 127.0.0.1 (0: a free one). The server never listens elsewhere.")
+@SET_OPT
+@STORE_OPT
+@_user_errors
+def gui_command(config, point, port, overrides, store):
+    """Place the bracelet in the browser: click the wrist, drag toward the hand, fine-tune
+    position, rotation, scale and depth with live preview (with occlusion), edit the tracking
+    anchors, track, and save the placement into CONFIG (without one: a copy of the demo,
+    ./demo_placed.yaml). For a sweep file, --point names the run to place.
+
+    Serves a local page on 127.0.0.1 with a random token and prints its URL; it opens
+    nothing by itself. Ctrl-C stops it."""
+
+    if config:
+        path = Path(config)
+    else:                    # never edit the packaged demo: place a copy in the working folder
+        import shutil
+
+        path = Path("demo_placed.yaml")
+        if not path.exists():
+            shutil.copyfile(dag.default_config_path(), path)
+        click.echo(f"gui: no CONFIG given: placing the demo; saving writes {path}", err=True)
+    click.echo("gui: preparing the frames (runs decode, camera and splat if needed)…",
+               err=True)
+    try:
+        session = Session(path, list(overrides), store, point)
+    except ValueError as e:
+        raise dag.FlowError(f"gui: {e}") from None
+    try:
+        server, url = serve(session, port=port)
+    except OSError as e:
+        raise dag.FlowError(f"gui: cannot listen on 127.0.0.1:{port}: {e}") from None
+    click.echo(url)
+    click.echo("gui: open the URL above in a browser; Ctrl-C stops the server", err=True)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()

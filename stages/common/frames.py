@@ -1,0 +1,54 @@
+"""Small helpers shared by the per-frame stages."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def frame_dims(view) -> dict:
+    """prepare() result sizing T, H, W like a view's `frames` u8[T,H,W,3]."""
+    T, H, W, _ = view["frames"].shape
+    return {"dims": {"T": T, "H": H, "W": W}}
+
+
+def mask_box(mask: np.ndarray, margin: int = 0):
+    """(rows, cols) slices of the box around the True pixels of bool mask [H,W], grown by
+    `margin` px and clipped to the frame; None when the mask is empty."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return None
+    H, W = mask.shape[:2]
+    return (slice(max(0, ys.min() - margin), min(H, ys.max() + margin + 1)),
+            slice(max(0, xs.min() - margin), min(W, xs.max() + margin + 1)))
+
+
+def blend_u8(base: np.ndarray, weight: np.ndarray, rgb: np.ndarray) -> np.ndarray:
+    """u8[n,H,W,3] base frames with weight * rgb + (1 - weight) * base, in place of base.
+
+    base u8[n,H,W,3] sRGB; weight f[n,H,W] 0..1; rgb f[n,H,W,3] sRGB 0..1. Only the box where
+    weight > 0 is computed, so the other pixels keep their bytes exactly."""
+    for i in range(len(base)):
+        c = mask_box(weight[i] > 0)
+        if c is None:
+            continue
+        m = np.asarray(weight[i][c], np.float32)[..., None]
+        mix = m * np.asarray(rgb[i][c], np.float32) + (1.0 - m) * (base[i][c] / np.float32(255.0))
+        base[i][c] = np.clip(np.rint(mix * 255.0), 0, 255).astype(np.uint8)
+    return base
+
+
+def _f16(a):
+    """float16 copy, NaN -> 0. numpy's float16 cast is ~30x slower on values that become
+    float16 subnormals (tiny normal components, float noise in the residual): cast by torch
+    when a stage already imported it, else flush those values to 0 (an error < 6.1e-5)."""
+    import sys
+
+    import numpy as np
+
+    a = np.nan_to_num(np.asarray(a, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    if "torch" in sys.modules:
+        import torch
+
+        return torch.from_numpy(np.ascontiguousarray(a)).to(torch.float16).numpy()
+    # without torch: flush what would be a float16 subnormal (|x| < 6.1e-5) to 0 first
+    return np.where(np.abs(a) < 6.104e-05, np.float32(0), a).astype(np.float16)

@@ -1,0 +1,118 @@
+"""Realism enhancement with embedded defaults (paper Sec. 3.2.1): decompose -> normals ->
+regions -> relight -> shadow -> srgb (`flow run --until enhance` is `--until srgb`).
+
+Every step is physically based and needs no weights; relight, shadow and srgb are plug-in
+points where the learned networks of Sec. 3.2.2 will go. See stages/enhance/relight.py for the maths.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from dag import stage
+from stages.common.colour import LUMA
+from stages.common.frames import _f16
+from stages.common.frames import frame_dims as _dims
+
+
+def illuminant(img_lin: np.ndarray, p: float = 6.0, weight=None) -> np.ndarray:
+    """f32[3] illuminant colour (luminance 1) by shades of grey (Minkowski p-norm per channel)."""
+    x = img_lin.reshape(-1, 3).astype(np.float64)
+    w = None if weight is None else np.asarray(weight, np.float64).reshape(-1)
+    e = (np.average(x ** p, axis=0, weights=w) + 1e-12) ** (1.0 / p)
+    return (e / max(float(e @ LUMA), 1e-9)).astype(np.float32)
+
+
+# ----------------------------------------------------------------------------- decomposition
+def decompose(img_lin: np.ndarray, *, radii=(4, 16, 48), eps: float = 0.02,
+              albedo_max: float = 1.0, floor: float = 1e-4):
+    """(albedo, shading, residual) f32[H,W,3] with img_lin = albedo * shading + residual exactly.
+
+    Shading: the log-luminance smoothed by guided filters at several radii (radii >= 12 px at
+    half resolution; edge-aware, so a
+    shadow edge or the arm's silhouette stays in the shading while texture goes to the albedo),
+    averaged in the log domain, times the frame's illuminant colour. Albedo: the
+    chromaticity-preserving quotient img / shading, capped at `albedo_max` (a diffuse surface
+    reflects at most what it receives). Residual: what the diffuse model can't explain (the
+    part above the cap: highlights), >= 0. Exact recombination: residual is defined as
+    img - albedo * shading, computed in float32.
+    """
+    import cv2
+
+    img = img_lin.astype(np.float32)
+    lum = np.maximum(img @ LUMA, floor).astype(np.float32)
+    log_l = np.log(lum)
+    acc = np.zeros_like(log_l)
+    H, W = log_l.shape
+    half = None
+    for r in radii:
+        if r >= 12 and min(H, W) >= 64:  # wide radii: at half resolution (smooth result anyway)
+            if half is None:
+                half = cv2.resize(log_l, (W // 2, H // 2), interpolation=cv2.INTER_AREA)
+            sm = cv2.ximgproc.guidedFilter(half, half, max(1, int(r) // 2), float(eps))
+            acc += cv2.resize(sm, (W, H), interpolation=cv2.INTER_LINEAR)
+        else:
+            acc += cv2.ximgproc.guidedFilter(log_l, log_l, int(r), float(eps))
+    grey = np.exp(acc / len(radii)).astype(np.float32)
+    shading = grey[..., None] * illuminant(img)[None, None, :]
+    albedo = np.clip(img / np.maximum(shading, floor), 0.0, albedo_max).astype(np.float32)
+    residual = (img - albedo * shading).astype(np.float32)
+    return albedo, shading.astype(np.float32), residual
+
+
+# ----------------------------------------------------------------------------- decompose
+class RetinexCfg(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    radii: list[int] = Field([4, 16, 48], min_length=1, description="guided-filter radii, px")
+    eps: float = Field(0.02, gt=0, description="guided-filter edge threshold (log luminance^2)")
+    albedo_max: float = Field(1.0, gt=0, description="albedo cap; the excess is residual")
+
+
+INTRINSICS = {"albedo": "f16[T,H,W,3] linear reflectance",
+              "shading": "f16[T,H,W,3] linear RGB shading",
+              "residual": "f16[T,H,W,3] linear non-Lambertian residual"}
+
+
+@stage("decompose", impl="retinex", config=RetinexCfg, outputs=INTRINSICS, per_frame=True,
+       inputs={"preview": "preview"}, prepare=lambda c, preview: _dims(preview), default=True,
+       version=1)
+def decompose_retinex(preview, *, cfg: RetinexCfg, t: slice) -> dict:
+    """I_lin = A * S + R: edge-aware multi-scale shading of log luminance (no weights)."""
+    import numpy as np
+
+    from stages.common.colour import to_linear
+
+    out = {k: [] for k in INTRINSICS}
+    for f in preview["frames"][t]:
+        a, s, r = decompose(to_linear(f), radii=tuple(cfg.radii), eps=cfg.eps,
+                            albedo_max=cfg.albedo_max)
+        out["albedo"].append(a)
+        out["shading"].append(s)
+        out["residual"].append(r)
+    return {k: _f16(np.stack(v)) for k, v in out.items()}
+
+
+def _intrinsic_missing() -> str | None:
+    import importlib.util
+
+    if importlib.util.find_spec("intrinsic") is None:
+        return ("Careaga & Aksoy's `intrinsic` package is not installed "
+                "(pip install git+https://github.com/compphoto/Intrinsic, weights in a local folder)")
+    return None
+
+
+class IntrinsicCfg(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    weights: str = Field(..., description="local folder or file with the model weights")
+    device: str = "cpu"
+
+
+@stage("decompose", impl="intrinsic", config=IntrinsicCfg, outputs=INTRINSICS, per_frame=True,
+       inputs={"preview": "preview"}, prepare=lambda c, preview: _dims(preview),
+       external=lambda c: {"weights": c.weights}, nokey=("device",),
+       available=_intrinsic_missing, version=1)
+def decompose_intrinsic(preview, *, cfg: IntrinsicCfg, t: slice) -> dict:
+    """Careaga & Aksoy's learned intrinsic decomposition (needs the package and local weights)."""
+    raise ValueError("decompose.intrinsic: the adapter for the `intrinsic` package is not "
+                     "written yet; use decompose.impl=retinex")

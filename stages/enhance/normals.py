@@ -1,0 +1,75 @@
+"""normals: see the functions below."""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from dag import stage
+from stages.common.frames import _f16
+from stages.common.frames import frame_dims as _dims
+
+
+def normals_from_depth(D: np.ndarray, K: np.ndarray, *, smooth: float = 1.0,
+                       edge_ratio: float = 1.05, resolution: float = 0.5) -> np.ndarray:
+    """f32[n,H,W,3] unit camera-frame normals facing the camera (0 = unknown) of z-depth maps
+    f[n,H,W] (kornia.geometry.depth.depth_to_normals at `resolution`, after a Gaussian blur of
+    `smooth` px; none across depth edges, where neighbouring depths differ by `edge_ratio`)."""
+    import cv2
+    import torch
+    from kornia.geometry.depth import depth_to_normals
+
+    D = np.asarray(D, np.float32)
+    bad = ~np.isfinite(D) | (D <= 0)
+    D = np.where(bad, 0.0, D)
+    k = np.ones((2 * int(np.ceil(2 * smooth)) + 3,) * 2, np.uint8)
+    for i in range(len(D)):  # depth edges (e.g. the arm against the far plane): no normal
+        hi, lo = cv2.dilate(D[i], k), cv2.erode(D[i], k)
+        bad[i] |= hi > edge_ratio * np.maximum(lo, 1e-6)
+    if smooth > 0:
+        D = np.stack([cv2.GaussianBlur(d, (0, 0), smooth) for d in D])
+    K = np.asarray(K, np.float64)
+    n_, H, W = D.shape
+    f = resolution
+    h, w = max(2, int(round(H * f))), max(2, int(round(W * f)))
+    Ds = np.stack([cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST) for d in D])
+    sx, sy = w / W, h / H                       # K at the lower resolution (pixel centres)
+    Ks = K.copy()
+    Ks[0] *= sx
+    Ks[1] *= sy
+    Ks[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+    Ks[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    Kt = torch.as_tensor(Ks, dtype=torch.float32)[None].expand(n_, 3, 3)
+    with torch.no_grad():
+        ns = depth_to_normals(torch.from_numpy(Ds)[:, None], Kt).permute(0, 2, 3, 1).numpy()
+    n = np.stack([cv2.resize(x, (W, H), interpolation=cv2.INTER_LINEAR) for x in ns])
+    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-9)
+    flip = n[..., 2] > 0                      # face the camera (z toward it is negative)
+    n[flip] *= -1
+    n[bad] = 0
+    return n.astype(np.float32)
+
+
+# ----------------------------------------------------------------------------- normals
+class DepthNormalsCfg(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    smooth: float = Field(1.0, ge=0, description="Gaussian blur of the depth before, px")
+    edge_ratio: float = Field(1.05, gt=1, description="a depth jump of this ratio is an edge")
+    resolution: float = Field(0.5, gt=0.1, le=1, description="normals computed at this scale "
+                                                            "and upsampled (they are smooth)")
+
+
+@stage("normals", impl="depth", config=DepthNormalsCfg, per_frame=True,
+       outputs={"normals": "f16[T,H,W,3] unit camera-frame, facing the camera (0 = unknown)"},
+       inputs={"depth": "depth", "camera": "camera"}, prepare=lambda c, depth, camera: _dims(camera),
+       default=True, version=1)
+def normals_depth(depth, camera, *, cfg: DepthNormalsCfg, t: slice) -> dict:
+    """Scene normals from the depth stage (kornia.geometry.depth.depth_to_normals)."""
+    import numpy as np
+
+    pass
+
+    n = normals_from_depth(np.asarray(depth["depth"][t], np.float32),
+                           np.asarray(camera["K"][:], np.float64), smooth=cfg.smooth,
+                           edge_ratio=cfg.edge_ratio, resolution=cfg.resolution)
+    return {"normals": _f16(n)}

@@ -1,0 +1,51 @@
+"""regions: see the functions below."""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from dag import stage
+from stages.common.frames import _f16
+from stages.common.frames import frame_dims as _dims
+
+
+def region_masks(M: np.ndarray, expand: float, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """(M_bg u8[H,W], M_surr f[H,W]) of a bracelet mask M f[H,W] (paper Sec. 3.2.1): the
+    background outside the box of M > 0.01 scaled by `expand` about its centre plus `margin`
+    px, and the surround between it and M."""
+    H, W = M.shape
+    bg = np.ones((H, W), np.uint8)
+    ys, xs = np.nonzero(M > 0.01)
+    if len(xs):
+        cx, cy = (xs.min() + xs.max()) / 2, (ys.min() + ys.max()) / 2
+        hw = (xs.max() - xs.min() + 1) / 2 * expand + margin
+        hh = (ys.max() - ys.min() + 1) / 2 * expand + margin
+        x0, x1 = int(max(0, np.floor(cx - hw))), int(min(W, np.ceil(cx + hw) + 1))
+        y0, y1 = int(max(0, np.floor(cy - hh))), int(min(H, np.ceil(cy + hh) + 1))
+        bg[y0:y1, x0:x1] = 0
+    return bg, np.clip(1.0 - bg - M, 0.0, 1.0)
+
+
+# ----------------------------------------------------------------------------- regions
+class RegionsCfg(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    expand: float = Field(1.6, ge=1, description="bounding-box scale about its centre")
+    margin: int = Field(12, ge=0, description="px added around the scaled box")
+
+
+@stage("regions", impl="box", config=RegionsCfg, per_frame=True,
+       outputs={"bracelet": "f16[T,H,W] mask M", "surround": "f16[T,H,W] mask M_surr = 1 - M_bg - M",
+                "background": "u8[T,H,W] mask M_bg, outside the expanded box"},
+       inputs={"occlude": "occlude", "camera": "camera"},
+       prepare=lambda c, occlude, camera: _dims(camera), default=True, version=1)
+def regions(occlude, camera, *, cfg: RegionsCfg, t: slice) -> dict:
+    """The paper's three regions: bracelet M, background M_bg, surrounding M_surr."""
+    import numpy as np
+
+    pass
+
+    M = np.asarray(occlude["mask"][t], np.float32)
+    bg, surr = (np.stack(a) for a in zip(*(region_masks(m, cfg.expand, cfg.margin)
+                                            for m in M)))
+    return {"bracelet": _f16(M), "surround": _f16(surr), "background": bg}

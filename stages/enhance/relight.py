@@ -1,0 +1,188 @@
+"""Shading-driven realism enhancement without weights (paper Sec. 3.2.1): intrinsic
+decomposition, SH lighting fit and relighting, shadows, and the sRGB recombination.
+
+Colour spaces are named in every variable: `*_srgb` display values 0..1, `*_lin` linear RGB
+(the paper's gamma 2.2, not the piecewise sRGB curve). Shading is RGB: a grey shading times the
+frame's illuminant colour, so the light's colour lives in S and not in the albedo.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from dag import stage
+from stages.common.colour import LUMA
+from stages.common.frames import _f16
+from stages.common.frames import frame_dims as _dims
+
+SH_K = 9  # order-2 SH: 9 coefficients
+
+
+# ----------------------------------------------------------------------------- SH lighting
+def sh9(n: np.ndarray) -> np.ndarray:
+    """f64[M,9] real SH basis (orders 0-2, the standard constants) of unit normals n f[M,3]."""
+    x, y, z = (np.asarray(n, np.float64)[:, i] for i in range(3))
+    return np.stack([np.full_like(x, 0.282095), 0.488603 * y, 0.488603 * z, 0.488603 * x,
+                     1.092548 * x * y, 1.092548 * y * z, 0.315392 * (3 * z * z - 1),
+                     1.092548 * x * z, 0.546274 * (x * x - y * y)], axis=1)
+
+
+def fit_sh(normals: np.ndarray, shading: np.ndarray, weights=None, *, ridge: float = 1e-3,
+           iters: int = 5, huber: float = 1.345) -> np.ndarray:
+    """f64[9,C] SH irradiance coefficients with shading ~ sh9(normals) @ coef (robust LS).
+
+    normals f[M,3] unit; shading f[M,C]; weights f[M] >= 0. IRLS with Huber weights on the
+    residual scaled by its MAD; a ridge term (stronger on order 2) keeps directions the scene
+    never shows (normals facing away from the camera) from blowing up.
+    """
+    B = sh9(normals)
+    y = np.asarray(shading, np.float64).reshape(len(B), -1)
+    w0 = np.ones(len(B)) if weights is None else np.asarray(weights, np.float64)
+    reg = ridge * np.diag([0.0, 1.0, 1.0, 1.0, 4.0, 4.0, 4.0, 4.0, 4.0]) * max(w0.sum(), 1.0)
+    w = w0.copy()
+    coef = np.zeros((SH_K, y.shape[1]))
+    for _ in range(iters):
+        Bw = B * w[:, None]
+        coef = np.linalg.solve(B.T @ Bw + reg, Bw.T @ y)
+        r = np.linalg.norm(y - B @ coef, axis=1)
+        s = 1.4826 * np.median(r[w0 > 0]) + 1e-9
+        u = r / (huber * s)
+        w = w0 * np.where(u <= 1.0, 1.0, 1.0 / np.maximum(u, 1e-9))
+    return coef
+
+
+def eval_sh(coef: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """f64[M,C] irradiance of unit normals under SH coefficients coef f[9,C]."""
+    return sh9(normals) @ coef
+
+
+def _fibonacci(n: int = 4000) -> np.ndarray:
+    i = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * i / n
+    r = np.sqrt(1.0 - z * z)
+    phi = i * math.pi * (3.0 - math.sqrt(5.0))
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], 1)
+
+
+def dominant_direction(coef: np.ndarray) -> np.ndarray:
+    """f64[3] unit direction toward the light: where the fitted irradiance (luminance) peaks
+    on the sphere, refined as the irradiance-weighted mean of the directions near the peak.
+    (The order-1 band alone is biased when the normals cover only the visible hemisphere.)"""
+    c = coef @ LUMA.astype(np.float64) if coef.ndim == 2 and coef.shape[1] == 3 else coef.ravel()
+    dirs = _fibonacci()
+    e = sh9(dirs) @ c
+    if not np.isfinite(e).all() or np.ptp(e) < 1e-12:
+        return np.array([0.0, 0.0, -1.0])
+    top = dirs[np.argmax(e)]
+    near = dirs @ top > math.cos(math.radians(15.0))
+    w = e[near] - e[near].min() + 1e-12
+    d = (dirs[near] * w[:, None]).sum(0)
+    return d / np.linalg.norm(d)
+
+
+def relight(shading: np.ndarray, scene_normals: np.ndarray, bracelet_normals: np.ndarray,
+            mask: np.ndarray, context: np.ndarray, *, beta: float = 0.3,
+            near_px: float = 60.0, step: int = 3):
+    """(shading with the bracelet relit f32[H,W,3], coef f64[9,3], light direction f64[3]).
+
+    The SH fit uses the `context` pixels (bool[H,W]: outside the bracelet, on the same surface
+    as the wrist) with valid scene normals, subsampled every `step` px and weighted toward the
+    bracelet (exp(-distance / near_px): the skin around the wrist sees the same light; surfaces
+    of another albedo would read as light from their normal's direction). Inside the bracelet mask M the shading becomes
+    M * ((1 - beta) * E(n_bracelet) + beta * S) + (1 - M) * S: E is the fitted irradiance at the
+    bracelet's normals, beta keeps the original (rendered) shading's material detail.
+    """
+    import cv2
+
+    H, W = mask.shape
+    bg = context.astype(bool)
+    nn = np.linalg.norm(scene_normals, axis=-1)
+    sel = bg & (nn > 0.5)
+    grid = np.zeros((H, W), bool)
+    grid[::step, ::step] = True
+    sel &= grid
+    inside = (mask > 0.01).astype(np.uint8)
+    if inside.any():
+        dist = cv2.distanceTransform(1 - inside, cv2.DIST_L2, 5)
+        wmap = np.exp(-dist / near_px)
+    else:
+        wmap = np.ones((H, W), np.float32)
+    if sel.sum() < 20:
+        return shading.astype(np.float32), np.zeros((SH_K, 3)), np.array([0.0, 0.0, -1.0])
+    n = scene_normals[sel] / nn[sel][:, None]
+    coef = fit_sh(n, shading[sel], wmap[sel])
+    out = shading.astype(np.float32).copy()
+    m = mask > 0
+    bn = bracelet_normals[m].astype(np.float64)
+    bnn = np.linalg.norm(bn, axis=1, keepdims=True)
+    ok = bnn[:, 0] > 0.5
+    E = np.zeros((len(bn), 3))
+    E[ok] = np.maximum(eval_sh(coef, bn[ok] / bnn[ok]), 0.0)
+    E[~ok] = shading[m][~ok]
+    Mv = mask[m][:, None].astype(np.float64)
+    S0 = shading[m].astype(np.float64)
+    out[m] = (Mv * ((1.0 - beta) * E + beta * S0) + (1.0 - Mv) * S0).astype(np.float32)
+    return out, coef, dominant_direction(coef)
+
+
+RELIGHT_OUT = {"shading": "f16[T,H,W,3] linear, bracelet relit",
+               "sh": "f32[T,9,3] order-2 SH irradiance (camera frame)",
+               "light_dir": "f32[T,3] unit camera-frame, toward the dominant light"}
+
+
+# ----------------------------------------------------------------------------- relight
+class RelightCfg(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    beta: float = Field(0.3, ge=0, le=1, description="share of the rendered shading kept "
+                                                     "(material detail)")
+    near_px: float = Field(60.0, gt=0, description="fit weight falls off with distance, px")
+    step: int = Field(3, ge=1, description="fit on every n-th pixel")
+
+
+@stage("relight", impl="physical", config=RelightCfg, per_frame=True,
+       outputs=RELIGHT_OUT,
+       inputs={"decompose": "decompose", "normals": "normals", "render": "render",
+               "regions": "regions", "pose": "pose", "place": "place", "camera": "camera"},
+       prepare=lambda c, decompose, normals, render, regions, pose, place, camera: _dims(camera),
+       default=True, version=1)
+def relight_physical(decompose, normals, render, regions, pose, place, camera, *,
+                     cfg: RelightCfg, t: slice) -> dict:
+    """SH irradiance fitted to the shading of the forearm around the bracelet (outside M, where
+    the forearm proxy projects: one surface, one albedo; weighted toward the bracelet),
+    evaluated at the bracelet's normals."""
+    import numpy as np
+
+    shading, sh, ld = relight_frames(
+        np.asarray(decompose["shading"][t], np.float32),
+        np.asarray(normals["normals"][t], np.float32),
+        np.asarray(render["normals"][t], np.float32),
+        np.asarray(regions["bracelet"][t], np.float32),
+        np.asarray(camera["K"][:], np.float64), pose["poses"][t], place.attrs["proxy"], cfg)
+    return {"shading": _f16(shading), "sh": sh, "light_dir": ld}
+
+
+def relight_frames(S, Ns, Nb, M, K, poses, proxy: dict, cfg: RelightCfg):
+    """(shading f32[n,H,W,3], sh f32[n,9,3], light_dir f32[n,3]): the physical relight of n
+    frames of shading S, scene normals Ns, bracelet normals Nb and bracelet mask M at poses
+    [n,4,4] with the place stage's forearm proxy (also the light the `diffusion` relight hands
+    to the shadow stage)."""
+    import numpy as np
+
+    from stages.geometry._depth import cylinder_depth
+    pass
+
+    H, W = M.shape[1:]
+    out, sh, ld = [], [], []
+    for i in range(len(S)):
+        arm = np.isfinite(cylinder_depth(K, poses[i], proxy["radius"], tuple(proxy["z_range"]),
+                                         H, W, far=np.inf))
+        ctx = arm & (M[i] <= 0.01)
+        s, c, d = relight(S[i], Ns[i], Nb[i], M[i], ctx, beta=cfg.beta, near_px=cfg.near_px,
+                          step=cfg.step)
+        out.append(s)
+        sh.append(c)
+        ld.append(d)
+    return np.stack(out), np.stack(sh).astype(np.float32), np.stack(ld).astype(np.float32)

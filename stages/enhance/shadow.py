@@ -1,0 +1,171 @@
+"""shadow: see the functions below."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from dag import stage
+from stages.common.frames import _f16
+from stages.common.frames import frame_dims as _dims
+
+
+# ----------------------------------------------------------------------------- shadows
+def _light_basis(l: np.ndarray):
+    l = np.asarray(l, np.float64) / max(np.linalg.norm(l), 1e-12)
+    a = np.array([1.0, 0.0, 0.0]) if abs(l[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(l, a)
+    e1 /= np.linalg.norm(e1)
+    return l, e1, np.cross(l, e1)
+
+
+def shadow_visibility(points: np.ndarray, caster: np.ndarray, caster_r: np.ndarray,
+                      light_dir: np.ndarray, *, cell: float = 5e-4, bias: float = 1e-3,
+                      soft: int = 2) -> np.ndarray:
+    """f32[M] fraction of light reaching scene points f[M,3] (camera frame, m) past the
+    caster (the bracelet's Gaussian centres f[N,3] with footprint radii f[N], m).
+
+    A shadow map: the caster is splatted into a grid perpendicular to the light (cell m),
+    keeping per cell the largest coordinate along the light (the caster point closest to it);
+    a point is in shadow where that is more than `bias` above its own. Percentage-closer
+    filtering over (2 soft + 1)^2 cells softens the edge.
+    """
+    l, e1, e2 = _light_basis(light_dir)
+    M = len(points)
+    if M == 0 or len(caster) == 0:
+        return np.ones(M, np.float32)
+    cu, cv, cd = caster @ e1, caster @ e2, caster @ l
+    pad = float(np.max(caster_r)) + (soft + 2) * cell
+    u0, v0 = cu.min() - pad, cv.min() - pad
+    nu = int(math.ceil((cu.max() + pad - u0) / cell)) + 1
+    nv = int(math.ceil((cv.max() + pad - v0) / cell)) + 1
+    depth = np.full((nv, nu), -np.inf)
+    iu, iv = np.floor((cu - u0) / cell).astype(int), np.floor((cv - v0) / cell).astype(int)
+    rc = np.ceil(caster_r / cell).astype(int)
+    for r in np.unique(rc):
+        sel = rc == r
+        for dy in range(-r, r + 1):
+            for dx in range(-r, r + 1):
+                if dx * dx + dy * dy > r * r:
+                    continue
+                np.maximum.at(depth, (np.clip(iv[sel] + dy, 0, nv - 1),
+                                      np.clip(iu[sel] + dx, 0, nu - 1)), cd[sel])
+    pu = np.floor((points @ e1 - u0) / cell).astype(int)
+    pv = np.floor((points @ e2 - v0) / cell).astype(int)
+    pd = points @ l
+    inside = (pu >= -soft) & (pu < nu + soft) & (pv >= -soft) & (pv < nv + soft)
+    vis = np.ones(M, np.float64)
+    if inside.any():
+        acc = np.zeros(int(inside.sum()))
+        pi, pj, pdd = pv[inside], pu[inside], pd[inside]
+        for dy in range(-soft, soft + 1):
+            for dx in range(-soft, soft + 1):
+                yy, xx = pi + dy, pj + dx
+                ok = (yy >= 0) & (yy < nv) & (xx >= 0) & (xx < nu)
+                hit = np.zeros(len(pi), bool)
+                hit[ok] = depth[yy[ok], xx[ok]] > pdd[ok] + bias
+                acc += hit
+        vis[inside] = 1.0 - acc / (2 * soft + 1) ** 2
+    return vis.astype(np.float32)
+
+
+def contact_occlusion(points: np.ndarray, caster: np.ndarray, *, sigma: float = 0.003,
+                      strength: float = 0.5) -> np.ndarray:
+    """f32[M] ambient-occlusion factor (1 = open) darkening scene points within a few sigma (m)
+    of the caster: 1 - strength * exp(-(d / sigma)^2), d the distance to the nearest centre."""
+    from scipy.spatial import cKDTree
+
+    if len(points) == 0 or len(caster) == 0:
+        return np.ones(len(points), np.float32)
+    d, _ = cKDTree(caster).query(points, k=1, distance_upper_bound=6 * sigma)
+    d = np.where(np.isfinite(d), d, np.inf)
+    return (1.0 - strength * np.exp(-(d / sigma) ** 2)).astype(np.float32)
+
+
+def apply_shadow(shading: np.ndarray, surround: np.ndarray, visibility: np.ndarray,
+                 ao: np.ndarray, direct: np.ndarray) -> np.ndarray:
+    """S_enhanced f32[H,W,3]: inside the surrounding region (weight `surround` 0..1) the shading
+    loses the direct share `direct` f[H,W] (0..1) of its light where the bracelet blocks it
+    (1 - visibility) and is multiplied by the contact occlusion `ao`; elsewhere unchanged."""
+    f = (1.0 - direct * (1.0 - visibility)) * ao
+    f = 1.0 - surround * (1.0 - f)
+    return (shading * f[..., None]).astype(np.float32)
+
+
+SHADOW_OUT = {"shading": "f16[T,H,W,3] linear S_enhanced",
+              "visibility": "f16[T,H,W] mask: light reaching the scene past the bracelet"}
+
+
+# ----------------------------------------------------------------------------- shadow
+class ShadowCfg(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    cell: float = Field(5e-4, gt=0, description="shadow-map cell, m")
+    bias: float = Field(1e-3, ge=0, description="shadow-map depth bias, m")
+    soft: int = Field(2, ge=0, le=8, description="PCF radius, cells")
+    contact_sigma: float = Field(0.003, gt=0, description="contact-shadow falloff, m")
+    contact_strength: float = Field(0.4, ge=0, le=1)
+    max_direct: float = Field(0.9, ge=0, le=1, description="most of the light a shadow removes")
+
+
+@stage("shadow", impl="physical", config=ShadowCfg, per_frame=True,
+       outputs=SHADOW_OUT,
+       inputs={"relight": "relight", "regions": "regions", "depth": "depth",
+               "normals": "normals", "occlude": "occlude", "pose": "pose", "splat": "splat",
+               "place": "place", "camera": "camera"},
+       prepare=lambda c, relight, regions, depth, normals, occlude, pose, splat, place, camera:
+           _dims(camera), default=True, version=1)
+def shadow_physical(relight, regions, depth, normals, occlude, pose, splat, place, camera, *,
+                    cfg: ShadowCfg, t: slice) -> dict:
+    """A shadow map of the bracelet toward the fitted light, plus contact occlusion; only the
+    surrounding region is darkened."""
+    import numpy as np
+
+    from stages.enhance.relight import eval_sh
+    from stages.splat.gaussians import from_view
+
+    K = np.asarray(camera["K"][:], np.float64)
+    g = from_view(splat)
+    sc = float(place.attrs.get("scale", 1.0))
+    keep = 1.0 / (1.0 + np.exp(-g.opacity_logit)) > 0.3
+    means = g.means[keep].astype(np.float64) * sc
+    radii = 2.0 * np.exp(g.log_scales[keep].astype(np.float64)).max(1) * sc
+    S = np.asarray(relight["shading"][t], np.float32)
+    SH = np.asarray(relight["sh"][t], np.float64)
+    L = np.asarray(relight["light_dir"][t], np.float64)
+    SURR = np.asarray(regions["surround"][t], np.float32)
+    D = np.asarray(depth["depth"][t], np.float32)
+    N = np.asarray(normals["normals"][t], np.float32)
+    scale = np.asarray(occlude["scale"][t], np.float64)
+    poses = pose["poses"][t]
+    n, H, W = SURR.shape
+    out, vis = np.empty_like(S), np.ones((n, H, W), np.float32)
+    for i in range(n):
+        region = (SURR[i] > 0) & np.isfinite(D[i]) & (D[i] > 0)
+        if not region.any() or not np.isfinite(L[i]).all():
+            out[i] = S[i]
+            continue
+        ys, xs = np.nonzero(region)
+        s_t = scale[i] if np.isfinite(scale[i]) else 1.0
+        z = s_t * D[i][ys, xs].astype(np.float64)
+        pts = np.stack([(xs - K[0, 2]) / K[0, 0] * z, (ys - K[1, 2]) / K[1, 1] * z, z], 1)
+        P = poses[i]
+        caster = means @ P[:3, :3].T + P[:3, 3]
+        v = shadow_visibility(pts, caster, radii, L[i], cell=cfg.cell, bias=cfg.bias,
+                              soft=cfg.soft)
+        ao = contact_occlusion(pts, caster, sigma=cfg.contact_sigma,
+                               strength=cfg.contact_strength)
+        nrm = N[i][ys, xs].astype(np.float64)
+        nn = np.linalg.norm(nrm, axis=1, keepdims=True)
+        nrm = np.where(nn > 0.5, nrm / np.maximum(nn, 1e-9), -L[i][None])
+        lum = np.array([0.2126, 0.7152, 0.0722])
+        e = np.maximum(eval_sh(SH[i], nrm) @ lum, 1e-6)
+        e_amb = max(float((eval_sh(SH[i], -L[i][None]) @ lum)[0]), 0.0)
+        direct = np.clip(1.0 - e_amb / e, 0.0, cfg.max_direct)
+        vmap, amap, dmap = (np.ones((H, W), np.float32), np.ones((H, W), np.float32),
+                            np.zeros((H, W), np.float32))
+        vmap[ys, xs], amap[ys, xs], dmap[ys, xs] = v, ao, direct
+        out[i] = apply_shadow(S[i], SURR[i], vmap, amap, dmap)
+        vis[i] = vmap
+    return {"shading": _f16(out), "visibility": _f16(vis)}

@@ -1,0 +1,73 @@
+"""Video metrics: the warping error of Lai et al. 2018 and PSNR/SSIM over a region."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def warping_error(frames, source, region=None, *, occ_px: float = 1.0) -> np.ndarray:
+    """f64[T-1] per frame pair: mean squared difference (sRGB 0..1) between frame t+1 and frame
+    t warped to it with the source video's optical flow (DIS), over the pixels of `region`
+    (bool[T,H,W], e.g. the bracelet's region; default all) that are not occluded: the flow
+    t+1 -> t and back must agree within `occ_px`."""
+    return warping_errors({"v": frames}, source, region, occ_px=occ_px)["v"]
+
+
+def warping_errors(videos: dict, source, region=None, *, occ_px: float = 1.0,
+                   margin: int = 32) -> dict:
+    """`warping_error` of several videos against one source: {name: f64[T-1]}. The flow is
+    computed once per frame pair, on the box around the region of both frames plus `margin`
+    px (the flow outside it never enters the score)."""
+    import cv2
+
+    from stages.common.frames import mask_box
+    from stages.temporal._smooth import warp
+
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    H, W = np.asarray(source[0]).shape[:2]
+    out = {k: [] for k in videos}
+    for t in range(len(source) - 1):
+        if region is not None:
+            r = np.asarray(region[t + 1], bool)
+            if not r.any():
+                for k in videos:
+                    out[k].append(np.nan)
+                continue
+            c = mask_box(r | np.asarray(region[t], bool), margin)
+        else:
+            c = (slice(0, H), slice(0, W))
+        g0 = cv2.cvtColor(np.ascontiguousarray(np.asarray(source[t])[c]), cv2.COLOR_RGB2GRAY)
+        g1 = cv2.cvtColor(np.ascontiguousarray(np.asarray(source[t + 1])[c]),
+                          cv2.COLOR_RGB2GRAY)
+        back = dis.calc(g1, g0, None)                    # pixel of t+1 -> where it is in t
+        fwd = dis.calc(g0, g1, None)
+        round_trip = back + warp(fwd, back)
+        ok = np.linalg.norm(round_trip, axis=-1) < occ_px
+        if region is not None:
+            ok &= r[c]
+        for k, v in videos.items():
+            if not ok.any():
+                out[k].append(np.nan)
+                continue
+            f0 = np.asarray(v[t], np.float32)[c] / 255.0
+            f1 = np.asarray(v[t + 1], np.float32)[c] / 255.0
+            d = f1 - warp(np.ascontiguousarray(f0), back)
+            out[k].append(float((d[ok] ** 2).sum(-1).mean()))
+    return {k: np.array(v) for k, v in out.items()}
+
+
+def region_scores(a, b, region) -> tuple[float, float]:
+    """(PSNR dB, SSIM) of two u8 frames over a region's pixels (SSIM map cropped to its box)."""
+    from skimage.metrics import structural_similarity
+
+    ys, xs = np.nonzero(region)
+    if len(xs) == 0:
+        return float("nan"), float("nan")
+    c = (slice(ys.min(), ys.max() + 1), slice(xs.min(), xs.max() + 1))
+    m = region[c]
+    d = a[c].astype(np.float64) - b[c].astype(np.float64)
+    psnr = 10 * np.log10(255.0 ** 2 / max(float(np.mean(d[m] ** 2)), 1e-12))
+    if min(m.shape) < 7:
+        return psnr, float("nan")
+    _, smap = structural_similarity(a[c], b[c], channel_axis=2, full=True, data_range=255)
+    return psnr, float(smap[m].mean())

@@ -1,0 +1,183 @@
+"""Metrics of a run (whole clip): warping error (Lai et al. 2018) of the preview, enhanced and
+final videos in the bracelet's region, frame-to-frame consistency, the bracelet's fidelity to
+its plain render; on the demo also pose error and PSNR/SSIM against the oracle. Written as
+metrics.json (and per-frame arrays)."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from dag import stage
+
+
+class MetricsCfg(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    truth: bool = Field(False, description="the demo scene: also pose error against its truth")
+    oracle: bool = Field(False, description="the demo scene: also PSNR/SSIM against the oracle "
+                                            "(renders it)")
+    clip: str | None = Field(None, description="local CLIP model folder (transformers, or "
+                                               "open_clip where it imports) for the CLIP "
+                                               "temporal consistency and CLIP score")
+    clip_reference: str | None = Field(None, description="reference image of the bracelet for "
+                                                         "the CLIP score (default: its plain "
+                                                         "render at the placement frame)")
+    clip_device: str = Field("cpu", description="torch device of the CLIP model")
+    output: str | None = Field("out/metrics.json", description="where metrics.json is copied")
+
+
+def _inputs(c: MetricsCfg) -> dict:
+    d = {"camera": "camera", "preview": "preview", "srgb": "srgb", "blend": "blend",
+         "regions": "regions"}
+    if c.truth or c.oracle:
+        d.update({"scene": "scene", "pose": "pose", "decode": "decode", "occlude": "occlude",
+                  "splat": "splat"})
+    if c.oracle:
+        d["oracle"] = "oracle"
+    if c.clip is not None and c.clip_reference is None:
+        d.update({"render": "render", "place": "place"})
+    return d
+
+
+def _external(c: MetricsCfg) -> dict:
+    return {k: v for k, v in (("clip", c.clip), ("clip_reference", c.clip_reference))
+            if v is not None}
+
+
+def _mean(x):
+    import numpy as np
+
+    x = np.asarray(x, np.float64)
+    return float(np.nanmean(x)) if np.isfinite(x).any() else None
+
+
+@stage("metrics", impl="default", config=MetricsCfg, inputs=_inputs,
+       outputs={"warp_preview": "f64[S] warping error in M per frame pair",
+                "warp_enhanced": "f64[S] warping error in M per frame pair",
+                "warp_final": "f64[S] warping error in M per frame pair"},
+       files=("metrics.json",), nokey=("output", "clip_device"), external=_external,
+       exports=lambda c: {"metrics.json": c.output}, default=True, version=1)
+def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode=None,
+            occlude=None, splat=None, oracle=None, render=None, place=None, *, cfg: MetricsCfg,
+            out_dir) -> dict:
+    """Warping error, consistency and fidelity of the videos; truth-based scores on the demo."""
+    import json
+    import math
+
+    import numpy as np
+
+    from stages.evaluate._scores import region_scores, warping_errors
+
+    src = camera["frames"][:]
+    M = np.asarray(regions["bracelet"][:], np.float32) > 0.5
+    vids = {"preview": preview["frames"][:], "enhanced": srgb["frames"][:],
+            "final": blend["frames"][:]}
+    warp = warping_errors(vids, src, M)
+    both = M[1:] & M[:-1]
+    consistency = {k: _mean([np.abs(v[t + 1].astype(np.float32) - v[t].astype(np.float32))
+                             [both[t]].mean() / 255.0 if both[t].any() else np.nan
+                             for t in range(len(v) - 1)]) for k, v in vids.items()}
+    fidelity = np.array([region_scores(vids["final"][t], vids["preview"][t], M[t])
+                         for t in range(len(src))])
+    report = {
+        "frames": int(len(src)),
+        "warping_error_in_M": {k: _mean(v) for k, v in warp.items()},
+        "frame_to_frame_abs_diff_in_M": consistency,
+        "final_vs_plain_render_in_M": {"psnr_db": _mean(fidelity[:, 0]),
+                                       "ssim": _mean(fidelity[:, 1])},
+        "clip": ({"skipped": "no local CLIP model given (metrics.clip)"} if cfg.clip is None
+                 else _clip(cfg, vids, regions, render, place)),
+    }
+    if scene is not None and pose is not None:
+        from scipy.spatial.transform import Rotation
+
+        est = pose["poses"][:]
+        idx = [int(i) for i in (decode.attrs.get("indices") or range(len(est)))]
+        truth = scene["bracelet_pose"].oindex[idx]
+        rot = [math.degrees(Rotation.from_matrix(a[:3, :3].T @ b[:3, :3]).magnitude())
+               for a, b in zip(est, truth)]
+        trans = np.linalg.norm(est[:, :3, 3] - truth[:, :3, 3], axis=1)
+        report["pose"] = {"median_rotation_deg": float(np.median(rot)),
+                          "median_translation_mm": float(1000 * np.median(trans)),
+                          "max_rotation_deg": float(np.max(rot)),
+                          "max_translation_mm": float(1000 * np.max(trans))}
+        report["occlusion_iou"] = _occlusion_iou(occlude, splat, scene, truth, idx)
+    if oracle is not None:
+        orc = oracle["frames"][:]
+        region = ~np.asarray(regions["background"][:], bool)
+        report["vs_oracle_in_M_and_M_surr"] = {}
+        for k, v in vids.items():
+            sc = np.array([region_scores(v[t], orc[t], region[t]) for t in range(len(v))])
+            report["vs_oracle_in_M_and_M_surr"][k] = {"psnr_db": _mean(sc[:, 0]),
+                                                       "ssim": _mean(sc[:, 1])}
+    (out_dir / "metrics.json").write_text(json.dumps(report, indent=2))
+    return {"warp_preview": warp["preview"], "warp_enhanced": warp["enhanced"],
+            "warp_final": warp["final"], "attrs": {"summary": report}}
+
+
+def _clip(cfg: MetricsCfg, vids, regions, render, place) -> dict:
+    """CLIP temporal consistency and CLIP score (stages/evaluate/clip.py) of each video, whole frames
+    and cropped to the bracelet's region; the reference is the user's image or the plain
+    render of the bracelet at the placement frame over white (a gallery picture)."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from stages.evaluate.clip import clip_metrics
+    from stages.common.frames import mask_box
+
+    if cfg.clip_reference is not None:
+        import cv2
+
+        img = cv2.imread(cfg.clip_reference, cv2.IMREAD_COLOR)
+        if img is None:
+            raise ValueError(f"metrics: cannot read the CLIP reference image "
+                             f"{cfg.clip_reference}")
+        ref = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    else:
+        f = int(place.attrs["frame"])
+        x0, y0, x1, y1 = (int(v) for v in render["box"][f])
+        if x0 < 0:
+            raise ValueError("metrics: the bracelet is not rendered at the placement frame; "
+                             "give metrics.clip_reference (an image of the bracelet)")
+        a = np.asarray(render["alpha"][f, y0:y1, x0:x1], np.float32)[..., None]
+        c = np.asarray(render["rgb"][f, y0:y1, x0:x1], np.float32)
+        ref = np.clip(255 * (a * c + (1 - a)), 0, 255).astype(np.uint8)
+    bg = np.asarray(regions["background"][:], bool)
+    T, H, W = bg.shape
+    boxes = np.tile([0, 0, W, H], (T, 1))
+    for t in range(T):
+        c = mask_box(~bg[t])
+        if c is not None:
+            boxes[t] = [c[1].start, c[0].start, c[1].stop, c[0].stop]
+    with tqdm(total=2 * len(vids) * T, desc="metrics (CLIP)", unit="frame", leave=False,
+              disable=None) as bar:
+        whole = clip_metrics(vids, ref, cfg.clip, device=cfg.clip_device, progress=bar.update)
+        crop = clip_metrics(vids, ref, cfg.clip, device=cfg.clip_device, crop_boxes=boxes,
+                            progress=bar.update)
+    return {"model": whole["model"], "reference": cfg.clip_reference or "plain render",
+            **{k: {"temporal_consistency": whole[k]["temporal_consistency"],
+                   "clip_score": whole[k]["clip_score"],
+                   "temporal_consistency_bracelet_region": crop[k]["temporal_consistency"],
+                   "clip_score_bracelet_region": crop[k]["clip_score"]} for k in vids}}
+
+
+def _occlusion_iou(occlude, splat, scene, truth, idx) -> float:
+    """IoU over the clip of the estimated visible bracelet (occlude.visible) and the true one:
+    the bracelet rendered at its true pose (alpha >= 0.5) where it is in front of the scene's
+    true depth."""
+    import numpy as np
+
+    from stages.splat.gaussians import from_view
+    from stages.splat.raster import render
+
+    g = from_view(splat)
+    K = np.asarray(scene["K"][:], np.float64)
+    D = scene["depth"].oindex[idx]
+    vis = np.asarray(occlude["visible"][:], bool)
+    H, W = D.shape[1:]
+    inter = union = 0
+    for t, P in enumerate(truth):
+        f = render(g, viewmat=P, K=K, width=W, height=H).finished(H, W)
+        true_vis = (f["alpha"] >= 0.5) & (f["depth"] <= D[t])
+        inter += int((true_vis & vis[t]).sum())
+        union += int((true_vis | vis[t]).sum())
+    return inter / union if union else float("nan")

@@ -1,0 +1,234 @@
+"""Initial bracelet pose P1 on one frame, and the skin anchors that tracking follows.
+
+`manual` (default) takes the placement a person gives (or the GUI writes): wrist centre, two
+points along the forearm, depth, roll, pitch, scale. `hand` derives that placement from
+MediaPipe's hand landmarks on the placement frame, then goes on as `manual`. `scene` takes the
+demo scene's true pose. All then pick the anchors (good features on the skin in a band around
+the bracelet, or the config's own list) and lift them to 3-D in the bracelet frame (supplement
+Sec. A) with either the forearm proxy (a cylinder coaxial with the bracelet) or the depth stage.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from dag import stage
+
+PLACE = {"pose": "f64[4,4] bracelet-to-camera P1, m",
+         "anchors": "f32[P,2] px at the placement frame",
+         "anchors_obj": "f64[P,3] m, bracelet frame"}
+Pixel = list[float]
+
+
+class _Common(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    frame: int = Field(0, ge=0, description="placement frame (index into the decoded frames)")
+    scale: float = Field(1.0, gt=0, le=100, description="bracelet size factor")
+    anchors: list[Pixel] | None = Field(None, description="anchor pixels [[x, y], ...]; "
+                                                          "default: detected on the skin")
+    max_anchors: int = Field(150, ge=1, le=5000)
+    min_anchors: int = Field(8, ge=4, description="fewer usable anchors is an error")
+    min_distance: int = Field(7, ge=1, description="px between detected anchors")
+    quality: float = Field(0.01, gt=0, lt=1, description="good-features quality level")
+    band_gap: float = Field(0.004, ge=0, description="m between the bracelet's edge and the band")
+    band_elbow: float = Field(0.06, ge=0, description="m of band toward the elbow")
+    band_hand: float = Field(0.0, ge=0, description="m of band toward the hand (0: forearm "
+                                                    "only, since the hand bends at the wrist)")
+    min_facing: float = Field(0.5, ge=0, lt=1, description="cosine between the proxy's normal "
+                                                        "and the view ray an anchor needs")
+    lift: Literal["proxy", "depth"] = Field(
+        "proxy", description="lift anchors to 3-D with the forearm proxy or the depth stage")
+    proxy_radius: float = Field(0.95, gt=0.3, le=1.5, description="proxy radius / inner radius")
+    proxy_elbow: float = Field(7.0, gt=0, description="proxy length toward the elbow, radii")
+    proxy_hand: float = Field(2.0, gt=0, description="proxy length toward the hand, radii")
+
+
+class ManualCfg(_Common):
+    center: Pixel = Field(..., min_length=2, max_length=2, description="wrist centre [x, y] px")
+    elbow: Pixel = Field(..., min_length=2, max_length=2, description="forearm point, elbow side")
+    hand: Pixel = Field(..., min_length=2, max_length=2, description="forearm point, hand side")
+    depth: float | None = Field(None, gt=0, description="camera z of the bracelet centre, m")
+    width_px: float | None = Field(None, gt=0, description="apparent wrist width, px "
+                                                           "(gives the depth when depth is unset)")
+    roll_deg: float = 0.0
+    pitch_deg: float = Field(0.0, ge=-89, le=89, description="hand end toward the camera")
+
+
+class HandCfg(_Common):
+    hand_index: int = Field(0, ge=0, description="which detected hand, best score first")
+    min_score: float = Field(0.5, ge=0, le=1, description="least MediaPipe hand confidence")
+    depth: float | None = Field(None, gt=0, description="camera z of the bracelet centre, m")
+    width_px: float | None = Field(None, gt=0, description="apparent wrist width, px (default: "
+                                                           "from the palm width)")
+    roll_deg: float = 0.0
+    pitch_deg: float = Field(0.0, ge=-89, le=89, description="hand end toward the camera")
+
+
+class ScenePlaceCfg(_Common):
+    pass
+
+
+def _needs_depth(c) -> bool:
+    return c.lift == "depth" or (isinstance(c, ManualCfg) and c.depth is None
+                                 and c.width_px is None)
+
+
+def _inputs_manual(c) -> dict:
+    return {"camera": "camera", "splat": "splat", **({"depth": "depth"} if _needs_depth(c) else {})}
+
+
+def _inputs_scene(c) -> dict:
+    return {**_inputs_manual(c), "scene": "scene", "decode": "decode"}
+
+
+def _frame_of(cfg, camera):
+    T = camera["frames"].shape[0]
+    if cfg.frame >= T:
+        raise ValueError(f"place: frame {cfg.frame} is past the clip's {T} frames")
+    return camera["frames"][cfg.frame]
+
+
+def _finish(cfg, P1, camera, splat, depth) -> dict:
+    """Anchors, their lift, and the outputs shared by both implementations."""
+    import numpy as np
+
+    from stages.geometry import _place
+    from stages.geometry._depth import cylinder_hits
+    from stages.splat.gaussians import from_view
+    from stages.geometry._pose import lift, sample_depth
+    from stages.splat.raster import render
+    from stages.geometry._track import detect_anchors
+
+    frame = _frame_of(cfg, camera)
+    H, W = frame.shape[:2]
+    K = np.asarray(camera["K"][:], dtype=np.float64)
+    if P1[2, 3] <= 0:
+        raise ValueError("place: the bracelet is behind the camera (depth <= 0)")
+    g = from_view(splat)
+    r_in = _place.inner_radius(g.means, cfg.scale)
+    hz = _place.half_width(g.means, cfg.scale)
+    r_px, z_range = _place.forearm_proxy(cfg, r_in)
+    fr = render(g, viewmat=P1, K=K, width=W, height=H, scale=cfg.scale)
+    if fr.box is None:
+        raise ValueError("place: the bracelet is entirely off-screen at the placement frame; "
+                         "check center/depth")
+    D = None
+    if cfg.lift == "depth":
+        D = np.asarray(depth["depth"][cfg.frame], dtype=np.float32)
+    if cfg.anchors is not None:
+        pts = np.asarray(cfg.anchors, dtype=np.float32).reshape(-1, 2)
+        for i, p in enumerate(pts):
+            _place.check_in_frame(p, W, H, f"anchor {i}")
+    else:
+        import cv2
+
+        band = {"gap": cfg.band_gap, "elbow": cfg.band_elbow, "hand": cfg.band_hand,
+                "min_facing": cfg.min_facing}
+        mask = _place.anchor_mask(K, P1, H, W, r_px, z_range, hz, band, fr.full(H, W)["alpha"],
+                                  depth=D, r_in=r_in)
+        gray = cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2GRAY)
+        pts = detect_anchors(gray, mask, max_points=cfg.max_anchors, quality=cfg.quality,
+                             min_distance=cfg.min_distance)
+    if D is None:
+        z = cylinder_hits(K, P1, r_px, z_range, pts)
+    else:
+        z = sample_depth(D, pts)
+    X = lift(pts, z, K, P1)
+    good = np.all(np.isfinite(X), axis=1)
+    if good.sum() < cfg.min_anchors:
+        src = "given" if cfg.anchors is not None else "found on the skin around the bracelet"
+        raise ValueError(f"place: only {int(good.sum())} usable anchors {src} (need "
+                         f"{cfg.min_anchors}); check the placement, widen band_elbow/band_hand "
+                         f"or give place.anchors")
+    pts, X = pts[good], X[good]
+    return {"pose": P1, "anchors": pts.astype(np.float32), "anchors_obj": X,
+            "attrs": {"frame": cfg.frame, "scale": cfg.scale, "inner_radius": r_in,
+                      "half_width": hz, "lift": cfg.lift, "box": list(fr.box),
+                      "proxy": {"radius": r_px, "z_range": list(z_range)},
+                      "dropped_anchors": int((~good).sum())}}
+
+
+def _manual(cfg: ManualCfg, camera, splat, depth) -> dict:
+    import numpy as np
+
+    from stages.geometry import _place
+
+    frame = _frame_of(cfg, camera)
+    H, W = frame.shape[:2]
+    for what in ("center", "elbow", "hand"):
+        _place.check_in_frame(getattr(cfg, what), W, H, what)
+    K = np.asarray(camera["K"][:], dtype=np.float64)
+    if cfg.depth is not None:
+        z = cfg.depth
+    else:
+        from stages.splat.gaussians import from_view
+
+        r = _place.inner_radius(from_view(splat).means, cfg.scale)
+        if cfg.width_px is not None:
+            z = _place.depth_from_width(K, r, cfg.width_px)
+        else:
+            z = _place.depth_at_center(np.asarray(depth["depth"][cfg.frame]), cfg.center, r)
+    try:
+        P1 = _place.pose_from_placement(K, cfg.center, cfg.elbow, cfg.hand, z,
+                                        roll_deg=cfg.roll_deg, pitch_deg=cfg.pitch_deg)
+    except _place.PlaceError as e:
+        raise ValueError(str(e)) from None
+    return _finish(cfg, P1, camera, splat, depth)
+
+
+@stage("place", impl="manual", config=ManualCfg, outputs=PLACE, inputs=_inputs_manual,
+       default=True, version=1)
+def place_manual(camera, splat, depth=None, *, cfg: ManualCfg) -> dict:
+    """Initial pose from the wrist centre, two forearm points, depth, roll, pitch and scale."""
+    return _manual(cfg, camera, splat, depth)
+
+
+def _mediapipe_missing() -> str | None:
+    from stages.geometry._hand import missing
+
+    return missing()
+
+
+@stage("place", impl="hand", config=HandCfg, outputs=PLACE, inputs=_inputs_manual,
+       available=_mediapipe_missing, version=1)
+def place_hand(camera, splat, depth=None, *, cfg: HandCfg) -> dict:
+    """`manual` with the centre, forearm points and wrist width from MediaPipe's hand landmarks
+    on the placement frame; attrs["placement"] holds them (and the hand's score, handedness)."""
+    import numpy as np
+
+    from stages.geometry import _hand
+
+    frame = np.asarray(_frame_of(cfg, camera))
+    H, W = frame.shape[:2]
+    hands = _hand.detect_hands(frame, max_hands=max(2, cfg.hand_index + 1),
+                               min_score=cfg.min_score)
+    if len(hands) <= cfg.hand_index:
+        found = (f"only {len(hands)} hand(s) found, so no place.hand_index {cfg.hand_index}"
+                 if hands else "no hand found")
+        raise ValueError(f"place: {found} on frame {cfg.frame} (MediaPipe, score >= "
+                         f"{cfg.min_score}); place the bracelet by hand (place.impl: manual, "
+                         f"or flow gui)")
+    h = hands[cfg.hand_index]
+    pl = _hand.placement_from_hand(h, W, H)
+    if cfg.width_px is not None:
+        pl["width_px"] = cfg.width_px
+    common = cfg.model_dump(include=set(_Common.model_fields))
+    man = ManualCfg(**common, **pl, depth=cfg.depth, roll_deg=cfg.roll_deg,
+                    pitch_deg=cfg.pitch_deg)
+    out = _manual(man, camera, splat, depth)
+    out["attrs"]["placement"] = {**pl, "score": h.score, "handedness": h.handedness}
+    return out
+
+
+@stage("place", impl="scene", config=ScenePlaceCfg, outputs=PLACE, inputs=_inputs_scene,
+       version=1)
+def place_scene(camera, splat, scene, decode, depth=None, *, cfg: ScenePlaceCfg) -> dict:
+    """The demo scene's true bracelet pose at the placement frame."""
+    import numpy as np
+
+    _frame_of(cfg, camera)
+    src = decode.attrs.get("indices") or list(range(camera["frames"].shape[0]))
+    P1 = np.asarray(scene["bracelet_pose"][int(src[cfg.frame])], dtype=np.float64)
+    return _finish(cfg, P1, camera, splat, depth)

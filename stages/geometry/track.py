@@ -1,0 +1,81 @@
+"""2-D tracking of the skin anchors through the clip, from the placement frame both ways.
+
+`klt` (default): pyramidal Lucas-Kanade frame to frame with a forward-backward check; a point
+that is lost stays lost (visible = 0, NaN coordinates), it is never silently re-seeded.
+`cotracker`: CoTracker3 from a local clone of facebookresearch/co-tracker and a local checkpoint.
+"""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from dag import stage
+
+TRACKS = {"tracks": "f32[T,P,2] px (NaN where lost)",
+          "visible": "u8[T,P] 1 = tracked"}
+
+
+class KltCfg(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    win: int = Field(21, ge=5, le=101, description="LK window, px (odd)")
+    levels: int = Field(3, ge=0, le=8, description="pyramid levels")
+    fb_thresh: float = Field(1.0, gt=0, description="forward-backward round-trip limit, px")
+    min_ncc: float | None = Field(0.8, ge=-1, le=1, description="patch correlation check")
+    highpass: float | None = Field(3.0, ge=0, description="track on the shading-free texture "
+                                                          "(high-pass sigma, px; 0 = raw grey)")
+
+
+def _progress(T: int, what: str):
+    from tqdm import tqdm
+
+    bar = tqdm(total=T, desc=what, unit="frame", leave=False, disable=None)
+    return bar, (lambda n=1: bar.update(n))
+
+
+def _result(tracks, visible) -> dict:
+    import numpy as np
+
+    vis = visible.astype(np.uint8)
+    T = vis.shape[0]
+    return {"tracks": tracks.astype(np.float32), "visible": vis,
+            "attrs": {"visible_per_frame": vis.sum(1).astype(int).tolist(),
+                      "lost_all": int(np.sum(vis.sum(1) == 0)), "frames": T}}
+
+
+@stage("track", impl="klt", config=KltCfg, outputs=TRACKS,
+       inputs={"camera": "camera", "place": "place"}, default=True, version=1)
+def track_klt(camera, place, *, cfg: KltCfg) -> dict:
+    """Pyramidal Lucas-Kanade with a forward-backward check."""
+    from stages.geometry._track import FrameCache, klt_track
+
+    frames = camera["frames"]
+    bar, tick = _progress(frames.shape[0], "track (klt)")
+    try:
+        tracks, vis = klt_track(FrameCache(frames), int(place.attrs["frame"]),
+                                place["anchors"][:], win=cfg.win | 1, levels=cfg.levels,
+                                fb_thresh=cfg.fb_thresh, min_ncc=cfg.min_ncc,
+                                highpass=cfg.highpass or None, progress=tick)
+    finally:
+        bar.close()
+    return _result(tracks, vis)
+
+
+class CoTrackerCfg(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    repo: str = Field(..., description="local clone of facebookresearch/co-tracker")
+    checkpoint: str | None = Field(None, description="CoTracker3 checkpoint (.pth)")
+    entry: str = Field("cotracker3_offline", description="hubconf entry point")
+    device: str = "cpu"
+
+
+@stage("track", impl="cotracker", config=CoTrackerCfg, outputs=TRACKS,
+       inputs={"camera": "camera", "place": "place"},
+       external=lambda c: {"checkpoint": c.checkpoint}, nokey=("device",), version=1)
+def track_cotracker(camera, place, *, cfg: CoTrackerCfg) -> dict:
+    """CoTracker3 (local repository and checkpoint; never downloads)."""
+    from stages.geometry._track import cotracker_track, load_cotracker
+
+    model = load_cotracker(cfg.repo, cfg.checkpoint, entry=cfg.entry, device=cfg.device)
+    tracks, vis = cotracker_track(model, camera["frames"][:], int(place.attrs["frame"]),
+                                  place["anchors"][:], device=cfg.device)
+    return _result(tracks, vis)

@@ -1,0 +1,103 @@
+"""Video I/O stages: `decode` (a video file, a folder of frames, or the demo scene) and `encode`
+(H.264 mp4 through imageio-ffmpeg with the source audio, plus a contact-sheet PNG)."""
+
+from __future__ import annotations
+
+import functools
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from dag import stage
+
+FRAMES = {"frames": "u8[T,H,W,3] sRGB"}
+
+
+class DecodeFileCfg(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    path: str = Field(..., description="video file or folder of frames")
+    start: int = Field(0, ge=0, description="first source frame")
+    end: int | None = Field(None, ge=1, description="one past the last source frame")
+    stride: int = Field(1, ge=1, description="keep every n-th frame")
+    max_side: int | None = Field(None, ge=16, description="downscale so the longer side fits")
+
+
+def _probe(cfg: DecodeFileCfg):
+    import os
+
+    st = os.stat(cfg.path) if os.path.exists(cfg.path) else None
+    stamp = (st.st_size, st.st_mtime_ns) if st else None
+    return _probe_cached(cfg.path, stamp, cfg.start, cfg.end, cfg.stride, cfg.max_side)
+
+
+@functools.lru_cache(maxsize=16)
+def _probe_cached(path, _stamp, start, end, stride, max_side):
+    """probe() decodes the whole file to count frames: do it once per file version."""
+    from stages.io._video import probe
+
+    return probe(path, start=start, end=end, stride=stride, max_side=max_side)
+
+
+def _prepare_file(cfg: DecodeFileCfg) -> dict:
+    info = _probe(cfg)
+    return {"dims": {"T": info.frames, "H": info.height, "W": info.width},
+            "attrs": {"fps": info.fps, "source": info.path, "kind": info.kind,
+                      "has_audio": info.has_audio, "src_fps": info.src_fps,
+                      "src_frames": info.src_frames, "indices": list(info.indices),
+                      "src_size": [info.src_width, info.src_height],
+                      "audio_start_s": info.indices[0] / info.src_fps if info.indices else 0.0}}
+
+
+@stage("decode", impl="file", config=DecodeFileCfg, outputs=FRAMES, streaming=True,
+       prepare=_prepare_file, external=lambda c: {"path": c.path}, default=True, version=1)
+def decode_file(*, cfg: DecodeFileCfg, chunk: int = 8):
+    """Decode a video file or a folder of frames into sRGB frames (streamed chunk by chunk)."""
+    import numpy as np
+
+    from stages.io._video import iter_frames
+
+    info = _probe(cfg)
+    buf, t0 = [], 0
+    for frame in iter_frames(info):
+        buf.append(frame)
+        if len(buf) == chunk:
+            yield t0, t0 + len(buf), {"frames": np.stack(buf)}
+            t0, buf = t0 + len(buf), []
+    if buf:
+        yield t0, t0 + len(buf), {"frames": np.stack(buf)}
+    if t0 + len(buf) != info.frames:
+        raise ValueError(f"{cfg.path}: decoded {t0 + len(buf)} frames, expected {info.frames}")
+
+
+class DecodeSceneCfg(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    start: int = Field(0, ge=0)
+    end: int | None = Field(None, ge=1)
+    stride: int = Field(1, ge=1)
+
+
+def _scene_indices(cfg: DecodeSceneCfg, n_src: int) -> list[int]:
+    end = n_src if cfg.end is None else min(cfg.end, n_src)
+    idx = list(range(cfg.start, end, cfg.stride))
+    if not idx:
+        raise ValueError(f"decode: start={cfg.start}, end={cfg.end} select no frame of the "
+                         f"{n_src}-frame scene")
+    return idx
+
+
+def _prepare_scene(cfg: DecodeSceneCfg, scene) -> dict:
+    src = scene["frames"]
+    idx = _scene_indices(cfg, src.shape[0])
+    fps = scene.attrs.get("fps", 30.0) / cfg.stride
+    return {"dims": {"T": len(idx), "H": src.shape[1], "W": src.shape[2]},
+            "attrs": {"fps": fps, "source": "scene", "kind": "scene", "has_audio": False,
+                      "indices": idx, "audio_start_s": 0.0}}
+
+
+@stage("decode", impl="scene", config=DecodeSceneCfg, outputs=FRAMES, per_frame=True,
+       inputs={"scene": "scene"}, prepare=_prepare_scene, version=1)
+def decode_scene(scene, *, cfg: DecodeSceneCfg, t: slice) -> dict:
+    """Take the frames of the built-in demo scene."""
+    idx = _scene_indices(cfg, scene["frames"].shape[0])[t]
+    if cfg.stride == 1:
+        return {"frames": scene["frames"][idx[0]:idx[-1] + 1]}
+    return {"frames": scene["frames"].oindex[idx]}

@@ -1,0 +1,181 @@
+"""Temporal smoothing (paper Sec. 3.3, supplement Sec. C).
+
+* `optimise_sh`: for each frame t, the bracelet's SH colour coefficients (geometry fixed) are
+  optimised with Adam (lr 1e-2 for the DC band, 1e-4 for the others) to minimise the
+  Gaussian-weighted photometric error over a window of W frames around t, comparing the render
+  at pose P_k with the refined frame k inside the bracelet mask (the printed formula compares
+  every render with frame t; the intended target is frame k), warm-started from frame t-1.
+  Renders are linear in the colours once the geometry is fixed, so each window frame is
+  rasterised once (stages/splat/raster/weights.py) and every Adam step is a sparse product.
+* `interpolate_ratio`: keyframe interpolation of the shadow as a ratio to the source frame,
+  warped with dense optical flow (OpenCV DIS) of the source video and blended by temporal
+  distance. A ratio keeps the video's own texture and noise in every frame and only moves the
+  darkening; interpolating RGB would ghost the moving skin texture.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def window_weights(W: int, sigma: float | None = None) -> np.ndarray:
+    """f64[W] normalised Gaussian weights over offsets -(W//2)..W//2 (sigma default W/4)."""
+    if W < 1 or W % 2 == 0:
+        raise ValueError(f"smooth-bracelet: window must be an odd number >= 1, got {W}")
+    s = sigma if sigma is not None else max(W / 4.0, 1e-6)
+    o = np.arange(W) - W // 2
+    g = np.exp(-0.5 * (o / s) ** 2)
+    return g / g.sum()
+
+
+class _Frame:
+    """What one window frame needs: the render restricted to the pixels that enter the loss
+    (bracelet mask, alpha >= 0.5) and the Gaussians that reach them, as a sparse matrix A
+    (un-premultiplied colour = A @ colours), with its SH basis, target and mask (torch)."""
+
+    def __init__(self, wts, basis, target, mask):
+        import torch
+        from scipy.sparse import csr_matrix
+
+        h, w = wts.shape
+        n_pix = h * w
+        alpha = np.bincount(wts.pix, weights=wts.w, minlength=n_pix)
+        m = mask.reshape(-1).astype(np.float64) * (alpha >= 0.5)
+        sel = np.flatnonzero(m > 0)                     # only masked pixels enter the loss
+        remap = np.full(n_pix, -1, np.int64)
+        remap[sel] = np.arange(len(sel))
+        inside = remap[wts.pix] >= 0
+        used, gid = np.unique(wts.gid[inside], return_inverse=True)
+        rows = remap[wts.pix[inside]]
+        vals = (wts.w[inside] / alpha[wts.pix[inside]]).astype(np.float32)
+        A = csr_matrix((vals, (rows, gid.reshape(-1))), shape=(len(sel), len(used)))
+
+        def csr(a):
+            import warnings
+
+            with warnings.catch_warnings():         # "CSR support is in beta" and the like
+                warnings.simplefilter("ignore", UserWarning)
+                return torch.sparse_csr_tensor(torch.from_numpy(a.indptr.astype(np.int64)),
+                                               torch.from_numpy(a.indices.astype(np.int64)),
+                                               torch.from_numpy(a.data), size=a.shape,
+                                               check_invariants=False)
+
+        self.used = torch.from_numpy(used)
+        self.A, self.AT = csr(A), csr(A.T.tocsr())
+        self.basis = torch.as_tensor(np.asarray(basis[used], np.float32))    # [N_used,K]
+        self.mask = torch.as_tensor(m[sel].astype(np.float32))
+        self.msum = float(self.mask.sum())
+        self.target = torch.as_tensor(target.reshape(-1, 3)[sel].astype(np.float32))
+
+    def loss_grad(self, sh_used):
+        """(masked mean squared error, d loss / d sh_used f32[N_used,K,3]) for the SH
+        coefficients of the used Gaussians, sh_used f32[N_used,K,3] (torch)."""
+        import torch
+
+        lin = torch.bmm(self.basis[:, None, :], sh_used)[:, 0] + 0.5
+        col = lin.clamp_min(0.0)
+        r = self.A @ col - self.target
+        loss = float((self.mask * (r * r).sum(1)).sum()) / self.msum
+        g_col = (self.AT @ (self.mask[:, None] * r)) * (2.0 / self.msum) * (lin > 0)
+        return loss, self.basis[:, :, None] * g_col[:, None, :]
+
+
+def optimise_sh(sh0: np.ndarray, frames: list, window: int = 5, *, steps: int = 10,
+                lr_dc: float = 1e-2, lr_rest: float = 1e-4, sigma: float | None = None,
+                progress=None) -> list:
+    """Per-frame optimised SH coefficients, a list of f32[N,K,3] (None where nothing to fit).
+
+    sh0: f32[N,K,3] the bracelet's coefficients; frames: per frame t a tuple
+    (weights: _splat_weights.Weights or None, basis f[N,K] SH basis of the view directions,
+    target f[h,w,3] refined frame over the weights' box in the render's colour space,
+    mask f[h,w] bracelet mask over that box), or None when the bracelet is off-screen.
+
+    The loss is quadratic in the (clamped) colours, so its gradient is two sparse products per
+    window frame, written out; torch's Adam takes the steps (tests compare with autograd).
+    """
+    import torch
+
+    g = window_weights(window, sigma)
+    half = window // 2
+    T = len(frames)
+    cache: dict[int, _Frame] = {}
+
+    def get(k):
+        if k not in cache and frames[k] is not None and frames[k][0] is not None:
+            cache[k] = _Frame(*frames[k])
+        return cache.get(k)
+
+    dc = torch.tensor(np.asarray(sh0[:, :1], np.float32))
+    rest = torch.tensor(np.asarray(sh0[:, 1:], np.float32))
+    params = [{"params": [dc], "lr": lr_dc}]
+    if rest.shape[1]:
+        params.append({"params": [rest], "lr": lr_rest})
+    opt = torch.optim.Adam(params, fused=True)    # one kernel: ~50x faster than the loop on CPU
+    dc.grad, rest.grad = torch.zeros_like(dc), torch.zeros_like(rest)
+    out = []
+    for t in range(T):
+        for k in list(cache):
+            if k < t - half:
+                del cache[k]
+        win = [(g[o + half], get(t + o)) for o in range(-half, half + 1) if 0 <= t + o < T]
+        win = [(wk, f) for wk, f in win if f is not None and f.msum > 0]
+        if get(t) is None or not win:
+            out.append(None)
+        else:
+            norm = sum(wk for wk, _ in win)
+            for _ in range(steps):
+                dc.grad.zero_()
+                rest.grad.zero_()
+                for wk, f in win:
+                    _, gf = f.loss_grad(torch.cat([dc.index_select(0, f.used),
+                                                   rest.index_select(0, f.used)], 1))
+                    gf *= wk / norm
+                    dc.grad.index_add_(0, f.used, gf[:, :1])
+                    rest.grad.index_add_(0, f.used, gf[:, 1:])
+                opt.step()
+            out.append(torch.cat([dc, rest], dim=1).numpy().copy())
+        if progress is not None:
+            progress(1)
+    return out
+
+
+def flow(src_gray: np.ndarray, dst_gray: np.ndarray, dis=None) -> np.ndarray:
+    """f32[H,W,2] DIS optical flow from src to dst: pixel x of src is at x + flow(x) in dst."""
+    import cv2
+
+    dis = dis or cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    return dis.calc(src_gray, dst_gray, None)
+
+
+def warp(img: np.ndarray, fl: np.ndarray) -> np.ndarray:
+    """img sampled at x + fl(x) (bilinear, border replicated): `img` of frame k seen in frame t
+    when fl is the flow from t to k."""
+    import cv2
+
+    H, W = fl.shape[:2]
+    xs, ys = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+    return cv2.remap(img, xs + fl[..., 0], ys + fl[..., 1], cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE)
+
+
+def keyframes(T: int, every: int) -> list[int]:
+    """Uniform keyframes 0, every, 2 every, ... plus the last frame."""
+    ks = list(range(0, T, max(1, every)))
+    if ks[-1] != T - 1:
+        ks.append(T - 1)
+    return ks
+
+
+def interpolate_ratio(t: int, ks: list[int], ratio_at, gray_at, dis=None) -> np.ndarray:
+    """f32[H,W,C] the ratio at frame t from its nearest keyframes: each keyframe's ratio warped
+    into frame t with the flow t -> k, blended by temporal distance (exactly the keyframe's own
+    ratio at a keyframe)."""
+    if t in ks:
+        return ratio_at(t)
+    i = int(np.searchsorted(ks, t))
+    k0, k1 = ks[i - 1], ks[i]
+    a = (t - k0) / (k1 - k0)
+    g = gray_at(t)
+    r0 = warp(ratio_at(k0), flow(g, gray_at(k0), dis))
+    r1 = warp(ratio_at(k1), flow(g, gray_at(k1), dis))
+    return ((1.0 - a) * r0 + a * r1).astype(np.float32)
