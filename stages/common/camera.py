@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 
-from stages.io._calibration import _check_size
 
 DIST_LENGTHS = (4, 5, 8, 12, 14)        # coefficient counts OpenCV accepts
 
@@ -86,3 +85,13 @@ def scale_intrinsics(K, from_size, to_size) -> np.ndarray:
     out[1, 1] *= sy
     out[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
     return out
+
+def _check_size(size, where: str) -> tuple[int, int]:
+    try:
+        w, h = size
+    except (TypeError, ValueError):
+        raise CameraError(f"{where}: expected a size (width, height), got {size!r}") from None
+    if not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v > 0
+               for v in (w, h)):
+        raise CameraError(f"{where}: width and height must be positive integers, got {size!r}")
+    return int(w), int(h)

@@ -23,7 +23,7 @@ from typing import Callable
 
 import numpy as np
 
-from stages.common.camera import DIST_LENGTHS, CameraError, check_dist, check_K
+from stages.common.camera import DIST_LENGTHS, CameraError, _check_size, check_dist, check_K
 
 CAMERA_KEYS = ("fx", "fy", "cx", "cy", "K", "dist", "distortion", "width", "height")
 
@@ -31,15 +31,6 @@ CAMERA_KEYS = ("fx", "fy", "cx", "cy", "K", "dist", "distortion", "width", "heig
 CAMERA_EXTENSIONS = (".yaml", ".yml", ".json", ".dat")
 
 
-def _check_size(size, where: str) -> tuple[int, int]:
-    try:
-        w, h = size
-    except (TypeError, ValueError):
-        raise CameraError(f"{where}: expected a size (width, height), got {size!r}") from None
-    if not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v > 0
-               for v in (w, h)):
-        raise CameraError(f"{where}: width and height must be positive integers, got {size!r}")
-    return int(w), int(h)
 
 
 def read_camera_file(path) -> dict:
