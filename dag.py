@@ -24,11 +24,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
 from store import FileHashCache, Store, tokenize
 from store.hashing import UnhashableError
 
 ENGINE_VERSION = 1
-ALIASES = {"enhance": "srgb"}  # `--until enhance`: the last step of relight -> shadow -> srgb
 PROJECT_PACKAGES = ("stages", "store")
 HERE = Path(__file__).resolve().parent
 
@@ -71,14 +72,28 @@ class OutSpec:
 # ---------------------------------------------------------------------------------------------
 # registry
 # ---------------------------------------------------------------------------------------------
+KINDS = ("per_frame", "whole", "streaming")
+
+
+class StageConfig(BaseModel):
+    """Base of every stage implementation's config: unknown keys are errors, types are strict
+    (no "3" for 3). Subclasses add fields and validators (pydantic v2)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+class StageError(FlowError):
+    """A stage registration that cannot be right (a duplicate implementation, two defaults)."""
+
+
 @dataclass
 class StageImpl:
     stage: str
     impl: str
     fn: Callable
-    config: type  # pydantic model class (extra="forbid")
+    config: type  # a StageConfig subclass (pydantic, extra="forbid")
     outputs: dict[str, OutSpec]
-    per_frame: bool
+    kind: str  # per_frame: mapped over frame chunks; whole: one call; streaming: yields chunks
     inputs: Callable[[Any], dict[str, str]]  # cfg -> {role: upstream stage}
     prepare: Callable | None  # (cfg, **inputs) -> {"dims": {...}, "attrs": {...}}
     external: Callable[[Any], dict[str, str]]  # cfg -> {param name: path}; hashed by content
@@ -86,9 +101,17 @@ class StageImpl:
     exports: Callable[[Any], dict[str, str]]  # cfg -> {file name: destination path}
     nokey: tuple[str, ...]  # params that don't change the result (e.g. export paths)
     version: int
-    streaming: bool  # whole-clip generator yielding (t0, t1, arrays)
     available: Callable[[], str | None]  # None if usable, else why not
+    aliases: tuple[str, ...] = ()
     module: str = ""
+
+    @property
+    def per_frame(self) -> bool:
+        return self.kind == "per_frame"
+
+    @property
+    def streaming(self) -> bool:
+        return self.kind == "streaming"
 
 
 @dataclass
@@ -97,10 +120,12 @@ class StageDef:
     order: int
     impls: dict[str, StageImpl] = field(default_factory=dict)
     default: str | None = None
+    explicit_default: bool = False
     auto: bool = True  # run in a full `flow run` even when nothing depends on it
 
 
 REGISTRY: dict[str, StageDef] = {}
+ALIASES: dict[str, str] = {}  # other names of a stage for --until, declared by the stage
 _REG_LOCK = threading.RLock()
 
 
@@ -108,44 +133,78 @@ def _const(v):
     return lambda *_a, **_k: v
 
 
+def frames_dims(view) -> dict[str, int]:
+    """T, H, W of an input view's `frames` (u8[T,H,W,3]): what `dims_from=` sizes outputs by."""
+    T, H, W = (int(n) for n in view["frames"].shape[:3])
+    return {"T": T, "H": H, "W": W}
+
+
+class _Empty(StageConfig):
+    pass
+
+
 def stage(name: str, *, impl: str = "default", config: type | None = None,
-          outputs: dict[str, str] | None = None, per_frame: bool = False,
-          inputs: dict[str, str] | Callable | None = None, prepare: Callable | None = None,
-          external: Callable | None = None, files: tuple[str, ...] = (),
-          exports: Callable | None = None, nokey: tuple[str, ...] = (), version: int = 1,
-          default: bool = False, auto: bool = True, streaming: bool = False,
-          available: Callable | None = None):
+          outputs: dict[str, str] | None = None, kind: str = "whole",
+          inputs: dict[str, str] | Callable | None = None, dims_from: str | None = None,
+          prepare: Callable | None = None, external: Callable | None = None,
+          files: tuple[str, ...] = (), exports: Callable | None = None,
+          nokey: tuple[str, ...] = (), version: int = 1, default: bool = False,
+          auto: bool = True, available: Callable | None = None, aliases: tuple[str, ...] = ()):
     """Register `fn` as implementation `impl` of stage `name`.
 
-    outputs: {name: "dtype[dims] units"}; per-frame stages get `t=slice(t0, t1)` and return the
-    chunk of every T output (other outputs are taken from the first chunk). inputs: {role:
-    stage} or a function of the config; each role arrives as a keyword argument holding an
-    `Inputs` view. Stages with files get `out_dir` (a Path) to write them in.
+    kind: "per_frame" (mapped over frame chunks, resumable chunk by chunk: the function gets
+    `t=slice(t0, t1)` and returns the chunk of every T output; other outputs are taken from
+    the first chunk), "whole" (one call for the clip; output shapes from what it returns) or
+    "streaming" (a generator of (t0, t1, arrays), written as they come).
+    outputs: {name: "dtype[dims] units"}. inputs: {role: stage} or a function of the config;
+    each role arrives as a keyword argument holding an `Inputs` view. dims_from: the input role
+    whose `frames` give the T, H, W axes of the outputs (the common case); prepare: (cfg,
+    **inputs) -> {"dims": ..., "attrs": ...} for anything else. Stages with files get `out_dir`
+    (a Path) to write them in. A stage function that takes `log` or `progress` keyword
+    arguments gets the engine's: `log(msg)` (one line, kept in the artifact) and
+    `progress(total, what) -> update(n=1)`; stages never print or draw bars themselves.
+    aliases: other names for `--until`.
     """
-    if config is None:
-        from pydantic import BaseModel, ConfigDict
-
-        class _Empty(BaseModel):
-            model_config = ConfigDict(extra="forbid")
-        config = _Empty
+    if kind not in KINDS:
+        raise StageError(f"stage {name}/{impl}: kind must be one of {', '.join(KINDS)}, got {kind!r}")
+    if dims_from is not None and prepare is not None:
+        raise StageError(f"stage {name}/{impl}: give dims_from or prepare, not both")
+    if dims_from is not None:
+        role = dims_from
+        prepare = lambda cfg, **views: {"dims": frames_dims(views[role])}  # noqa: E731
+    config = _Empty if config is None else config
 
     def deco(fn):
         inp = inputs if callable(inputs) else _const(dict(inputs or {}))
         si = StageImpl(stage=name, impl=impl, fn=fn, config=config,
                        outputs={k: OutSpec.parse(v) for k, v in (outputs or {}).items()},
-                       per_frame=per_frame, inputs=inp, prepare=prepare,
+                       kind=kind, inputs=inp, prepare=prepare,
                        external=external or _const({}), files=tuple(files),
                        exports=exports or _const({}), nokey=tuple(nokey), version=version,
-                       streaming=streaming, available=available or _const(None),
+                       available=available or _const(None), aliases=tuple(aliases),
                        module=fn.__module__)
         with _REG_LOCK:
             sd = REGISTRY.get(name)
             if sd is None:
                 sd = REGISTRY[name] = StageDef(name, len(REGISTRY), auto=auto)
+            old = sd.impls.get(impl)
+            if old is not None and (old.module, old.fn.__qualname__) != (si.module, fn.__qualname__):
+                raise StageError(f"stage {name}: implementation {impl!r} is registered twice "
+                                 f"({old.module}.{old.fn.__qualname__} and "
+                                 f"{si.module}.{fn.__qualname__})")
+            if default and sd.explicit_default and sd.default != impl:
+                raise StageError(f"stage {name}: two default implementations "
+                                 f"({sd.default!r} and {impl!r})")
             sd.impls[impl] = si
             sd.auto = sd.auto and auto
-            if default or sd.default is None:
+            if default:
+                sd.default, sd.explicit_default = impl, True
+            elif sd.default is None:
                 sd.default = impl
+            for a in aliases:
+                if ALIASES.get(a, name) != name:
+                    raise StageError(f"stage {name}: alias {a!r} already names {ALIASES[a]!r}")
+                ALIASES[a] = name
         return fn
     return deco
 
@@ -276,8 +335,64 @@ def fingerprint(modname: str, entry: str | None = None) -> str:
 # ---------------------------------------------------------------------------------------------
 # configuration
 # ---------------------------------------------------------------------------------------------
-GLOBAL_KEYS = {"name": str, "store": str, "chunk": int, "modules": list}
-GLOBAL_DEFAULTS = {"name": "run", "store": ".flow", "chunk": 8, "modules": []}
+class GlobalConfig(BaseModel):
+    """The keys of a config that belong to no stage."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+    name: str = Field("run", description="name of the run (manifests, reports)")
+    store: str = Field(".flow", description="artifact store folder")
+    chunk: int = Field(8, ge=1, description="frames per chunk of per-frame artifacts")
+    modules: list[str] = Field(default_factory=list,
+                               description="extra Python modules that register stages")
+
+
+GLOBAL_KEYS = tuple(GlobalConfig.model_fields)
+GLOBAL_DEFAULTS = GlobalConfig().model_dump()
+
+
+class SweepSpec(BaseModel):
+    """A sweep file: the product of `grid` lists over a base config, run over one store."""
+
+    model_config = ConfigDict(extra="forbid", strict=False)
+    base: str | None = Field(None, description="config path relative to the sweep file "
+                                               "(default: the demo)")
+    set: dict[str, Any] = Field(default_factory=dict, description="fixed overrides")
+    grid: dict[str, list[Any]] = Field(default_factory=dict,
+                                       description="dotted key -> non-empty list of values")
+    points: dict[str, dict[str, Any]] = Field(default_factory=dict,
+                                              description="point name -> its own overrides")
+    until: str | None = None
+    store: str | None = None
+
+    @field_validator("grid")
+    @classmethod
+    def _non_empty(cls, v):
+        for k, vals in v.items():
+            if not vals:
+                raise ValueError(f"{k}: expected a non-empty list")
+        return v
+
+    @field_validator("set", "points", mode="before")
+    @classmethod
+    def _none_is_empty(cls, v):
+        return {} if v is None else v
+
+
+def _model_error(what: str, err, model: type) -> ConfigError:
+    """One line for a validation error of the global keys or a sweep spec."""
+    e = err.errors()[0]
+    loc = ".".join(str(x) for x in e["loc"])
+    if e["type"] == "extra_forbidden":
+        return ConfigError(f"{what}: {loc}: unknown key; valid keys: "
+                           f"{', '.join(sorted(model.model_fields))}")
+    if model is SweepSpec and e["loc"] and e["loc"][0] == "grid":
+        where = ".".join(str(x) for x in e["loc"][1:2]) or "grid"
+        return ConfigError(f"{what}: grid: expected a mapping of dotted keys to non-empty "
+                           f"lists ({where}: got {e.get('input')!r})")
+    fld = model.model_fields.get(str(e["loc"][0])) if e["loc"] else None
+    ann = getattr(fld, "annotation", None)
+    expected = f"expected {_type_name(ann)}, " if isinstance(ann, type) else ""
+    return ConfigError(f"{what}: {loc}: {expected}{e['msg'].lower()} (got {e.get('input')!r})")
 
 
 @dataclass
@@ -390,19 +505,18 @@ def load_config(path: str | os.PathLike | None = None, overrides=(), *,
                 and values[k[:-5]].get("impl") != v:
             values[k[:-5]] = {}
         _apply_set(values, k, v)
-    for k, t in GLOBAL_KEYS.items():
-        if k in values and not isinstance(values[k], t) or (t is int and isinstance(values.get(k), bool)):
-            raise ConfigError(f"config error: {k}: expected {_type_name(t)}, got {values[k]!r}")
-    if values.get("chunk", 8) < 1:
-        raise ConfigError("config error: chunk: must be at least 1")
+    from pydantic import ValidationError
+
+    try:
+        GlobalConfig.model_validate({k: values[k] for k in GLOBAL_KEYS if k in values})
+    except ValidationError as e:
+        raise _model_error("config error", e, GlobalConfig) from None
     load_modules(values.get("modules", []))
     valid = sorted(GLOBAL_KEYS) + sorted(REGISTRY)
     for k in values:
         if k not in GLOBAL_KEYS and k not in REGISTRY:
             raise ConfigError(f"config error: {k}: unknown key; valid keys: {', '.join(valid)}")
     cfg = Config(values=values, source=source)
-    from pydantic import ValidationError
-
     for name, sd in sorted(REGISTRY.items(), key=lambda kv: kv[1].order):
         section = values.get(name) or {}
         if not isinstance(section, dict):
@@ -576,16 +690,3 @@ def state_of(p: Plan, name: str) -> dict:
     if p.store.stage_keys(name):
         return {"state": "stale", "seconds": None, "size": 0}
     return {"state": "missing", "seconds": None, "size": 0}
-
-
-# execution and sweeps live in executor.py (which imports this module); they are part of
-# this module's interface, resolved on first use so that either module can be imported first
-_EXECUTOR_NAMES = {"run", "run_sweep", "sweep_points", "Inputs", "RunResult"}
-
-
-def __getattr__(name: str):
-    if name in _EXECUTOR_NAMES:
-        import executor
-
-        return getattr(executor, name)
-    raise AttributeError(f"module 'dag' has no attribute {name!r}")

@@ -21,7 +21,8 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
-from dag import (REGISTRY, ConfigError, FlowError, Node, Plan, StageImpl, _apply_set,
+from dag import (REGISTRY, ConfigError, FlowError, Node, Plan, StageImpl, SweepSpec, _apply_set,
+                 _model_error,
                  default_config_path, load_config, load_modules, plan, read_yaml)
 from store import ArraySpec, ArtifactLock, FileHashCache, LockTimeout, Store
 
@@ -88,6 +89,58 @@ def _prepare(si: StageImpl, cfg, views) -> dict:
     return {"dims": _bind_dims(views), "attrs": {}}
 
 
+def _wants(fn) -> set[str]:
+    """Which of the engine's helpers (`log`, `progress`) a stage function takes."""
+    import inspect
+
+    try:
+        params = inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return set()
+    return {n for n in ("log", "progress") if n in params}
+
+
+class StageLog:
+    """What the engine hands a stage as `log`: one line per call, prefixed with the stage's
+    name, on stderr unless the run is quiet, and kept (attrs["log"] of the artifact)."""
+
+    def __init__(self, stage_name: str, quiet: bool, emit=None):
+        self.stage, self.quiet, self.lines = stage_name, quiet, []
+        self._emit = emit
+        self._lock = threading.Lock()
+
+    def __call__(self, msg: str) -> None:
+        line = " ".join(str(msg).split())
+        with self._lock:
+            self.lines.append(line)
+        if self._emit is not None:
+            self._emit(f"{self.stage}: {line}")
+        elif not self.quiet:
+            print(f"{self.stage}: {line}", file=sys.stderr)
+
+
+class StageProgress:
+    """What the engine hands a whole-clip stage as `progress`: `progress(total, what)` opens a
+    bar under the stage's own (hidden when quiet) and returns its `update(n=1)`."""
+
+    def __init__(self, stage_name: str, quiet: bool):
+        self.stage, self.quiet, self.bars = stage_name, quiet, []
+
+    def __call__(self, total: int, what: str = ""):
+        from tqdm import tqdm
+
+        desc = f"{self.stage} ({what})" if what else self.stage
+        bar = tqdm(total=int(total), desc=desc, unit="frame", file=sys.stderr,
+                   disable=self.quiet, leave=False, dynamic_ncols=True, mininterval=0.2)
+        self.bars.append(bar)
+        return lambda n=1: bar.update(n)
+
+    def close(self) -> None:
+        for b in self.bars:
+            b.close()
+        self.bars = []
+
+
 def _run_chunk(payload: dict) -> int:
     """One frame chunk of a per-frame stage; runs on a dask worker (thread or process)."""
     load_modules(payload["modules"])
@@ -98,7 +151,12 @@ def _run_chunk(payload: dict) -> int:
     views = _open_inputs(store, payload["inputs"])
     t0, t1, idx = payload["t0"], payload["t1"], payload["index"]
     start = time.perf_counter()
-    out = si.fn(cfg=cfg, t=slice(t0, t1), **views)
+    extra = {}
+    if "log" in _wants(si.fn):
+        extra["log"] = StageLog(payload["stage"], payload.get("quiet", False))
+    if "progress" in _wants(si.fn):  # per-frame progress is the engine's bar of chunks
+        extra["progress"] = lambda total, what="": (lambda n=1: None)
+    out = si.fn(cfg=cfg, t=slice(t0, t1), **views, **extra)
     wanted = [k for k, o in si.outputs.items() if o.per_t or idx == 0]
     missing = [k for k in wanted if k not in out]
     if missing:
@@ -135,6 +193,19 @@ class _Run:
     def log(self, msg: str) -> None:
         if not self.quiet:
             print(msg, file=sys.stderr)
+
+    def _helpers(self, node: Node, attrs: dict) -> dict:
+        """`log` and `progress` for a whole-clip or streaming stage that takes them; the log's
+        lines end up in the artifact's attrs["log"]."""
+        wants = _wants(node.impl.fn)
+        out = {}
+        if "log" in wants:
+            log = StageLog(node.name, self.quiet, emit=None if self.quiet else self.log)
+            attrs["log"] = log.lines  # the same list: filled while the stage runs
+            out["log"] = log
+        if "progress" in wants:
+            out["progress"] = StageProgress(node.name, self.quiet)
+        return out
 
     def close(self) -> None:
         if self.client is not None:
@@ -200,7 +271,7 @@ class _Run:
         if done:
             self.log(f"{node.name}: resuming at chunk {todo[0][0] if todo else len(bounds)} "
                      f"({len(done)} of {len(bounds)} chunks already done)")
-        payloads = [{"modules": list(self.p.config.values.get("modules", [])),
+        payloads = [{"modules": list(self.p.config.values.get("modules", [])), "quiet": self.quiet,
                      "stage": node.name, "impl": si.impl,
                      "cfg": node.cfg.model_dump(mode="python"), "store": str(self.p.store.root),
                      "key": node.key, "inputs": input_keys, "index": i, "t0": t0, "t1": t1}
@@ -263,6 +334,8 @@ class _Run:
             kwargs["out_dir"] = art.files_dir()
         bar = self.bar(node.name, T)
         g = art.group("r+")
+        helpers = self._helpers(node, attrs)
+        kwargs.update(helpers)
         try:
             for i, (t0, t1, arrays) in enumerate(si.fn(cfg=node.cfg, chunk=chunk, **kwargs)):
                 if i not in done:
@@ -270,6 +343,8 @@ class _Run:
                 bar.update(t1 - t0)
         finally:
             bar.close()
+            if "progress" in helpers:
+                helpers["progress"].close()
         return ("resumed" if done else "ran"), n_chunks - len(done)
 
     def _whole(self, node, art, views, attrs):
@@ -286,7 +361,13 @@ class _Run:
         bar = self.bar(node.name, 1, unit="step")
         try:
             start = time.perf_counter()
-            out = dict(si.fn(cfg=node.cfg, **kwargs) or {})
+            helpers = self._helpers(node, attrs)
+            kwargs.update(helpers)
+            try:
+                out = dict(si.fn(cfg=node.cfg, **kwargs) or {})
+            finally:
+                if "progress" in helpers:
+                    helpers["progress"].close()
             attrs.update(out.pop("attrs", {}))
             missing = set(si.outputs) - set(out)
             if missing:
@@ -426,20 +507,19 @@ def sweep_points(spec: dict, base_dir: Path) -> list[tuple[str, dict]]:
     """
     import itertools
 
-    allowed = {"base", "set", "grid", "points", "until", "store"}
-    for k in spec:
-        if k not in allowed:
-            raise ConfigError(f"sweep error: {k}: unknown key; valid keys: {', '.join(sorted(allowed))}")
-    grid = spec.get("grid") or {}
-    if not isinstance(grid, dict) or not all(isinstance(v, list) and v for v in grid.values()):
-        raise ConfigError("sweep error: grid: expected a mapping of dotted keys to non-empty lists")
-    base = spec.get("base")
-    base_path = (base_dir / base) if base else default_config_path()
+    from pydantic import ValidationError
+
+    try:
+        sp = SweepSpec.model_validate(spec)
+    except ValidationError as e:
+        raise _model_error("sweep error", e, SweepSpec) from None
+    grid = sp.grid
+    base_path = (base_dir / sp.base) if sp.base else default_config_path()
     base_values = read_yaml(base_path, "sweep base config")
-    for k, v in (spec.get("set") or {}).items():
+    for k, v in sp.set.items():
         _apply_set(base_values, k, v)
-    if spec.get("store"):
-        base_values["store"] = spec["store"]
+    if sp.store:
+        base_values["store"] = sp.store
     keys = list(grid)
     points = []
     for i, combo in enumerate(itertools.product(*(grid[k] for k in keys))):
@@ -447,11 +527,11 @@ def sweep_points(spec: dict, base_dir: Path) -> list[tuple[str, dict]]:
         for k, v in zip(keys, combo):
             _apply_set(values, k, v)
         name = ",".join(f"{k}={v}" for k, v in zip(keys, combo)) or "base"
-        for k, v in ((spec.get("points") or {}).get(name) or {}).items():
+        for k, v in (sp.points.get(name) or {}).items():
             _apply_set(values, k, v)
         slug = re.sub(r"[^A-Za-z0-9._=-]+", "_", name.replace(",", "__").replace("=", "-"))
         points.append((name, _substitute(values, {"point": slug, "index": str(i)})))
-    unknown = set(spec.get("points") or {}) - {n for n, _ in points}
+    unknown = set(sp.points) - {n for n, _ in points}
     if unknown:
         raise ConfigError(f"sweep error: points: no such point {sorted(unknown)[0]!r}; points: "
                           f"{', '.join(n for n, _ in points)}")

@@ -27,6 +27,7 @@ sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
 
 import dag  # noqa: E402
+import executor  # noqa: E402
 
 
 def _time(fn, repeat=3):
@@ -48,14 +49,14 @@ splat: {{impl: builtin, n: 2000}}
 encode: {{output: {tmp / 'out.mp4'}, contact_sheet: {tmp / 'sheet.png'}}}
 """)
     t = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "cli", "run", str(cfg_path), "-q"], check=True,
+    subprocess.run([sys.executable, "-m", "cli", "run", str(cfg_path), "--until", "encode", "-q"], check=True,
                    cwd=HERE.parent)
     first = time.perf_counter() - t
-    proc = _time(lambda: subprocess.run([sys.executable, "-m", "cli", "run", str(cfg_path), "-q"],
+    proc = _time(lambda: subprocess.run([sys.executable, "-m", "cli", "run", str(cfg_path), "--until", "encode", "-q"],
                                         check=True, cwd=HERE.parent))
-    code = ("import sys,time; t=time.perf_counter(); import dag; "
-            f"c=dag.load_config({str(cfg_path)!r}); p=dag.plan(c); "
-            "r=dag.run(p, quiet=True); assert not r.ran, r.ran; "
+    code = ("import sys,time; t=time.perf_counter(); import dag, executor; "
+            f"c=dag.load_config({str(cfg_path)!r}); p=dag.plan(c, until='encode'); "
+            "r=executor.run(p, quiet=True); assert not r.ran, r.ran; "
             "print(time.perf_counter()-t, 'torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
                          text=True, cwd=HERE.parent).stdout.split()
@@ -95,7 +96,7 @@ def bench_store(tmp: Path, frames: int) -> list[tuple[str, str]]:
             shutil.rmtree(s, ignore_errors=True)
             c = dag.load_config(values={"modules": ["bench_stages"], "store": str(s),
                                         "chunk": chunk, "b_frames": {"frames": frames}})
-            dag.run(dag.plan(c, until="b_frames"), workers=workers, quiet=True)
+            executor.run(dag.plan(c, until="b_frames"), workers=workers, quiet=True)
         return go
 
     def plain_threads():
@@ -128,7 +129,7 @@ def bench_scene(tmp: Path, frames: int) -> list[tuple[str, str]]:
     s = tmp / "scstore"
     c = dag.load_config(values={"store": str(s), "scene": {"frames": frames}})
     t = time.perf_counter()
-    dag.run(dag.plan(c, until="scene"), workers=2, quiet=True)
+    executor.run(dag.plan(c, until="scene"), workers=2, quiet=True)
     rows.append(("scene stage via the engine (2 workers, + zarr writes of 9 outputs)",
                  f"{frames / (time.perf_counter() - t):.2f} fps"))
     return rows

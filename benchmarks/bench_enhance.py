@@ -21,6 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 import dag  # noqa: E402
+import executor  # noqa: E402
 
 
 def _arr(p, stage, name):
@@ -35,10 +36,10 @@ def main() -> None:
     a = ap.parse_args()
     cfg = dag.load_config(None, [f"scene.frames={a.frames}"])
     with tempfile.TemporaryDirectory() as tmp:
-        dag.run(dag.plan(cfg, until="preview", store=tmp), quiet=True, workers=a.workers)
+        executor.run(dag.plan(cfg, until="preview", store=tmp), quiet=True, workers=a.workers)
         t0 = time.perf_counter()
         p = dag.plan(cfg, until="enhance", store=tmp)
-        res = dag.run(p, quiet=True, workers=a.workers)
+        res = executor.run(p, quiet=True, workers=a.workers)
         wall = time.perf_counter() - t0
         st = res.manifest["stages"]
         print(f"demo enhancement path, {a.frames} frames at 640x480, workers={a.workers}")
@@ -53,7 +54,7 @@ def main() -> None:
             from stages.evaluate._scores import region_scores
 
             po = dag.plan(cfg, until="oracle", store=tmp)
-            dag.run(po, quiet=True, workers=a.workers)
+            executor.run(po, quiet=True, workers=a.workers)
             oracle, prev, enh = _arr(po, "oracle", "frames"), _arr(p, "preview", "frames"), \
                 _arr(p, "srgb", "frames")
             region = ~_arr(p, "regions", "background").astype(bool)

@@ -19,6 +19,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import dag  # noqa: E402
+import executor  # noqa: E402
 
 
 def main() -> None:
@@ -32,9 +33,9 @@ def main() -> None:
         sets.append("place.lift=depth")
     with tempfile.TemporaryDirectory() as tmp:
         cfg = dag.load_config(None, sets)
-        dag.run(dag.plan(cfg, until="scene", store=tmp), quiet=True, workers=a.workers)
+        executor.run(dag.plan(cfg, until="scene", store=tmp), quiet=True, workers=a.workers)
         t0 = time.perf_counter()
-        res = dag.run(dag.plan(cfg, until="preview", store=tmp), quiet=True, workers=a.workers)
+        res = executor.run(dag.plan(cfg, until="preview", store=tmp), quiet=True, workers=a.workers)
         wall = time.perf_counter() - t0
     st = res.manifest["stages"]
     print(f"demo preview path, {a.frames} frames, depth={a.depth}, workers={a.workers}")

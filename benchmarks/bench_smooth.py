@@ -16,6 +16,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import dag  # noqa: E402
+import executor  # noqa: E402
 
 
 def main() -> None:
@@ -27,14 +28,14 @@ def main() -> None:
     base = [f"scene.frames={a.frames}", f"smooth-bracelet.steps={a.steps}"]
     with tempfile.TemporaryDirectory() as tmp:
         cfg = dag.load_config(None, base)
-        dag.run(dag.plan(cfg, until="scene", store=tmp), quiet=True, workers=a.workers)
+        executor.run(dag.plan(cfg, until="scene", store=tmp), quiet=True, workers=a.workers)
         t0 = time.perf_counter()
-        res = dag.run(dag.plan(cfg, store=tmp), quiet=True, workers=a.workers)
+        res = executor.run(dag.plan(cfg, store=tmp), quiet=True, workers=a.workers)
         wall = time.perf_counter() - t0
         rows = []
         for W in (5, 9):                 # each alone (in the whole run it overlaps others)
             c = dag.load_config(None, base + [f"smooth-bracelet.window={W}"])
-            r = dag.run(dag.plan(c, until="smooth-bracelet", store=tmp), quiet=True,
+            r = executor.run(dag.plan(c, until="smooth-bracelet", store=tmp), quiet=True,
                         workers=a.workers, force="smooth-bracelet")
             rows.append((W, r.manifest["stages"]["smooth-bracelet"]["seconds"]))
     print(f"demo {a.frames} frames 640x480, {a.steps} Adam steps per frame, workers={a.workers}")

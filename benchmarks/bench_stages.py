@@ -2,9 +2,8 @@
 measured is the engine's (zarr writes, hashing, markers) and not the stage's."""
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict
 
-from dag import stage
+from dag import StageConfig, stage
 
 _FRAMES: dict = {}
 
@@ -19,15 +18,14 @@ def frames_for(frames: int, h: int, w: int, seed: int = 0) -> np.ndarray:
     return _FRAMES[key]
 
 
-class BenchCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class BenchCfg(StageConfig):
     frames: int = 300
     height: int = 480
     width: int = 640
     seed: int = 0
 
 
-@stage("b_frames", impl="copy", config=BenchCfg, per_frame=True, auto=False,
+@stage("b_frames", impl="copy", config=BenchCfg, kind="per_frame", auto=False,
        outputs={"frames": "u8[T,H,W,3] sRGB"},
        prepare=lambda c: {"dims": {"T": c.frames, "H": c.height, "W": c.width}})
 def b_frames(*, cfg, t):

@@ -15,6 +15,8 @@ import click
 
 import dag
 
+import executor
+
 CONFIG_ARG = click.argument("config", required=False, type=click.Path(dir_okay=False))
 SET_OPT = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
                        help="Override a config key, e.g. --set scene.frames=16 (repeatable).")
@@ -81,7 +83,7 @@ def run(config, until, force, overrides, store, workers, scheduler, quiet):
     """Run the pipeline of CONFIG (default: the built-in demo)."""
     cfg = dag.load_config(config, list(overrides))
     p = dag.plan(cfg, until=until, store=store)
-    res = dag.run(p, force=force, workers=workers, scheduler=scheduler, quiet=quiet,
+    res = executor.run(p, force=force, workers=workers, scheduler=scheduler, quiet=quiet,
                   argv=sys.argv[1:])
     m = res.manifest
     if not quiet:
@@ -170,7 +172,7 @@ def gc(store, config, keep_runs, dry_run):
 @_user_errors
 def sweep(sweep_file, store, parallel, quiet):
     """Run a grid of configs (SWEEP.yaml) over one store; shared stages run once."""
-    rows, failed = dag.run_sweep(Path(sweep_file), store=store, parallel=parallel, quiet=quiet)
+    rows, failed = executor.run_sweep(Path(sweep_file), store=store, parallel=parallel, quiet=quiet)
     click.echo(_table(rows, ["point", "status", "ran", "cached", "seconds", "outputs"]))
     if failed:
         sys.exit(1)

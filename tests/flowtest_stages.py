@@ -8,20 +8,18 @@ import os
 import time
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict
 
-from dag import stage
+from dag import StageConfig, stage
 
 
-class SrcCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class SrcCfg(StageConfig):
     frames: int = 40
     size: int = 16
     value: float = 1.0
     sleep: float = 0.0  # seconds per chunk, to let a test kill a run midway
 
 
-@stage("t_src", impl="gen", config=SrcCfg, per_frame=True, auto=False,
+@stage("t_src", impl="gen", config=SrcCfg, kind="per_frame", auto=False,
        outputs={"img": "f32[T,H,W] a.u.", "scale": "f64[2] a.u."},
        prepare=lambda c: {"dims": {"T": c.frames, "H": c.size, "W": c.size},
                           "attrs": {"fps": 10.0}})
@@ -37,19 +35,17 @@ def t_src(*, cfg, t):
     return {"img": base[t] * cfg.value, "scale": np.array([cfg.value, 2.0])}
 
 
-class MapCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class MapCfg(StageConfig):
     gain: float = 2.0
 
 
-@stage("t_map", impl="mul", config=MapCfg, per_frame=True, auto=False,
+@stage("t_map", impl="mul", config=MapCfg, kind="per_frame", auto=False,
        inputs={"src": "t_src"}, outputs={"img": "f32[T,H,W] a.u."})
 def t_map(src, *, cfg, t):
     return {"img": np.asarray(src["img"][t]) * cfg.gain}
 
 
-class SumCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class SumCfg(StageConfig):
     offset: float = 0.0
 
 

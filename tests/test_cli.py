@@ -102,8 +102,8 @@ def test_real_subprocess_help_and_errors(cfg_file, tmp_path):
 
 def test_noop_rerun_imports_no_torch(cfg_file, tmp_path):
     assert _sub(["run", str(cfg_file), "--until", "t_sum", "-q"], tmp_path).returncode == 0
-    code = ("import sys, dag; c = dag.load_config(sys.argv[1]); "
-            "r = dag.run(dag.plan(c, until='t_sum'), quiet=True); "
+    code = ("import sys, dag, executor; c = dag.load_config(sys.argv[1]); "
+            "r = executor.run(dag.plan(c, until='t_sum'), quiet=True); "
             "print(len(r.ran), 'torch' in sys.modules, 'cv2' in sys.modules)")
     r = subprocess.run([sys.executable, "-c", code, str(cfg_file)], capture_output=True,
                        text=True, cwd=tmp_path)

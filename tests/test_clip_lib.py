@@ -338,11 +338,13 @@ def test_metrics_stage_reports_clip_with_a_local_model(clip_dir, tmp_path):
 
     import dag
 
+    import executor
+
     out = tmp_path / "m.json"
     sets = ["scene.frames=10", "splat.n=3000", f"metrics.clip={clip_dir}",
             f"metrics.output={out}"]
     p = dag.plan(dag.load_config(None, sets), until="metrics", store=tmp_path / "st")
-    dag.run(p, quiet=True, workers=2)
+    executor.run(p, quiet=True, workers=2)
     m = json.loads(out.read_text())["clip"]
     assert m["reference"] == "plain render"
     for v in ("preview", "enhanced", "final"):

@@ -49,6 +49,39 @@ def _perturb(net, seed=2):
         w.add_(torch.randn(w.shape, generator=g) * 0.01)
 
 
+# Outputs of two networks with the same bytes of weights, on the same input, computed along
+# different code paths (weights read from a diffusers folder or a checkpoint vs built in memory:
+# other memory layouts and alignments make oneDNN/MKL pick other CPU kernels, which sum in
+# another order). Each of the ~140 conv/linear layers on the way (UNet + enhanced decoder) sums
+# up to 1152 float32 products; reordering such a sum moves it by a few float32 roundoffs
+# (2^-24 = 6e-8) relative to its O(1) terms, and the GroupNorms and attention softmaxes carry
+# that through the depth of the network. Measured on the tiny nets over 10 inputs: <= 1.5e-5
+# between contiguous and channels_last runs (and 1-4 threads), <= 8.4e-6 from a float64
+# evaluation. 1e-4 is ~7x that, on outputs in [-1, 1]; a real difference in weights is not
+# hidden by it since the weights themselves are compared byte for byte (and scaling one
+# conv_out weight by 1.001 already moves the output by 2.3e-4).
+OUT_ATOL = 1e-4
+
+
+def _same_bytes(a, b) -> bool:
+    """The same dtype, shape and bytes (unlike torch.equal, -0.0 != 0.0 and NaN == NaN)."""
+    if a.dtype != b.dtype or a.shape != b.shape:
+        return False
+    return torch.equal(a.detach().cpu().contiguous().reshape(-1).view(torch.uint8),
+                       b.detach().cpu().contiguous().reshape(-1).view(torch.uint8))
+
+
+def _same_weights(x, y) -> None:
+    sa, sb = x.state_dict(), y.state_dict()
+    assert sa.keys() == sb.keys()
+    differ = [k for k in sa if not _same_bytes(sa[k], sb[k])]
+    assert not differ, f"{len(differ)} tensors differ, first {differ[:3]}"
+
+
+def _close_outputs(got, want) -> None:
+    torch.testing.assert_close(got, want, rtol=0, atol=OUT_ATOL)
+
+
 def _one_line_error(fn, match: str) -> str:
     with pytest.raises(NetError, match=match) as ei:
         fn()
@@ -84,6 +117,8 @@ def test_widened_conv_in_keeps_the_pretrained_output(cfgs, tmp_path):
     g = torch.Generator().manual_seed(0)
     x, a = (torch.randn(1, 4, 16, 16, generator=g) for _ in range(2))
     emb = torch.randn(1, 5, cfgs[0]["cross_attention_dim"], generator=g)
+    # 1e-5 on outputs of ~1: a 16-channel conv_in sums in another order than the 4-channel one
+    # (and w0 / 3 is rounded); measured <= 1.7e-6 here and across memory layouts
     with torch.no_grad():
         want = ref(x, 999, encoder_hidden_states=emb).sample
         got = unet(torch.cat([x, torch.zeros(1, 12, 16, 16)], 1), 999,
@@ -119,6 +154,8 @@ def test_enhanced_decoder_starts_as_the_vae_decoder(cfgs, post_quant):
         want = vae.decode(z).sample
         got = dec(z, cond)
         assert got.shape == (1, 3, S, S)
+        # the same modules on the same tensors, plus the zero projections' exact zeros: the
+        # same arithmetic, bit-identical in practice (1e-6 is slack, ~8 ulp of outputs ~1.5)
         assert torch.allclose(got, want, atol=1e-6)
         # E_f starts from the VAE encoder: three equal conditions give its features
         assert torch.allclose(ef.conv_in(cond), vae.encoder.conv_in(c), atol=1e-5)
@@ -173,13 +210,13 @@ def test_from_pretrained_matches_from_configs(cfgs, tmp_path):
     a = EnhanceNet.from_pretrained(sd)
     b = EnhanceNet.from_configs(*cfgs, seed=0)
     assert a.null_text == "zeros" and not a.training
-    sa, sb = a.state_dict(), b.state_dict()
-    assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+    _same_weights(a, b)                                        # the same bytes loaded
     c = _conds()
     _perturb(a)
     _perturb(b)
-    with torch.no_grad():
-        assert torch.equal(a(*c), b(*c))
+    _same_weights(a, b)
+    with torch.no_grad():                                      # other kernels: OUT_ATOL
+        _close_outputs(a(*c), b(*c))
 
 
 def test_from_pretrained_uses_the_clip_empty_prompt(cfgs, tmp_path):
@@ -203,7 +240,7 @@ def test_from_pretrained_uses_the_clip_empty_prompt(cfgs, tmp_path):
     assert torch.allclose(net.null_embed, want, atol=1e-6)
     assert not EnhanceNet.from_pretrained(sd, null_text="zeros").null_embed.any()
     back, _ = load_checkpoint(save_checkpoint(net, tmp_path / "ck"))   # kept in the checkpoint
-    assert back.null_text == "clip" and torch.equal(back.null_embed, net.null_embed)
+    assert back.null_text == "clip" and _same_bytes(back.null_embed, net.null_embed)
     shutil.rmtree(sd / "tokenizer")
     _one_line_error(lambda: EnhanceNet.from_pretrained(sd, null_text="clip"),
                     "needs text_encoder/ and tokenizer/")
@@ -219,11 +256,10 @@ def test_checkpoint_round_trip(checkpoint):
     back, extra = load_checkpoint(folder)
     assert extra == {"stage": "f_br", "step": 7, "lr": 3e-5}
     assert not back.training
-    sa, sb = net.state_dict(), back.state_dict()
-    assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+    _same_weights(net, back)                                   # the same bytes loaded
     c = _conds(seed=5)
-    with torch.no_grad():
-        assert torch.equal(net(*c), back(*c))
+    with torch.no_grad():       # weights in other buffers (alignment picks kernels): OUT_ATOL
+        _close_outputs(back(*c), net(*c))
     # the VAE decoder is stored once (the enhanced decoder shares it) and stays shared
     assert back.decoder.decoder is back.vae.decoder
 

@@ -19,6 +19,8 @@ import numpy as np
 import pytest
 
 import dag
+
+import executor
 import store as st
 
 TESTS = Path(__file__).resolve().parent
@@ -39,7 +41,7 @@ def _cfg(tmp_path, **sections):
 def _run(tmp_path, until="t_sum", force=None, workers=2, **sections):
     cfg = _cfg(tmp_path, **sections)
     p = dag.plan(cfg, until=until)
-    return dag.run(p, force=force, workers=workers, quiet=True), p
+    return executor.run(p, force=force, workers=workers, quiet=True), p
 
 
 def _read(p: dag.Plan, stage: str, out: str) -> np.ndarray:
@@ -185,7 +187,7 @@ def test_sigkilled_per_frame_stage_resumes_and_is_byte_identical(tmp_path, monke
     log.write_text("")
     monkeypatch.setenv("FLOWTEST_LOG", str(log))
     # the rerun computes only the missing chunks
-    r = dag.run(dag.plan(dag.load_config(tmp_path / "c.yaml"), until="t_src"), workers=1,
+    r = executor.run(dag.plan(dag.load_config(tmp_path / "c.yaml"), until="t_src"), workers=1,
                 quiet=True)
     rec = r.manifest["stages"]["t_src"]
     assert rec["status"] == "resumed" and rec["chunks_run"] == 12 - n_before
@@ -194,7 +196,7 @@ def test_sigkilled_per_frame_stage_resumes_and_is_byte_identical(tmp_path, monke
     # byte-identical to an uninterrupted run in another store
     clean = dag.load_config(tmp_path / "c.yaml", ["store=" + str(tmp_path / "clean")])
     pc = dag.plan(clean, until="t_src")
-    dag.run(pc, workers=2, quiet=True)
+    executor.run(pc, workers=2, quiet=True)
     a = np.asarray(art.group()["img"][...])
     b = _read(pc, "t_src", "img")
     assert a.tobytes() == b.tobytes()
@@ -250,9 +252,9 @@ def test_second_run_waits_for_the_lock_or_says_who_holds_it(tmp_path):
     art = p.store.artifact("t_src", p.nodes["t_src"].key)
     holder = st.ArtifactLock(art.lock_path(), "holder-run").acquire()
     with pytest.raises(dag.FlowError, match="locked by run holder-run"):
-        dag.run(p, quiet=True, lock_timeout=0.3)
+        executor.run(p, quiet=True, lock_timeout=0.3)
     threading.Timer(0.4, holder.release).start()
-    r = dag.run(p, quiet=True, lock_timeout=10)
+    r = executor.run(p, quiet=True, lock_timeout=10)
     assert r.ran == ["t_src"]
 
 
@@ -290,7 +292,7 @@ def test_distributed_scheduler_gives_the_same_result(tmp_path):
                                   dashboard_address=None) as cluster:
         cfg = _cfg(tmp_path / "d")
         p = dag.plan(cfg, until="t_map")
-        r = dag.run(p, scheduler=cluster.scheduler_address, quiet=True)
+        r = executor.run(p, scheduler=cluster.scheduler_address, quiet=True)
     assert r.ran == ["t_src", "t_map"]
     _, q = _run(tmp_path / "l", until="t_map")
     assert p.nodes["t_map"].key == q.nodes["t_map"].key  # keys do not depend on the store
@@ -308,13 +310,13 @@ def test_sweep_runs_shared_stages_once_and_resumes(tmp_path):
           t_src.value: [1.0, 2.0]
           t_map.gain: [2.0, 3.0, 4.0]
     """))
-    rows, failed = dag.run_sweep(sw, parallel=3, quiet=True)
+    rows, failed = executor.run_sweep(sw, parallel=3, quiet=True)
     assert failed == 0 and len(rows) == 6
     s = st.Store(tmp_path / "s")
     assert len(s.stage_keys("t_src")) == 2 and len(s.stage_keys("t_map")) == 6
     runs_src = sum(1 for m in s.manifests() if m["stages"]["t_src"]["status"] == "ran")
     assert runs_src == 2
-    rows, failed = dag.run_sweep(sw, parallel=3, quiet=True)
+    rows, failed = executor.run_sweep(sw, parallel=3, quiet=True)
     assert all(r[2] == "0" for r in rows)  # a second sweep computes nothing
 
 

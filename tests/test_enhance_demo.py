@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 
 import dag
+
+import executor
 from stages.evaluate._scores import region_scores
 
 SETS = ["scene.frames=96", "decode.end=16", "splat.n=12000"]  # the demo's motion, 16 frames
@@ -19,7 +21,7 @@ def run(tmp_path_factory):
     store = tmp_path_factory.mktemp("enh") / "flowstore"
     p = dag.plan(dag.load_config(None, SETS), until="enhance", store=store)
     assert "srgb" in p.nodes                               # `enhance` is srgb's alias
-    dag.run(p, quiet=True, workers=2)
+    executor.run(p, quiet=True, workers=2)
     return p
 
 
@@ -90,7 +92,7 @@ def test_flow_show_draws_the_intrinsic_maps(run, tmp_path):
 @pytest.mark.slow
 def test_enhanced_frames_are_closer_to_the_oracle_than_the_preview(run):
     p = dag.plan(run.config, until="oracle", store=run.store.root)
-    dag.run(p, quiet=True, workers=2)
+    executor.run(p, quiet=True, workers=2)
     oracle = _a(p, "oracle", "frames")
     prev, enh = _a(run, "preview", "frames"), _a(run, "srgb", "frames")
     region = ~_a(run, "regions", "background").astype(bool)     # M and M_surr

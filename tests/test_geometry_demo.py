@@ -15,6 +15,8 @@ from scipy.spatial.transform import Rotation
 
 import dag
 
+import executor
+
 FRAMES = 96
 SETS = [f"scene.frames={FRAMES}"]    # the default demo (its splat once exposed a bundle-adjustment stall)
 
@@ -27,7 +29,7 @@ def _arrays(p, stage, *names):
 def _run(tmp, sets):
     cfg = dag.load_config(None, SETS + sets)
     p = dag.plan(cfg, until="preview", store=tmp)
-    dag.run(p, quiet=True, workers=2)
+    executor.run(p, quiet=True, workers=2)
     return p
 
 

@@ -17,6 +17,8 @@ import pytest
 import yaml
 
 import dag
+
+import executor
 from cli import gui as _gui
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -79,7 +81,7 @@ def _true_visibility(srv):
 
     s = srv["session"]
     p = dag.plan(dag.load_config(srv["cfg"], SETS), until="scene", store=srv["tmp"] / "store")
-    dag.run(p, quiet=True)
+    executor.run(p, quiet=True)
     g = p.store.artifact("scene", p.nodes["scene"].key).group()
     P, D = np.asarray(g["bracelet_pose"][0]), np.asarray(g["depth"][0])
     f = render(s.gauss, viewmat=P, K=s.K, width=s.W, height=s.H).finished(s.H, s.W)

@@ -16,6 +16,8 @@ import numpy as np
 import pytest
 
 import dag
+
+import executor
 from stages.geometry import _hand, _place
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -237,7 +239,7 @@ def test_place_hand_through_the_engine_on_the_pillow_clip(tmp_path):
             "place.quality=0.003", "place.min_anchors=4"]
     p = dag.plan(dag.load_config(None, sets), until="place", store=tmp_path / "st")
     assert p.nodes["place"].impl.impl == "hand"
-    r = dag.run(p, quiet=True, workers=2)
+    r = executor.run(p, quiet=True, workers=2)
     assert "place" in r.ran
     g = p.store.artifact("place", p.nodes["place"].key).group()
     P = np.asarray(g["pose"][...])

@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 import dag
+
+import executor
 from stages.splat import gaussians as _gaussians
 from stages.io import _video
 
@@ -19,7 +21,7 @@ def _run(tmp_path, until, **sections):
     values = {"store": str(tmp_path / "flowstore"), "chunk": 8}
     values.update(sections)
     p = dag.plan(dag.load_config(values=values), until=until)
-    return dag.run(p, quiet=True, workers=2), p
+    return executor.run(p, quiet=True, workers=2), p
 
 
 def _arr(p, stage, out):
@@ -55,8 +57,7 @@ def test_video_round_trip_decode_encode_decode(tmp_path):
     assert r3.ran == [] and p3.nodes["decode"].key == p.nodes["decode"].key
 
 
-@needs_data
-def test_decode_folder_and_bad_input(tmp_path):
+def test_decode_folder_and_bad_input(tmp_path):       # makes its own frames: runs anywhere
     import cv2
 
     d = tmp_path / "frames"

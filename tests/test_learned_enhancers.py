@@ -15,6 +15,8 @@ import pytest
 
 import dag
 
+import executor
+
 pytest.importorskip("diffusers", reason="the diffusion extra is not installed")
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,14 +36,14 @@ def _sweep(tmp_path, shards):
 def data(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("datagen")
     store = str(tmp / "st")
-    rows, failed = dag.run_sweep(_sweep(tmp, 2), store=store, parallel=1, quiet=True)
+    rows, failed = executor.run_sweep(_sweep(tmp, 2), store=store, parallel=1, quiet=True)
     assert failed == 0, rows
     return {"tmp": tmp, "store": store, "first": rows}
 
 
 @pytest.mark.slow
 def test_datagen_sweep_resumes_and_a_larger_sweep_reuses_its_shards(data):
-    rows, failed = dag.run_sweep(_sweep(data["tmp"], 3), store=data["store"], parallel=1,
+    rows, failed = executor.run_sweep(_sweep(data["tmp"], 3), store=data["store"], parallel=1,
                                  quiet=True)
     assert failed == 0
     ran = {r[0]: int(r[2]) for r in rows}
@@ -116,7 +118,7 @@ def test_diffusion_enhancers_run_end_to_end_on_a_short_demo(tmp_path):
                    "shadow.impl=diffusion", f"shadow.checkpoint={ck['f_sh']}",
                    "srgb.impl=diffusion", f"srgb.checkpoint={ck['f_srgb']}"]
     p = dag.plan(dag.load_config(None, sets), until="srgb", store=tmp_path / "st")
-    dag.run(p, quiet=True, workers=2)
+    executor.run(p, quiet=True, workers=2)
 
     def a(stage, name):
         return np.asarray(p.store.artifact(stage, p.nodes[stage].key).group()[name][...])
@@ -172,7 +174,7 @@ def test_datagen_from_a_folder_of_photos_with_masks(tmp_path):
             "datagen.size=32"]
     p = dag.plan(dag.load_config(None, sets), until="datagen", store=tmp_path / "st")
     assert list(p.nodes) == ["datagen"]                    # needs no video
-    dag.run(p, quiet=True)
+    executor.run(p, quiet=True)
     g = p.store.artifact("datagen", p.nodes["datagen"].key).group()
     assert g["srgb_cond"].shape == (2, 3, 32, 32, 3)
     assert np.asarray(g["mask"][...]).max() > 0.5
@@ -180,7 +182,7 @@ def test_datagen_from_a_folder_of_photos_with_masks(tmp_path):
                            / "samples.png"))
     assert sheet is not None and sheet.shape[1] > 3 * 4 * 96      # 3 nets x 4 tiles, >= 96 px
     with pytest.raises(dag.FlowError, match="no NAME"):
-        dag.run(dag.plan(dag.load_config(None, ["datagen.impl=folder",
+        executor.run(dag.plan(dag.load_config(None, ["datagen.impl=folder",
                                                 f"datagen.path={tmp_path / 'st'}"]),
                          until="datagen", store=tmp_path / "st2"), quiet=True)
 

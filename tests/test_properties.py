@@ -11,6 +11,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as hs
 
 import dag
+
+import executor
 import store as st
 
 TESTS = Path(__file__).resolve().parent
@@ -66,7 +68,7 @@ def test_resume_recomputes_exactly_the_missing_chunks(tmp_path, monkeypatch, fra
     cfg = dag.load_config(values={"modules": ["flowtest_stages"], "store": str(root),
                                   "chunk": chunk, "t_src": {"frames": frames, "size": 8}})
     p = dag.plan(cfg, until="t_src")
-    dag.run(p, quiet=True, workers=1)
+    executor.run(p, quiet=True, workers=1)
     art = p.store.artifact("t_src", p.nodes["t_src"].key)
     before = np.asarray(art.group()["img"][...]).tobytes()
     n = -(-frames // chunk)
@@ -80,7 +82,7 @@ def test_resume_recomputes_exactly_the_missing_chunks(tmp_path, monkeypatch, fra
     log = tmp_path / "log.txt"
     log.write_text("")
     monkeypatch.setenv("FLOWTEST_LOG", str(log))
-    r = dag.run(dag.plan(cfg, until="t_src"), quiet=True, workers=2)
+    r = executor.run(dag.plan(cfg, until="t_src"), quiet=True, workers=2)
     assert r.manifest["stages"]["t_src"]["chunks_run"] == len(lost)
     assert sorted(int(x) for x in log.read_text().split()[1::2]) == sorted(i * chunk for i in lost)
     assert np.asarray(art.group()["img"][...]).tobytes() == before

@@ -70,7 +70,7 @@ def test_chunk_independence_and_determinism(small):
 
 
 def test_deterministic_across_processes(small):
-    code = ("import hashlib; from stages import _scene as S; "
+    code = ("import hashlib; from stages.demo import _scene as S; "
             "r = S.render(S.SceneParams(frames=8, width=160, height=120, seed=0), 3, 4); "
             "print(hashlib.sha256(r['frames'].tobytes() + r['depth'].tobytes()).hexdigest())")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,

@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 
 import dag
+
+import executor
 from stages.evaluate._scores import warping_error
 
 SETS = ["scene.frames=96", "decode.end=24", "splat.n=12000"]  # the demo's motion, 24 frames
@@ -17,7 +19,7 @@ def test_final_flickers_less_than_the_enhanced_frames(tmp_path):
     out = tmp_path / "metrics.json"
     p = dag.plan(dag.load_config(None, SETS + [f"metrics.output={out}"]), until="metrics",
                  store=tmp_path / "st")
-    dag.run(p, quiet=True, workers=2)
+    executor.run(p, quiet=True, workers=2)
 
     def a(stage, name):
         return np.asarray(p.store.artifact(stage, p.nodes[stage].key).group()[name][...])

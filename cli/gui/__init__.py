@@ -137,9 +137,9 @@ class Session:
         return points[self.point]
 
     def _run(self, p) -> None:
-        import dag
+        import executor
 
-        dag.run(p, quiet=True)
+        executor.run(p, quiet=True)
 
     @staticmethod
     def _group(p, name):

@@ -1,4 +1,9 @@
-"""camera: see the functions below."""
+"""Pinhole camera helpers shared by every phase: K and pose checks, pixel rays, resizing.
+
+Conventions: OpenCV camera (x right, y down, z forward), metres; ``K`` f64[3,3]
+``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` in pixels with integer pixel centres (column ``u`` is
+centred at x = u); poses f64[4,4] rigid object-to-camera, ``X_cam = R X_obj + t``.
+"""
 
 from __future__ import annotations
 
@@ -33,22 +38,84 @@ def k_from_fov(width: int, height: int, fov_deg: float = 60.0) -> np.ndarray:
                      [0.0, 0.0, 1.0]], dtype=np.float64)
 
 
-def check_K(K, where: str = "K") -> np.ndarray:
-    """Validate and return ``K`` as f64[3,3]: finite, fx, fy > 0, K[1,0] == 0, K[2] == [0,0,1]."""
+def check_K(K, where: str = "K", error: type[ValueError] = CameraError) -> np.ndarray:
+    """Validate and return ``K`` as f64[3,3]: finite, fx, fy > 0, K[1,0] == 0, K[2] == [0,0,1].
+
+    ``where`` starts the one-line message; ``error`` is the exception class raised (a
+    ``ValueError`` subclass: a library passes its own, e.g. ``PoseError``).
+    """
     try:
         K = np.asarray(K, dtype=np.float64)
     except (TypeError, ValueError):
-        raise CameraError(f"{where}: expected a 3x3 matrix of numbers") from None
+        raise error(f"{where}: expected a 3x3 matrix of numbers") from None
     if K.shape != (3, 3):
-        raise CameraError(f"{where}: expected a 3x3 matrix, got shape {K.shape}")
+        raise error(f"{where}: expected a 3x3 matrix, got shape {K.shape}")
     if not np.all(np.isfinite(K)):
-        raise CameraError(f"{where}: all entries must be finite numbers, got {K.tolist()}")
+        raise error(f"{where}: all entries must be finite numbers, got {K.tolist()}")
     if not (K[0, 0] > 0 and K[1, 1] > 0):
-        raise CameraError(f"{where}: fx and fy must be > 0, got fx={K[0, 0]}, fy={K[1, 1]}")
+        raise error(f"{where}: fx and fy must be > 0, got fx={K[0, 0]}, fy={K[1, 1]}")
     if K[1, 0] != 0 or not np.array_equal(K[2], [0.0, 0.0, 1.0]):
-        raise CameraError(f"{where}: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]], "
-                          f"got {K.tolist()}")
+        raise error(f"{where}: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]], "
+                    f"got {K.tolist()}")
     return K
+
+
+RIGID_TOL = 1e-4    # max |R^T R - I| and max |last row - [0, 0, 0, 1]| check_pose accepts
+
+
+def check_pose(pose, where: str = "pose", error: type[ValueError] = CameraError) -> np.ndarray:
+    """Validate and return ``pose`` as f64[4,4]: a finite rigid transform (orthonormal rotation
+    with det +1, last row [0, 0, 0, 1]), each within :data:`RIGID_TOL` (1e-4, elementwise).
+
+    Why 1e-4: it is the loosest of the checks this one replaces (the pose library's; the depth
+    library's was ~1e-6 on the rotation and ~1e-5 on the last row), so no pose that any
+    stage accepted before is refused now, and every pose a stage computes (PnP, the bilateral
+    filter, the placement, poses read back from float32 files) is orthonormal to ~1e-7. A
+    rotation that far from orthonormal scales a point by at most ~5e-5, i.e. moves a point
+    0.5 m from the camera by < 30 um, far below a pixel. The rasteriser keeps its own, tighter
+    viewmat check. ``where`` and ``error`` as in :func:`check_K`.
+    """
+    try:
+        T = np.asarray(pose, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise error(f"{where}: expected a 4x4 matrix of numbers") from None
+    if T.shape != (4, 4):
+        raise error(f"{where}: expected a 4x4 object-to-camera matrix, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise error(f"{where}: contains non-finite values")
+    R = T[:3, :3]
+    if (np.abs(R.T @ R - np.eye(3)).max() > RIGID_TOL or np.linalg.det(R) <= 0
+            or np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max() > RIGID_TOL):
+        raise error(f"{where}: not a rigid transform (rotation must be orthonormal with det +1, "
+                    "last row [0, 0, 0, 1])")
+    return T
+
+
+def pixel_rays(K, px, *, reciprocal: bool = False) -> np.ndarray:
+    """f64[..., 3] camera-frame rays ``K^-1 [x, y, 1]`` (camera z = 1) of pixels ``px``
+    f[..., 2] (x, y); the one unprojection every stage uses.
+
+    ``y' = (y - cy) / fy``, ``x' = ((x - cx) - s y') / fx`` (the skew term only when s != 0),
+    which is bit for bit what ``np.linalg.solve(K, [x, y, 1])`` gives for one pixel.
+    ``reciprocal=True`` multiplies by ``1 / fx`` and ``1 / fy`` instead of dividing: what
+    LAPACK's solve gives for several pixels at once (up to 1 ulp from dividing); the anchor
+    lift (stages/geometry/_pose.py) has always computed that, so it keeps its bytes.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    px = np.asarray(px)
+    fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+    dy, dx = px[..., 1] - cy, px[..., 0] - cx
+    y = dy * (1 / fy) if reciprocal else dy / fy
+    if s != 0:
+        dx = dx - s * y
+    x = dx * (1 / fx) if reciprocal else dx / fx
+    return np.stack([x, y, np.ones(np.shape(x))], axis=-1)
+
+
+def unproject(K, px, z, *, reciprocal: bool = False) -> np.ndarray:
+    """f64[..., 3] camera-frame points at z-depth ``z`` f[...] (m, camera z, not ray length)
+    of pixels ``px`` f[..., 2]: ``z * K^-1 [x, y, 1]`` (see :func:`pixel_rays`)."""
+    return pixel_rays(K, px, reciprocal=reciprocal) * np.asarray(z)[..., None]
 
 
 def check_dist(dist, where: str = "dist") -> np.ndarray | None:

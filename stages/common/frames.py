@@ -5,12 +5,6 @@ from __future__ import annotations
 import numpy as np
 
 
-def frame_dims(view) -> dict:
-    """prepare() result sizing T, H, W like a view's `frames` u8[T,H,W,3]."""
-    T, H, W, _ = view["frames"].shape
-    return {"dims": {"T": T, "H": H, "W": W}}
-
-
 def mask_box(mask: np.ndarray, margin: int = 0):
     """(rows, cols) slices of the box around the True pixels of bool mask [H,W], grown by
     `margin` px and clipped to the frame; None when the mask is empty."""

@@ -5,13 +5,12 @@ shares no code with the enhancement stages. Not part of a normal run (`--until o
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from dag import stage
+from dag import StageConfig, stage
 
 
-class OracleCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class OracleCfg(StageConfig):
     inner_radius: float = Field(0.034, gt=0.005, lt=0.2, description="m, as splat.inner_radius")
     aa: int = Field(4, ge=1, le=8, description="sub-samples per pixel side on the band")
     shadow_rays: int = Field(32, ge=1, le=256, description="rays over the light's disk")
@@ -23,7 +22,7 @@ def _prepare(cfg, scene, decode):
     return {"dims": {"T": T, "H": H, "W": W}}
 
 
-@stage("oracle", impl="scene", config=OracleCfg, per_frame=True, auto=False,
+@stage("oracle", impl="scene", config=OracleCfg, kind="per_frame", auto=False,
        outputs={"frames": "u8[T,H,W,3] sRGB",
                 "mask": "f32[T,H,W] mask: visible band coverage",
                 "shadow": "f32[T,H,W] mask: oracle / original shading (1 = unshadowed)",

@@ -3,13 +3,12 @@ truth (K, per-frame arm and bracelet poses, depth, normals, skin mask, shading, 
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from dag import stage
+from dag import StageConfig, stage
 
 
-class SceneCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class SceneCfg(StageConfig):
     frames: int = Field(96, ge=1, le=100000, description="number of frames")
     width: int = Field(640, ge=32, le=8192)
     height: int = Field(480, ge=32, le=8192)
@@ -39,7 +38,7 @@ def _prepare(cfg: SceneCfg) -> dict:
     return {"dims": {"T": cfg.frames, "H": cfg.height, "W": cfg.width}, "attrs": attrs}
 
 
-@stage("scene", impl="procedural", config=SceneCfg, per_frame=True, auto=False, prepare=_prepare,
+@stage("scene", impl="procedural", config=SceneCfg, kind="per_frame", auto=False, prepare=_prepare,
        version=1,
        outputs={"frames": "u8[T,H,W,3] sRGB",
                 "depth": "f32[T,H,W] m z-depth",

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-REC709 = np.array([0.2126, 0.7152, 0.0722])  # Rec. 709 luminance weights (linear RGB)
+from stages.common.colour import LUMA64
 
 
 @dataclass(frozen=True)
@@ -163,7 +163,7 @@ def grayscale(S: np.ndarray) -> np.ndarray:
     if S.ndim == 3 and S.shape[-1] == 1:
         return S[..., 0]
     if S.ndim == 3 and S.shape[-1] == 3:
-        return S @ REC709
+        return S @ LUMA64
     if S.ndim == 2:
         return S
     raise ValueError(f"shading must be [H,W], [H,W,1] or [H,W,3], got {S.shape}")

@@ -21,9 +21,9 @@ and so normals) and `folder` (real photos with masks, and normals maps where you
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field, field_validator
 
-from dag import stage
+from dag import StageConfig, stage
 
 NETS = ("br", "sh", "srgb")
 DATA = {f"{n}_cond": "f16[N,3,S,S,3] the three conditions c1 c2 c3" for n in NETS}
@@ -31,14 +31,20 @@ DATA.update({f"{n}_target": "f16[N,S,S,3] the target" for n in NETS})
 DATA.update({"mask": "f16[N,S,S] bracelet mask M", "source": "i32[N] frame / image index"})
 
 
-class DatagenOracleCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class DatagenOracleCfg(StageConfig):
     shard: int = Field(0, ge=0, description="which shard of the dataset (a sweep's grid key)")
     samples: int = Field(8, ge=1, le=4096, description="samples in this shard")
     size: int = Field(64, ge=16, le=1024, description="crop side, px (a multiple of 8)")
     seed: int = Field(0, description="dataset seed; sample i of shard k uses (seed, k, i)")
     expand: float = Field(3.0, ge=1.2, le=10, description="crop side / the bracelet's extent")
     min_mask_px: int = Field(30, ge=1, description="frames with a smaller bracelet are skipped")
+
+    @field_validator("size")
+    @classmethod
+    def _multiple_of_8(cls, v: int) -> int:
+        if v % 8:
+            raise ValueError(f"size must be a multiple of 8 (the VAE's factor), got {v}")
+        return v
 
 
 def _crop_box(M, expand, H, W):
@@ -164,17 +170,13 @@ def _jsonable(obj):
 @stage("datagen", impl="oracle", config=DatagenOracleCfg, outputs=DATA, auto=False,
        inputs={"oracle": "oracle", "camera": "camera"}, files=("samples.png",), default=True,
        version=1)
-def datagen_oracle(oracle, camera, *, cfg: DatagenOracleCfg, out_dir) -> dict:
+def datagen_oracle(oracle, camera, *, cfg: DatagenOracleCfg, out_dir, progress) -> dict:
     """One shard of training samples from the demo's oracle frames (the physically rendered
     bangle: exact mask; normals from the oracle's depth)."""
     import numpy as np
-    from tqdm import tqdm
 
     from stages.enhance.normals import normals_from_depth
 
-    if cfg.size % 8:
-        raise ValueError(f"datagen: size must be a multiple of 8 (the VAE's factor), got "
-                         f"{cfg.size}")
     masks = oracle["mask"]
     T, H, W = masks.shape
     area = np.array([(np.asarray(masks[t]) > 0.5).sum() for t in range(T)])
@@ -183,7 +185,9 @@ def datagen_oracle(oracle, camera, *, cfg: DatagenOracleCfg, out_dir) -> dict:
         raise ValueError("datagen: the bangle is not visible in any oracle frame")
     K = np.asarray(camera["K"][:], np.float64)
     samples, source = [], []
-    for i in tqdm(range(cfg.samples), desc="datagen", unit="sample", leave=False, disable=None):
+    tick = progress(cfg.samples, "samples")
+    for i in range(cfg.samples):
+        tick()
         rng = np.random.default_rng([cfg.seed, cfg.shard, i])
         t = int(usable[rng.integers(len(usable))])
         M = np.asarray(masks[t], np.float32)
@@ -197,8 +201,7 @@ def datagen_oracle(oracle, camera, *, cfg: DatagenOracleCfg, out_dir) -> dict:
     return _stack(samples, source)
 
 
-class DatagenFolderCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class DatagenFolderCfg(StageConfig):
     path: str = Field(..., description="folder of NAME.jpg|png with NAME_mask.png (and "
                                        "optionally NAME_normals.npy, f[H,W,3] camera-frame)")
     shard: int = Field(0, ge=0)
@@ -206,6 +209,8 @@ class DatagenFolderCfg(BaseModel):
     size: int = Field(64, ge=16, le=1024)
     seed: int = 0
     expand: float = Field(3.0, ge=1.2, le=10)
+
+    _multiple_of_8 = field_validator("size")(DatagenOracleCfg._multiple_of_8.__func__)
 
 
 def _folder_items(path: str) -> list:

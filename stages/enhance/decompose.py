@@ -8,12 +8,11 @@ points where the learned networks of Sec. 3.2.2 will go. See stages/enhance/reli
 from __future__ import annotations
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from dag import stage
+from dag import StageConfig, stage
 from stages.common.colour import LUMA
 from stages.common.frames import _f16
-from stages.common.frames import frame_dims as _dims
 
 
 def illuminant(img_lin: np.ndarray, p: float = 6.0, weight=None) -> np.ndarray:
@@ -62,8 +61,7 @@ def decompose(img_lin: np.ndarray, *, radii=(4, 16, 48), eps: float = 0.02,
 
 
 # ----------------------------------------------------------------------------- decompose
-class RetinexCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class RetinexCfg(StageConfig):
     radii: list[int] = Field([4, 16, 48], min_length=1, description="guided-filter radii, px")
     eps: float = Field(0.02, gt=0, description="guided-filter edge threshold (log luminance^2)")
     albedo_max: float = Field(1.0, gt=0, description="albedo cap; the excess is residual")
@@ -74,8 +72,8 @@ INTRINSICS = {"albedo": "f16[T,H,W,3] linear reflectance",
               "residual": "f16[T,H,W,3] linear non-Lambertian residual"}
 
 
-@stage("decompose", impl="retinex", config=RetinexCfg, outputs=INTRINSICS, per_frame=True,
-       inputs={"preview": "preview"}, prepare=lambda c, preview: _dims(preview), default=True,
+@stage("decompose", impl="retinex", config=RetinexCfg, outputs=INTRINSICS, kind="per_frame",
+       inputs={"preview": "preview"}, dims_from="preview", default=True,
        version=1)
 def decompose_retinex(preview, *, cfg: RetinexCfg, t: slice) -> dict:
     """I_lin = A * S + R: edge-aware multi-scale shading of log luminance (no weights)."""
@@ -102,14 +100,13 @@ def _intrinsic_missing() -> str | None:
     return None
 
 
-class IntrinsicCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class IntrinsicCfg(StageConfig):
     weights: str = Field(..., description="local folder or file with the model weights")
     device: str = "cpu"
 
 
-@stage("decompose", impl="intrinsic", config=IntrinsicCfg, outputs=INTRINSICS, per_frame=True,
-       inputs={"preview": "preview"}, prepare=lambda c, preview: _dims(preview),
+@stage("decompose", impl="intrinsic", config=IntrinsicCfg, outputs=INTRINSICS, kind="per_frame",
+       inputs={"preview": "preview"}, dims_from="preview",
        external=lambda c: {"weights": c.weights}, nokey=("device",),
        available=_intrinsic_missing, version=1)
 def decompose_intrinsic(preview, *, cfg: IntrinsicCfg, t: slice) -> dict:

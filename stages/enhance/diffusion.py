@@ -16,10 +16,9 @@ from __future__ import annotations
 
 import threading
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from dag import stage
-from stages.common.frames import frame_dims as _dims
+from dag import StageConfig, stage
 from stages.enhance.relight import RELIGHT_OUT
 from stages.enhance.shadow import SHADOW_OUT
 from stages.enhance.srgb import SRGB_OUT
@@ -28,8 +27,7 @@ _NETS: dict = {}
 _LOCK = threading.Lock()        # frame chunks run on threads: load each checkpoint once
 
 
-class DiffusionCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class DiffusionCfg(StageConfig):
     checkpoint: str = Field(..., description="checkpoint folder written by `flow train`")
     size: int | None = Field(None, ge=16, le=2048, description="network input side, px "
                                                                "(default: the training size)")
@@ -92,11 +90,11 @@ def _rep(g):
     return np.repeat(np.asarray(g, np.float32)[..., None], 3, axis=-1)
 
 
-@stage("relight", impl="diffusion", config=DiffusionCfg, per_frame=True,
+@stage("relight", impl="diffusion", config=DiffusionCfg, kind="per_frame",
        outputs=RELIGHT_OUT,
        inputs={"decompose": "decompose", "normals": "normals", "render": "render",
                "regions": "regions", "pose": "pose", "place": "place", "camera": "camera"},
-       prepare=lambda c, decompose, normals, render, regions, pose, place, camera: _dims(camera),
+       dims_from="camera",
        external=lambda c: {"checkpoint": c.checkpoint}, nokey=("device",),
        available=_missing, version=1)
 def relight_diffusion(decompose, normals, render, regions, pose, place, camera, *,
@@ -134,11 +132,11 @@ def relight_diffusion(decompose, normals, render, regions, pose, place, camera, 
     return {"shading": _f16(out), "sh": sh, "light_dir": ld}
 
 
-@stage("shadow", impl="diffusion", config=DiffusionCfg, per_frame=True,
+@stage("shadow", impl="diffusion", config=DiffusionCfg, kind="per_frame",
        outputs=SHADOW_OUT,
        inputs={"relight": "relight", "decompose": "decompose", "regions": "regions",
                "camera": "camera"},
-       prepare=lambda c, relight, decompose, regions, camera: _dims(camera),
+       dims_from="camera",
        external=lambda c: {"checkpoint": c.checkpoint}, nokey=("device",),
        available=_missing, version=1)
 def shadow_diffusion(relight, decompose, regions, camera, *, cfg: DiffusionCfg,
@@ -169,10 +167,10 @@ def shadow_diffusion(relight, decompose, regions, camera, *, cfg: DiffusionCfg,
     return {"shading": _f16(out), "visibility": _f16(vis)}
 
 
-@stage("srgb", impl="diffusion", config=DiffusionCfg, per_frame=True, outputs=SRGB_OUT,
+@stage("srgb", impl="diffusion", config=DiffusionCfg, kind="per_frame", outputs=SRGB_OUT,
        inputs={"decompose": "decompose", "shadow": "shadow", "regions": "regions",
                "preview": "preview"},
-       prepare=lambda c, decompose, shadow, regions, preview: _dims(preview),
+       dims_from="preview",
        external=lambda c: {"checkpoint": c.checkpoint}, nokey=("device",),
        available=_missing, version=1)
 def srgb_diffusion(decompose, shadow, regions, preview, *, cfg: DiffusionCfg, t: slice) -> dict:

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from dag import stage
+from dag import StageConfig, stage
 from stages.common.frames import _f16
-from stages.common.frames import frame_dims as _dims
 
 
 def normals_from_depth(D: np.ndarray, K: np.ndarray, *, smooth: float = 1.0,
@@ -51,17 +50,16 @@ def normals_from_depth(D: np.ndarray, K: np.ndarray, *, smooth: float = 1.0,
 
 
 # ----------------------------------------------------------------------------- normals
-class DepthNormalsCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class DepthNormalsCfg(StageConfig):
     smooth: float = Field(1.0, ge=0, description="Gaussian blur of the depth before, px")
     edge_ratio: float = Field(1.05, gt=1, description="a depth jump of this ratio is an edge")
     resolution: float = Field(0.5, gt=0.1, le=1, description="normals computed at this scale "
                                                             "and upsampled (they are smooth)")
 
 
-@stage("normals", impl="depth", config=DepthNormalsCfg, per_frame=True,
+@stage("normals", impl="depth", config=DepthNormalsCfg, kind="per_frame",
        outputs={"normals": "f16[T,H,W,3] unit camera-frame, facing the camera (0 = unknown)"},
-       inputs={"depth": "depth", "camera": "camera"}, prepare=lambda c, depth, camera: _dims(camera),
+       inputs={"depth": "depth", "camera": "camera"}, dims_from="camera",
        default=True, version=1)
 def normals_depth(depth, camera, *, cfg: DepthNormalsCfg, t: slice) -> dict:
     """Scene normals from the depth stage (kornia.geometry.depth.depth_to_normals)."""

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from dag import stage
+from dag import StageConfig, stage
 from stages.common.frames import _f16
-from stages.common.frames import frame_dims as _dims
 
 
 def region_masks(M: np.ndarray, expand: float, margin: float) -> tuple[np.ndarray, np.ndarray]:
@@ -28,17 +27,16 @@ def region_masks(M: np.ndarray, expand: float, margin: float) -> tuple[np.ndarra
 
 
 # ----------------------------------------------------------------------------- regions
-class RegionsCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class RegionsCfg(StageConfig):
     expand: float = Field(1.6, ge=1, description="bounding-box scale about its centre")
     margin: int = Field(12, ge=0, description="px added around the scaled box")
 
 
-@stage("regions", impl="box", config=RegionsCfg, per_frame=True,
+@stage("regions", impl="box", config=RegionsCfg, kind="per_frame",
        outputs={"bracelet": "f16[T,H,W] mask M", "surround": "f16[T,H,W] mask M_surr = 1 - M_bg - M",
                 "background": "u8[T,H,W] mask M_bg, outside the expanded box"},
        inputs={"occlude": "occlude", "camera": "camera"},
-       prepare=lambda c, occlude, camera: _dims(camera), default=True, version=1)
+       dims_from="camera", default=True, version=1)
 def regions(occlude, camera, *, cfg: RegionsCfg, t: slice) -> dict:
     """The paper's three regions: bracelet M, background M_bg, surrounding M_surr."""
     import numpy as np

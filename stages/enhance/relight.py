@@ -11,12 +11,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from dag import stage
+from dag import StageConfig, stage
 from stages.common.colour import LUMA
 from stages.common.frames import _f16
-from stages.common.frames import frame_dims as _dims
 
 SH_K = 9  # order-2 SH: 9 coefficients
 
@@ -134,19 +133,18 @@ RELIGHT_OUT = {"shading": "f16[T,H,W,3] linear, bracelet relit",
 
 
 # ----------------------------------------------------------------------------- relight
-class RelightCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class RelightCfg(StageConfig):
     beta: float = Field(0.3, ge=0, le=1, description="share of the rendered shading kept "
                                                      "(material detail)")
     near_px: float = Field(60.0, gt=0, description="fit weight falls off with distance, px")
     step: int = Field(3, ge=1, description="fit on every n-th pixel")
 
 
-@stage("relight", impl="physical", config=RelightCfg, per_frame=True,
+@stage("relight", impl="physical", config=RelightCfg, kind="per_frame",
        outputs=RELIGHT_OUT,
        inputs={"decompose": "decompose", "normals": "normals", "render": "render",
                "regions": "regions", "pose": "pose", "place": "place", "camera": "camera"},
-       prepare=lambda c, decompose, normals, render, regions, pose, place, camera: _dims(camera),
+       dims_from="camera",
        default=True, version=1)
 def relight_physical(decompose, normals, render, regions, pose, place, camera, *,
                      cfg: RelightCfg, t: slice) -> dict:

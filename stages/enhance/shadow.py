@@ -5,11 +5,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from dag import stage
+from dag import StageConfig, stage
 from stages.common.frames import _f16
-from stages.common.frames import frame_dims as _dims
 
 
 # ----------------------------------------------------------------------------- shadows
@@ -99,8 +98,7 @@ SHADOW_OUT = {"shading": "f16[T,H,W,3] linear S_enhanced",
 
 
 # ----------------------------------------------------------------------------- shadow
-class ShadowCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class ShadowCfg(StageConfig):
     cell: float = Field(5e-4, gt=0, description="shadow-map cell, m")
     bias: float = Field(1e-3, ge=0, description="shadow-map depth bias, m")
     soft: int = Field(2, ge=0, le=8, description="PCF radius, cells")
@@ -109,19 +107,20 @@ class ShadowCfg(BaseModel):
     max_direct: float = Field(0.9, ge=0, le=1, description="most of the light a shadow removes")
 
 
-@stage("shadow", impl="physical", config=ShadowCfg, per_frame=True,
+@stage("shadow", impl="physical", config=ShadowCfg, kind="per_frame",
        outputs=SHADOW_OUT,
        inputs={"relight": "relight", "regions": "regions", "depth": "depth",
                "normals": "normals", "occlude": "occlude", "pose": "pose", "splat": "splat",
                "place": "place", "camera": "camera"},
-       prepare=lambda c, relight, regions, depth, normals, occlude, pose, splat, place, camera:
-           _dims(camera), default=True, version=1)
+       dims_from="camera", default=True, version=1)
 def shadow_physical(relight, regions, depth, normals, occlude, pose, splat, place, camera, *,
                     cfg: ShadowCfg, t: slice) -> dict:
     """A shadow map of the bracelet toward the fitted light, plus contact occlusion; only the
     surrounding region is darkened."""
     import numpy as np
 
+    from stages.common.camera import unproject
+    from stages.common.colour import LUMA64
     from stages.enhance.relight import eval_sh
     from stages.splat.gaussians import from_view
 
@@ -149,7 +148,7 @@ def shadow_physical(relight, regions, depth, normals, occlude, pose, splat, plac
         ys, xs = np.nonzero(region)
         s_t = scale[i] if np.isfinite(scale[i]) else 1.0
         z = s_t * D[i][ys, xs].astype(np.float64)
-        pts = np.stack([(xs - K[0, 2]) / K[0, 0] * z, (ys - K[1, 2]) / K[1, 1] * z, z], 1)
+        pts = unproject(K, np.stack([xs, ys], 1), z)
         P = poses[i]
         caster = means @ P[:3, :3].T + P[:3, 3]
         v = shadow_visibility(pts, caster, radii, L[i], cell=cfg.cell, bias=cfg.bias,
@@ -159,9 +158,8 @@ def shadow_physical(relight, regions, depth, normals, occlude, pose, splat, plac
         nrm = N[i][ys, xs].astype(np.float64)
         nn = np.linalg.norm(nrm, axis=1, keepdims=True)
         nrm = np.where(nn > 0.5, nrm / np.maximum(nn, 1e-9), -L[i][None])
-        lum = np.array([0.2126, 0.7152, 0.0722])
-        e = np.maximum(eval_sh(SH[i], nrm) @ lum, 1e-6)
-        e_amb = max(float((eval_sh(SH[i], -L[i][None]) @ lum)[0]), 0.0)
+        e = np.maximum(eval_sh(SH[i], nrm) @ LUMA64, 1e-6)
+        e_amb = max(float((eval_sh(SH[i], -L[i][None]) @ LUMA64)[0]), 0.0)
         direct = np.clip(1.0 - e_amb / e, 0.0, cfg.max_direct)
         vmap, amap, dmap = (np.ones((H, W), np.float32), np.ones((H, W), np.float32),
                             np.zeros((H, W), np.float32))

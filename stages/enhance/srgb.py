@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from dag import stage
+from dag import StageConfig, stage
 from stages.common.colour import to_srgb, to_u8
-from stages.common.frames import frame_dims as _dims
 
 
 def recombine(albedo, shading, residual, frame_u8, background, *, gain=None) -> np.ndarray:
@@ -24,17 +23,16 @@ SRGB_OUT = {"frames": "u8[T,H,W,3] sRGB, I_refined"}
 
 
 # ----------------------------------------------------------------------------- srgb
-class SrgbCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class SrgbCfg(StageConfig):
     highlight_gain: tuple[float, float] = Field((0.5, 2.0), description="clip of the bracelet "
                                                                         "highlight scaling")
 
 
-@stage("srgb", impl="physical", config=SrgbCfg, per_frame=True, outputs=SRGB_OUT,
+@stage("srgb", impl="physical", config=SrgbCfg, kind="per_frame", outputs=SRGB_OUT,
        inputs={"decompose": "decompose", "shadow": "shadow", "regions": "regions",
                "preview": "preview"},
-       prepare=lambda c, decompose, shadow, regions, preview: _dims(preview), default=True,
-       version=1)
+       dims_from="preview", default=True,
+       aliases=("enhance",), version=1)
 def srgb_physical(decompose, shadow, regions, preview, *, cfg: SrgbCfg, t: slice) -> dict:
     """A * S_enhanced + R back to sRGB; the bracelet's highlights follow its new shading;
     background pixels are the input's bytes."""

@@ -5,13 +5,12 @@ metrics.json (and per-frame arrays)."""
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from dag import stage
+from dag import StageConfig, stage
 
 
-class MetricsCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class MetricsCfg(StageConfig):
     truth: bool = Field(False, description="the demo scene: also pose error against its truth")
     oracle: bool = Field(False, description="the demo scene: also PSNR/SSIM against the oracle "
                                             "(renders it)")
@@ -58,7 +57,7 @@ def _mean(x):
        exports=lambda c: {"metrics.json": c.output}, default=True, version=1)
 def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode=None,
             occlude=None, splat=None, oracle=None, render=None, place=None, *, cfg: MetricsCfg,
-            out_dir) -> dict:
+            out_dir, progress) -> dict:
     """Warping error, consistency and fidelity of the videos; truth-based scores on the demo."""
     import json
     import math
@@ -85,7 +84,7 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
         "final_vs_plain_render_in_M": {"psnr_db": _mean(fidelity[:, 0]),
                                        "ssim": _mean(fidelity[:, 1])},
         "clip": ({"skipped": "no local CLIP model given (metrics.clip)"} if cfg.clip is None
-                 else _clip(cfg, vids, regions, render, place)),
+                 else _clip(cfg, vids, regions, render, place, progress)),
     }
     if scene is not None and pose is not None:
         from scipy.spatial.transform import Rotation
@@ -114,12 +113,11 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
             "warp_final": warp["final"], "attrs": {"summary": report}}
 
 
-def _clip(cfg: MetricsCfg, vids, regions, render, place) -> dict:
+def _clip(cfg: MetricsCfg, vids, regions, render, place, progress) -> dict:
     """CLIP temporal consistency and CLIP score (stages/evaluate/clip.py) of each video, whole frames
     and cropped to the bracelet's region; the reference is the user's image or the plain
     render of the bracelet at the placement frame over white (a gallery picture)."""
     import numpy as np
-    from tqdm import tqdm
 
     from stages.evaluate.clip import clip_metrics
     from stages.common.frames import mask_box
@@ -148,11 +146,10 @@ def _clip(cfg: MetricsCfg, vids, regions, render, place) -> dict:
         c = mask_box(~bg[t])
         if c is not None:
             boxes[t] = [c[1].start, c[0].start, c[1].stop, c[0].stop]
-    with tqdm(total=2 * len(vids) * T, desc="metrics (CLIP)", unit="frame", leave=False,
-              disable=None) as bar:
-        whole = clip_metrics(vids, ref, cfg.clip, device=cfg.clip_device, progress=bar.update)
-        crop = clip_metrics(vids, ref, cfg.clip, device=cfg.clip_device, crop_boxes=boxes,
-                            progress=bar.update)
+    tick = progress(2 * len(vids) * T, "CLIP")
+    whole = clip_metrics(vids, ref, cfg.clip, device=cfg.clip_device, progress=tick)
+    crop = clip_metrics(vids, ref, cfg.clip, device=cfg.clip_device, crop_boxes=boxes,
+                        progress=tick)
     return {"model": whole["model"], "reference": cfg.clip_reference or "plain render",
             **{k: {"temporal_consistency": whole[k]["temporal_consistency"],
                    "clip_score": whole[k]["clip_score"],

@@ -21,7 +21,8 @@ import numpy as np
 
 
 def refine_depths(K, P_ref, ref_px, depth0, tracks, use, poses0, ref_frame: int, *,
-                  sigma_d: float = 0.003, f_scale: float = 1.0, max_nfev: int = 50):
+                  sigma_d: float = 0.003, f_scale: float = 1.0, max_nfev: int = 50,
+                  log=None):
     """(depth f64[P] m, poses f64[T,4,4]) after the joint refinement.
 
     K f64[3,3]; P_ref f64[4,4]; ref_px f[P,2] anchors at the placement frame; depth0 f[P] their
@@ -33,10 +34,11 @@ def refine_depths(K, P_ref, ref_px, depth0, tracks, use, poses0, ref_frame: int,
     from scipy.sparse import lil_matrix
     from scipy.spatial.transform import Rotation
 
+    from stages.common.camera import pixel_rays
+
     K = np.asarray(K, np.float64)
     Pn = len(depth0)
-    rays = np.stack([(ref_px[:, 0] - K[0, 2]) / K[0, 0], (ref_px[:, 1] - K[1, 2]) / K[1, 1],
-                     np.ones(Pn)], 1)
+    rays = pixel_rays(K, ref_px)
     Pinv = np.linalg.inv(P_ref)
     use = np.asarray(use, bool) & np.isfinite(tracks).all(-1)
     use[ref_frame] = False
@@ -79,11 +81,9 @@ def refine_depths(K, P_ref, ref_px, depth0, tracks, use, poses0, ref_frame: int,
                         # here: the demo then stalled at max_nfev with 2.4 deg pose error
                         # instead of converging in 6 evaluations to 0.86 deg
                         tr_options={"atol": 1e-12, "btol": 1e-12, "maxiter": 5000})
-    if sol.status == 0:
-        import sys
-
-        print(f"pose: the anchor-depth bundle adjustment stopped after {sol.nfev} "
-              "evaluations without converging", file=sys.stderr)
+    if sol.status == 0 and log is not None:
+        log(f"the anchor-depth bundle adjustment stopped after {sol.nfev} evaluations "
+            "without converging")
     cam, d = unpack(sol.x)
     poses = np.array(poses0, np.float64, copy=True)
     for k, t in enumerate(frames):

@@ -24,7 +24,7 @@ from typing import Sequence
 
 import numpy as np
 
-from stages.common.camera import CameraError, check_K
+from stages.common.camera import check_K, check_pose
 
 FAR_DEFAULT = 10.0                  # m, background plane of cylinder_depth
 DISPARITY_EPS = 1e-3                # relative disparity floor: relative depth lies in [1, 1000]
@@ -41,26 +41,6 @@ class DepthError(ValueError):
 
 
 # --------------------------------------------------------------------------- checks
-
-def _check_K(K) -> np.ndarray:
-    try:
-        return check_K(K)
-    except CameraError as e:
-        raise DepthError(str(e)) from None
-
-
-def _check_pose(pose) -> np.ndarray:
-    T = np.asarray(pose, dtype=np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise DepthError(f"pose: expected a finite 4x4 object-to-camera matrix, got shape "
-                         f"{T.shape}")
-    R = T[:3, :3]
-    if (not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(R.T @ R, np.eye(3), atol=1e-6)
-            or np.linalg.det(R) <= 0):
-        raise DepthError("pose: expected a rigid transform (orthonormal rotation with det +1, "
-                         "last row [0, 0, 0, 1])")
-    return T
-
 
 def _check_cylinder(radius, z_range) -> tuple[float, float, float]:
     r = float(radius)
@@ -116,7 +96,11 @@ def _cast(o: np.ndarray, dx, dy, dz, r: float, z0: float, z1: float) -> np.ndarr
 
 
 def _object_rays(K: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(M f64[3,3], o f64[3]): object-frame direction of pixel (x, y) is M @ [x, y, 1], origin o."""
+    """(M f64[3,3], o f64[3]): object-frame direction of pixel (x, y) is M @ [x, y, 1], origin o.
+
+    ``M = R^T K^-1``: :func:`stages.common.camera.pixel_rays` as one matrix, rotated into the
+    object frame, so the chunked caster builds each block of rays from per-row and per-column
+    terms (its rounding differs from pixel_rays' by an ulp, and the proxy depth's bytes on it)."""
     R, tr = pose[:3, :3], pose[:3, 3]
     return R.T @ np.linalg.inv(K), -R.T @ tr
 
@@ -151,7 +135,7 @@ def cylinder_depth(K, pose, radius, z_range, height, width, *, far=None, box=Non
     that region is cast and the rest is ``far``. Regions the cylinder cannot cover are skipped
     automatically (conservative projected bounding box).
     """
-    K, T = _check_K(K), _check_pose(pose)
+    K, T = check_K(K, error=DepthError), check_pose(pose, error=DepthError)
     r, z0, z1 = _check_cylinder(radius, z_range)
     try:
         H, W = operator.index(height), operator.index(width)
@@ -194,7 +178,7 @@ def cylinder_depth(K, pose, radius, z_range, height, width, *, far=None, box=Non
 def cylinder_hits(K, pose, radius, z_range, pts) -> np.ndarray:
     """f64[P] z-depth (m) of the same cylinder along the rays of sub-pixel points ``pts`` f[P,2]
     (x, y in pixels); NaN where the ray misses (no far plane)."""
-    K, T = _check_K(K), _check_pose(pose)
+    K, T = check_K(K, error=DepthError), check_pose(pose, error=DepthError)
     r, z0, z1 = _check_cylinder(radius, z_range)
     p = np.asarray(pts, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 2:

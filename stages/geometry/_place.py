@@ -23,14 +23,11 @@ import math
 
 import numpy as np
 
+from stages.common.camera import pixel_rays, unproject
+
 
 class PlaceError(ValueError):
     """A placement that can't give a pose (outside the frame, behind the camera, ...)."""
-
-
-def _ray(K: np.ndarray, px) -> np.ndarray:
-    """f64[3] camera-frame direction with z = 1 through pixel px (x, y)."""
-    return np.linalg.solve(K, np.array([px[0], px[1], 1.0]))
 
 
 def _roll_frame(C: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -51,8 +48,8 @@ def pose_from_placement(K, center, elbow, hand, depth: float, *, roll_deg: float
     K = np.asarray(K, dtype=np.float64)
     if not (np.isfinite(depth) and depth > 0):
         raise PlaceError(f"place: depth must be a positive number of metres, got {depth}")
-    C = depth * _ray(K, center)
-    E, H = depth * _ray(K, elbow), depth * _ray(K, hand)
+    C = depth * pixel_rays(K, center)
+    E, H = depth * pixel_rays(K, elbow), depth * pixel_rays(K, hand)
     d_fp = H - E
     d_fp[2] = 0.0
     n = np.linalg.norm(d_fp)
@@ -169,8 +166,7 @@ def anchor_mask(K, P, H: int, W: int, radius: float, z_range, hz: float, band: d
     else:
         Dm = np.where(np.isfinite(depth) & (depth > 0), depth, np.inf).astype(np.float32)
     v, u = np.mgrid[0:H, 0:W]
-    X = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((H, W))], -1) * \
-        Dm[..., None]
+    X = unproject(K, np.stack([u, v], -1), Dm)
     with np.errstate(invalid="ignore"):
         Xo = (X - P[:3, 3]) @ P[:3, :3]
         nrm = np.concatenate([Xo[..., :2], np.zeros_like(Xo[..., :1])], -1) @ P[:3, :3].T

@@ -22,6 +22,8 @@ import math
 
 import numpy as np
 
+from stages.common.camera import check_K, check_pose, unproject
+
 FLAG_SOLVED, FLAG_INTERP, FLAG_HELD = 0, 1, 2
 MIN_SPREAD = 0.02   # degenerate-PnP guard: 2nd/1st singular value of centred inlier points
 AMBIGUITY_CHI2 = 4.0  # the pose continuing the trajectory wins unless its squared error is this
@@ -40,25 +42,6 @@ def _arr(x, shape: tuple, name: str, dtype=np.float64) -> np.ndarray:
         want = "(" + ", ".join("?" if s is None else str(s) for s in shape) + ")"
         raise PoseError(f"{name}: expected shape {want}, got {tuple(a.shape)}")
     return a
-
-
-def _check_K(K) -> np.ndarray:
-    k = _arr(K, (3, 3), "K")
-    if not np.isfinite(k).all() or k[0, 0] <= 0 or k[1, 1] <= 0:
-        raise PoseError("K: expected finite intrinsics with fx, fy > 0")
-    return k
-
-
-def _check_pose(pose, name: str = "pose") -> np.ndarray:
-    p = _arr(pose, (4, 4), name)
-    if not np.isfinite(p).all():
-        raise PoseError(f"{name}: contains non-finite values")
-    r = p[:3, :3]
-    if (np.abs(r.T @ r - np.eye(3)).max() > 1e-4 or np.linalg.det(r) < 0
-            or np.abs(p[3] - [0, 0, 0, 1]).max() > 1e-9):
-        raise PoseError(f"{name}: not a rigid transform (rotation must be orthonormal, det +1,"
-                        " last row 0 0 0 1)")
-    return p
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -102,11 +85,10 @@ def lift(pts, z, K, pose) -> np.ndarray:
     """
     p = _arr(pts, (None, 2), "pts")
     zz = _arr(z, (len(p),), "z")
-    k, T = _check_K(K), _check_pose(pose)
+    k, T = check_K(K, error=PoseError), check_pose(pose, error=PoseError)
     with np.errstate(invalid="ignore"):
         zz = np.where(np.isfinite(zz) & (zz > 0), zz, np.nan)
-    rays = np.linalg.solve(k, np.column_stack([p, np.ones(len(p))]).T).T   # [P,3], z = 1
-    xc = rays * zz[:, None]
+    xc = unproject(k, p, zz, reciprocal=True)               # [P,3]; reciprocal: its old bytes
     return (xc - T[:3, 3]) @ T[:3, :3]                      # R^T (X_cam - t), row-wise
 
 
@@ -116,7 +98,7 @@ def project(X_obj, K, pose) -> np.ndarray:
     Returns f64[P,2] (x, y) px; NaN for non-finite points or points with camera z <= 0.
     """
     X = _arr(X_obj, (None, 3), "X_obj")
-    k, T = _check_K(K), _check_pose(pose)
+    k, T = check_K(K, error=PoseError), check_pose(pose, error=PoseError)
     xc = X @ T[:3, :3].T + T[:3, 3]
     uvw = xc @ k.T
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -268,8 +250,8 @@ def solve_poses(obj, tracks, visible, K, *, ref_frame: int, ref_pose, ransac_px:
     tr = _arr(tracks, (None, p, 2), "tracks")
     t_n = tr.shape[0]
     vis = _arr(visible, (t_n, p), "visible", dtype=bool)
-    k = _check_K(K)
-    ref_T = _check_pose(ref_pose, "ref_pose")
+    k = check_K(K, error=PoseError)
+    ref_T = check_pose(ref_pose, "ref_pose", error=PoseError)
     if t_n < 1:
         raise PoseError("tracks: no frames (T = 0)")
     if isinstance(ref_frame, bool) or not isinstance(ref_frame, (int, np.integer)) \

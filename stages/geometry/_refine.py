@@ -24,12 +24,12 @@ import numpy as np
 
 def _cast(K, P, radius, z_range, xs, ys):
     """Object-frame hit points f64[M,3] (NaN where missed) of pixel rays (xs, ys) on the proxy."""
+    from stages.common.camera import unproject
     from stages.geometry._depth import cylinder_hits
 
     pts = np.stack([xs, ys], axis=1).astype(np.float64)
     z = cylinder_hits(K, P, radius, z_range, pts)
-    Xc = np.stack([(pts[:, 0] - K[0, 2]) / K[0, 0], (pts[:, 1] - K[1, 2]) / K[1, 1],
-                   np.ones(len(pts))], 1) * z[:, None]
+    Xc = unproject(K, pts, z)
     return (Xc - P[:3, 3]) @ P[:3, :3]
 
 

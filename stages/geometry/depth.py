@@ -13,23 +13,21 @@ import threading
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from dag import stage
+from dag import StageConfig, stage
 
-from stages.common.frames import frame_dims as _dims
 
 DEPTH = {"depth": "f32[T,H,W] m z-depth (NaN = unknown)"}
 
 
-class ProxyCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class ProxyCfg(StageConfig):
     far: float = Field(10.0, gt=0, description="background plane, m")
 
 
-@stage("depth", impl="proxy", config=ProxyCfg, outputs=DEPTH, per_frame=True,
+@stage("depth", impl="proxy", config=ProxyCfg, outputs=DEPTH, kind="per_frame",
        inputs={"camera": "camera", "pose": "pose", "place": "place"},
-       prepare=lambda c, camera, pose, place: _dims(camera), default=True, version=1)
+       dims_from="camera", default=True, version=1)
 def depth_proxy(camera, pose, place, *, cfg: ProxyCfg, t: slice) -> dict:
     """Forearm proxy: a cylinder of the bracelet's inner radius along its axis, per frame."""
     import numpy as np
@@ -45,8 +43,7 @@ def depth_proxy(camera, pose, place, *, cfg: ProxyCfg, t: slice) -> dict:
     return {"depth": out.astype(np.float32)}
 
 
-class FileCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class FileCfg(StageConfig):
     path: str = Field(..., description=".npy/.npz/.zarr, a 16-bit PNG (mm) or a folder of them")
     units: Literal["m", "mm"] = Field("m", description="units of npy/npz/zarr values")
     index: Literal["source", "output"] = Field(
@@ -62,9 +59,9 @@ def _indices(cfg: FileCfg, decode, t: slice) -> list[int]:
     return idx
 
 
-@stage("depth", impl="file", config=FileCfg, outputs=DEPTH, per_frame=True,
+@stage("depth", impl="file", config=FileCfg, outputs=DEPTH, kind="per_frame",
        inputs={"camera": "camera", "decode": "decode"},
-       prepare=lambda c, camera, decode: _dims(camera), external=lambda c: {"path": c.path},
+       dims_from="camera", external=lambda c: {"path": c.path},
        version=1)
 def depth_file(camera, decode, *, cfg: FileCfg, t: slice) -> dict:
     """Depth maps from a file or a folder (resized nearest-neighbour to the frames)."""
@@ -78,8 +75,7 @@ def depth_file(camera, decode, *, cfg: FileCfg, t: slice) -> dict:
     return {"depth": src.read(idx, size=(W, H))}
 
 
-class TransformersCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class TransformersCfg(StageConfig):
     path: str = Field(..., description="local Hugging Face folder (config.json + weights)")
     device: str = Field("cpu", description="torch device")
     output: Literal["auto", "depth", "disparity"] = "auto"
@@ -99,21 +95,21 @@ def _model(cfg: TransformersCfg):
         return _MODELS[key]
 
 
-@stage("depth", impl="transformers", config=TransformersCfg, outputs=DEPTH, per_frame=True,
-       inputs={"camera": "camera"}, prepare=lambda c, camera: _dims(camera),
+@stage("depth", impl="transformers", config=TransformersCfg, outputs=DEPTH, kind="per_frame",
+       inputs={"camera": "camera"}, dims_from="camera",
        external=lambda c: {"path": c.path}, nokey=("device",), version=1)
 def depth_transformers(camera, *, cfg: TransformersCfg, t: slice) -> dict:
     """A depth-estimation network from a local Hugging Face folder (e.g. Depth Anything V2)."""
     return {"depth": _model(cfg).predict(camera["frames"][t])}
 
 
-class SceneDepthCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class SceneDepthCfg(StageConfig):
+    pass
 
 
-@stage("depth", impl="scene", config=SceneDepthCfg, outputs=DEPTH, per_frame=True,
+@stage("depth", impl="scene", config=SceneDepthCfg, outputs=DEPTH, kind="per_frame",
        inputs={"camera": "camera", "scene": "scene", "decode": "decode"},
-       prepare=lambda c, camera, scene, decode: _dims(camera), version=1)
+       dims_from="camera", version=1)
 def depth_scene(camera, scene, decode, *, cfg: SceneDepthCfg, t: slice) -> dict:
     """The demo scene's true depth."""
     src = decode.attrs.get("indices") or list(range(scene["depth"].shape[0]))

@@ -13,14 +13,12 @@ hidden part's faint edge nor the silhouette of a visible part takes the outside'
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from dag import stage
-from stages.common.frames import frame_dims as _dims
+from dag import StageConfig, stage
 
 
-class OccludeCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class OccludeCfg(StageConfig):
     sigma: float = Field(1.0, ge=0, le=20, description="Gaussian blur of the occlusion map, px")
     margin: float = Field(0.0, ge=0, description="m the bracelet may be behind the scene and "
                                                  "still show (depth noise)")
@@ -62,12 +60,12 @@ def soft_mask(alpha, br_depth, scene_depth, sigma: float, margin: float = 0.0):
     return alpha.astype(np.float32) * f, front & has & (alpha >= 0.5)
 
 
-@stage("occlude", impl="depth", config=OccludeCfg, per_frame=True,
+@stage("occlude", impl="depth", config=OccludeCfg, kind="per_frame",
        outputs={"mask": "f16[T,H,W] bracelet weight M 0..1",
                 "visible": "u8[T,H,W] 1 = bracelet seen (alpha >= 0.5, in front)",
                 "scale": "f32[T] depth scale s_t (NaN = too few anchors, then 1 or the chunk's)"},
        inputs={"render": "render", "depth": "depth", "pose": "pose", "camera": "camera"},
-       prepare=lambda c, render, depth, pose, camera: _dims(camera),
+       dims_from="camera",
        default=True, version=1)
 def occlude(render, depth, pose, camera, *, cfg: OccludeCfg, t: slice) -> dict:
     """Depth-scale alignment and the soft occlusion mask of the bracelet."""

@@ -12,9 +12,9 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from dag import stage
+from dag import StageConfig, stage
 
 PLACE = {"pose": "f64[4,4] bracelet-to-camera P1, m",
          "anchors": "f32[P,2] px at the placement frame",
@@ -22,8 +22,7 @@ PLACE = {"pose": "f64[4,4] bracelet-to-camera P1, m",
 Pixel = list[float]
 
 
-class _Common(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class _Common(StageConfig):
     frame: int = Field(0, ge=0, description="placement frame (index into the decoded frames)")
     scale: float = Field(1.0, gt=0, le=100, description="bracelet size factor")
     anchors: list[Pixel] | None = Field(None, description="anchor pixels [[x, y], ...]; "

@@ -4,9 +4,9 @@ flagged, then the bilateral filter on translation and sign-aligned quaternions."
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from dag import stage
+from dag import StageConfig, stage
 
 POSES = {"tracks": "f32[T,P,2] px anchors measured against the placement frame (NaN = not)",
          "visible": "u8[T,P] 1 = measured",
@@ -19,8 +19,7 @@ POSES = {"tracks": "f32[T,P,2] px anchors measured against the placement frame (
          "flag": "u8[T] 0 solved, 1 interpolated, 2 held from the nearest solved frame"}
 
 
-class PnpCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class PnpCfg(StageConfig):
     ransac_px: float = Field(2.0, gt=0, description="RANSAC inlier threshold, px")
     min_inliers: int = Field(6, ge=4)
     confidence: float = Field(0.999, gt=0, lt=1)
@@ -41,10 +40,8 @@ class PnpCfg(BaseModel):
 
 @stage("pose", impl="pnp", config=PnpCfg, outputs=POSES,
        inputs={"track": "track", "place": "place", "camera": "camera"}, default=True, version=1)
-def pose_pnp(track, place, camera, *, cfg: PnpCfg) -> dict:
+def pose_pnp(track, place, camera, *, cfg: PnpCfg, log, progress) -> dict:
     """PnP + RANSAC per frame, interpolation of failed frames, bilateral smoothing."""
-    import sys
-
     import numpy as np
 
     from stages.geometry._pose import PoseError, bilateral_filter, solve_poses
@@ -63,7 +60,7 @@ def pose_pnp(track, place, camera, *, cfg: PnpCfg) -> dict:
     tracks, visible = track["tracks"][:], track["visible"][:].astype(bool)
     res = solve(tracks, visible, X)
     if cfg.refine:
-        tracks, visible = _refined(cfg, camera, place, K, X, P1, f0, res["poses"])
+        tracks, visible = _refined(cfg, camera, place, K, X, P1, f0, res["poses"], progress)
         res = solve(tracks, visible, X)
         if cfg.bundle:
             from stages.geometry._bundle import refine_depths
@@ -72,7 +69,7 @@ def pose_pnp(track, place, camera, *, cfg: PnpCfg) -> dict:
             a = place["anchors"][:]
             d0 = X @ P1[2, :3] + P1[2, 3]
             d, _ = refine_depths(K, P1, a, d0, tracks, visible & res["inlier_mask"],
-                                 res["poses"], f0, sigma_d=cfg.bundle_sigma)
+                                 res["poses"], f0, sigma_d=cfg.bundle_sigma, log=log)
             X = lift(a, d, K, P1)
             res = solve(tracks, visible, X)
     raw, flag = res["poses"], res["flag"]
@@ -83,8 +80,8 @@ def pose_pnp(track, place, camera, *, cfg: PnpCfg) -> dict:
                                  sigma_rot_deg=cfg.sigma_rot_deg, weights=w)
     n_bad = int(np.sum(flag != 0))
     if n_bad:
-        print(f"pose: {n_bad} of {len(flag)} frames had too few PnP inliers and were "
-              f"interpolated or held (see pose.flag)", file=sys.stderr)
+        log(f"{n_bad} of {len(flag)} frames had too few PnP inliers and were interpolated or "
+            f"held (see pose.flag)")
     rp = res["reproj_px"]
     return {"tracks": tracks.astype(np.float32), "visible": visible.astype(np.uint8),
             "anchors_obj": X,
@@ -97,10 +94,8 @@ def pose_pnp(track, place, camera, *, cfg: PnpCfg) -> dict:
                       "median_inliers": float(np.median(res["inliers"]))}}
 
 
-def _refined(cfg: PnpCfg, camera, place, K, X, P1, f0, guesses):
+def _refined(cfg: PnpCfg, camera, place, K, X, P1, f0, guesses, progress):
     """Anchor tracks re-measured against the placement frame (stages/geometry/_refine.py)."""
-    from tqdm import tqdm
-
     from stages.geometry._depth import cylinder_hits
     from stages.geometry._pose import lift
     from stages.geometry._refine import refine_tracks
@@ -111,9 +106,7 @@ def _refined(cfg: PnpCfg, camera, place, K, X, P1, f0, guesses):
     a = place["anchors"][:]
     Y = lift(a, cylinder_hits(K, P1, r, zr, a), K, P1)
     frames = camera["frames"]
-    with tqdm(total=frames.shape[0], desc="pose (refine)", unit="frame", leave=False,
-              disable=None) as bar:
-        return refine_tracks(FrameCache(frames), f0, K, P1, X, Y, r, zr, fallback=guesses,
-                             highpass=cfg.highpass, win=cfg.win | 1, iters=cfg.refine_iters,
-                             ransac_px=cfg.ransac_px, min_inliers=cfg.min_inliers,
-                             progress=bar.update)
+    return refine_tracks(FrameCache(frames), f0, K, P1, X, Y, r, zr, fallback=guesses,
+                         highpass=cfg.highpass, win=cfg.win | 1, iters=cfg.refine_iters,
+                         ransac_px=cfg.ransac_px, min_inliers=cfg.min_inliers,
+                         progress=progress(frames.shape[0], "refine"))

@@ -2,20 +2,18 @@
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict
 
-from dag import stage
-from stages.common.frames import frame_dims as _dims
+from dag import StageConfig, stage
 
 
-class PreviewCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class PreviewCfg(StageConfig):
+    pass
 
 
-@stage("preview", impl="composite", config=PreviewCfg, per_frame=True,
+@stage("preview", impl="composite", config=PreviewCfg, kind="per_frame",
        outputs={"frames": "u8[T,H,W,3] sRGB"},
        inputs={"camera": "camera", "render": "render", "occlude": "occlude"},
-       prepare=lambda c, camera, render, occlude: _dims(camera), default=True, version=1)
+       dims_from="camera", default=True, version=1)
 def preview(camera, render, occlude, *, cfg: PreviewCfg, t: slice) -> dict:
     """The preview composite: M x bracelet + (1 - M) x frame."""
     import numpy as np

@@ -7,29 +7,21 @@ that is lost stays lost (visible = 0, NaN coordinates), it is never silently re-
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from dag import stage
+from dag import StageConfig, stage
 
 TRACKS = {"tracks": "f32[T,P,2] px (NaN where lost)",
           "visible": "u8[T,P] 1 = tracked"}
 
 
-class KltCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class KltCfg(StageConfig):
     win: int = Field(21, ge=5, le=101, description="LK window, px (odd)")
     levels: int = Field(3, ge=0, le=8, description="pyramid levels")
     fb_thresh: float = Field(1.0, gt=0, description="forward-backward round-trip limit, px")
     min_ncc: float | None = Field(0.8, ge=-1, le=1, description="patch correlation check")
     highpass: float | None = Field(3.0, ge=0, description="track on the shading-free texture "
                                                           "(high-pass sigma, px; 0 = raw grey)")
-
-
-def _progress(T: int, what: str):
-    from tqdm import tqdm
-
-    bar = tqdm(total=T, desc=what, unit="frame", leave=False, disable=None)
-    return bar, (lambda n=1: bar.update(n))
 
 
 def _result(tracks, visible) -> dict:
@@ -44,24 +36,20 @@ def _result(tracks, visible) -> dict:
 
 @stage("track", impl="klt", config=KltCfg, outputs=TRACKS,
        inputs={"camera": "camera", "place": "place"}, default=True, version=1)
-def track_klt(camera, place, *, cfg: KltCfg) -> dict:
+def track_klt(camera, place, *, cfg: KltCfg, progress) -> dict:
     """Pyramidal Lucas-Kanade with a forward-backward check."""
     from stages.geometry._track import FrameCache, klt_track
 
     frames = camera["frames"]
-    bar, tick = _progress(frames.shape[0], "track (klt)")
-    try:
-        tracks, vis = klt_track(FrameCache(frames), int(place.attrs["frame"]),
-                                place["anchors"][:], win=cfg.win | 1, levels=cfg.levels,
-                                fb_thresh=cfg.fb_thresh, min_ncc=cfg.min_ncc,
-                                highpass=cfg.highpass or None, progress=tick)
-    finally:
-        bar.close()
+    tracks, vis = klt_track(FrameCache(frames), int(place.attrs["frame"]),
+                            place["anchors"][:], win=cfg.win | 1, levels=cfg.levels,
+                            fb_thresh=cfg.fb_thresh, min_ncc=cfg.min_ncc,
+                            highpass=cfg.highpass or None,
+                            progress=progress(frames.shape[0], "klt"))
     return _result(tracks, vis)
 
 
-class CoTrackerCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class CoTrackerCfg(StageConfig):
     repo: str = Field(..., description="local clone of facebookresearch/co-tracker")
     checkpoint: str | None = Field(None, description="CoTracker3 checkpoint (.pth)")
     entry: str = Field("cotracker3_offline", description="hubconf entry point")

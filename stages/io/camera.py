@@ -8,17 +8,12 @@ another resolution than the decoded frames (e.g. `decode.max_side`) is rescaled 
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from dag import stage
+from dag import StageConfig, stage
 
 CAMERA = {"frames": "u8[T,H,W,3] sRGB, undistorted",
           "K": "f64[3,3] px"}
-
-
-def _dims(decode) -> dict:
-    T, H, W, _ = decode["frames"].shape
-    return {"T": T, "H": H, "W": W}
 
 
 def _fit_to_frames(K, calib_size, decode):
@@ -36,13 +31,12 @@ def _fit_to_frames(K, calib_size, decode):
     return scale_intrinsics(K, (sw, sh), (W, H))
 
 
-class FovCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class FovCfg(StageConfig):
     fov_deg: float = Field(60.0, gt=1, lt=170, description="horizontal field of view, degrees")
 
 
-@stage("camera", impl="fov", config=FovCfg, outputs=CAMERA, per_frame=True,
-       inputs={"decode": "decode"}, prepare=lambda c, decode: {"dims": _dims(decode)},
+@stage("camera", impl="fov", config=FovCfg, outputs=CAMERA, kind="per_frame",
+       inputs={"decode": "decode"}, dims_from="decode",
        default=True, version=1)
 def camera_fov(decode, *, cfg: FovCfg, t: slice) -> dict:
     """K from a horizontal field of view (principal point at the image centre, no distortion)."""
@@ -52,8 +46,7 @@ def camera_fov(decode, *, cfg: FovCfg, t: slice) -> dict:
     return {"frames": fr[t], "K": k_from_fov(fr.shape[2], fr.shape[1], cfg.fov_deg)}
 
 
-class FileCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class FileCfg(StageConfig):
     path: str = Field(..., description="calibration file")
     size: list[int] | None = Field(None, min_length=2, max_length=2,
                                    description="[w, h] the calibration was made at "
@@ -77,8 +70,8 @@ def _calibrated(cfg: FileCfg, decode, t: slice, reader) -> dict:
     return {"frames": frames, "K": K}
 
 
-@stage("camera", impl="file", config=FileCfg, outputs=CAMERA, per_frame=True,
-       inputs={"decode": "decode"}, prepare=lambda c, decode: {"dims": _dims(decode)},
+@stage("camera", impl="file", config=FileCfg, outputs=CAMERA, kind="per_frame",
+       inputs={"decode": "decode"}, dims_from="decode",
        external=lambda c: {"path": c.path}, version=1)
 def camera_file(decode, *, cfg: FileCfg, t: slice) -> dict:
     """K and distortion from a YAML/JSON file (fx, fy, cx, cy or K; dist)."""
@@ -87,8 +80,8 @@ def camera_file(decode, *, cfg: FileCfg, t: slice) -> dict:
     return _calibrated(cfg, decode, t, read_camera_file)
 
 
-@stage("camera", impl="opencv-dat", config=FileCfg, outputs=CAMERA, per_frame=True,
-       inputs={"decode": "decode"}, prepare=lambda c, decode: {"dims": _dims(decode)},
+@stage("camera", impl="opencv-dat", config=FileCfg, outputs=CAMERA, kind="per_frame",
+       inputs={"decode": "decode"}, dims_from="decode",
        external=lambda c: {"path": c.path}, version=1)
 def camera_dat(decode, *, cfg: FileCfg, t: slice) -> dict:
     """K and distortion from an OpenCV text calibration (`intrinsic:` / `distortion:` blocks)."""
@@ -97,13 +90,13 @@ def camera_dat(decode, *, cfg: FileCfg, t: slice) -> dict:
     return _calibrated(cfg, decode, t, read_opencv_dat)
 
 
-class SceneCamCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class SceneCamCfg(StageConfig):
+    pass
 
 
-@stage("camera", impl="scene", config=SceneCamCfg, outputs=CAMERA, per_frame=True,
+@stage("camera", impl="scene", config=SceneCamCfg, outputs=CAMERA, kind="per_frame",
        inputs={"decode": "decode", "scene": "scene"},
-       prepare=lambda c, decode, scene: {"dims": _dims(decode)}, version=1)
+       dims_from="decode", version=1)
 def camera_scene(decode, scene, *, cfg: SceneCamCfg, t: slice) -> dict:
     """The demo scene's true K."""
     import numpy as np

@@ -5,20 +5,25 @@ from __future__ import annotations
 
 import functools
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field, model_validator
 
-from dag import stage
+from dag import StageConfig, stage
 
 FRAMES = {"frames": "u8[T,H,W,3] sRGB"}
 
 
-class DecodeFileCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class DecodeFileCfg(StageConfig):
     path: str = Field(..., description="video file or folder of frames")
     start: int = Field(0, ge=0, description="first source frame")
     end: int | None = Field(None, ge=1, description="one past the last source frame")
     stride: int = Field(1, ge=1, description="keep every n-th frame")
     max_side: int | None = Field(None, ge=16, description="downscale so the longer side fits")
+
+    @model_validator(mode="after")
+    def _end_after_start(self):
+        if self.end is not None and self.end <= self.start:
+            raise ValueError(f"end ({self.end}) must be greater than start ({self.start})")
+        return self
 
 
 def _probe(cfg: DecodeFileCfg):
@@ -47,7 +52,7 @@ def _prepare_file(cfg: DecodeFileCfg) -> dict:
                       "audio_start_s": info.indices[0] / info.src_fps if info.indices else 0.0}}
 
 
-@stage("decode", impl="file", config=DecodeFileCfg, outputs=FRAMES, streaming=True,
+@stage("decode", impl="file", config=DecodeFileCfg, outputs=FRAMES, kind="streaming",
        prepare=_prepare_file, external=lambda c: {"path": c.path}, default=True, version=1)
 def decode_file(*, cfg: DecodeFileCfg, chunk: int = 8):
     """Decode a video file or a folder of frames into sRGB frames (streamed chunk by chunk)."""
@@ -68,11 +73,16 @@ def decode_file(*, cfg: DecodeFileCfg, chunk: int = 8):
         raise ValueError(f"{cfg.path}: decoded {t0 + len(buf)} frames, expected {info.frames}")
 
 
-class DecodeSceneCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class DecodeSceneCfg(StageConfig):
     start: int = Field(0, ge=0)
     end: int | None = Field(None, ge=1)
     stride: int = Field(1, ge=1)
+
+    @model_validator(mode="after")
+    def _end_after_start(self):
+        if self.end is not None and self.end <= self.start:
+            raise ValueError(f"end ({self.end}) must be greater than start ({self.start})")
+        return self
 
 
 def _scene_indices(cfg: DecodeSceneCfg, n_src: int) -> list[int]:
@@ -93,7 +103,7 @@ def _prepare_scene(cfg: DecodeSceneCfg, scene) -> dict:
                       "indices": idx, "audio_start_s": 0.0}}
 
 
-@stage("decode", impl="scene", config=DecodeSceneCfg, outputs=FRAMES, per_frame=True,
+@stage("decode", impl="scene", config=DecodeSceneCfg, outputs=FRAMES, kind="per_frame",
        inputs={"scene": "scene"}, prepare=_prepare_scene, version=1)
 def decode_scene(scene, *, cfg: DecodeSceneCfg, t: slice) -> dict:
     """Take the frames of the built-in demo scene."""

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from dag import stage
+from dag import StageConfig, stage
 
 
-class EncodeCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class EncodeCfg(StageConfig):
     input: str = Field("decode", description="stage whose `frames` are encoded")
     output: str | None = Field("out/video.mp4", description="where the mp4 is copied")
     contact_sheet: str | None = Field("out/contact.png", description="where the sheet is copied")

@@ -11,11 +11,10 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from dag import stage
+from dag import StageConfig, stage
 
-from stages.common.frames import frame_dims as _dims
 
 RENDER = {"rgb": "f16[T,H,W,3] sRGB 0..1, not premultiplied",
           "alpha": "f16[T,H,W] 0..1",
@@ -55,16 +54,15 @@ def _frames(splat, pose, place, camera, t: slice, draw) -> dict:
     return out
 
 
-class TorchCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class TorchCfg(StageConfig):
     backend: Literal["auto", "numba", "torch"] = Field(
         "auto", description="forward kernel: numba (compiled CPU) or the pure-torch tile path")
     near: float = Field(0.01, gt=0, description="near plane, m")
     tile: int = Field(16, ge=4, le=64)
 
 
-@stage("render", impl="torch", config=TorchCfg, outputs=RENDER, per_frame=True, inputs=INPUTS,
-       prepare=lambda c, splat, pose, place, camera: _dims(camera), nokey=("backend",),
+@stage("render", impl="torch", config=TorchCfg, outputs=RENDER, kind="per_frame", inputs=INPUTS,
+       dims_from="camera", nokey=("backend",),
        default=True, version=1)
 def render_torch(splat, pose, place, camera, *, cfg: TorchCfg, t: slice) -> dict:
     """EWA 3DGS rasteriser (numba forward kernel or pure torch), bracelet box only."""
@@ -89,14 +87,13 @@ def _gsplat_missing() -> str | None:
     return None
 
 
-class GsplatCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class GsplatCfg(StageConfig):
     near: float = Field(0.01, gt=0)
     device: str = "cuda"
 
 
-@stage("render", impl="gsplat", config=GsplatCfg, outputs=RENDER, per_frame=True, inputs=INPUTS,
-       prepare=lambda c, splat, pose, place, camera: _dims(camera), nokey=("device",),
+@stage("render", impl="gsplat", config=GsplatCfg, outputs=RENDER, kind="per_frame", inputs=INPUTS,
+       dims_from="camera", nokey=("device",),
        available=_gsplat_missing, version=1)
 def render_gsplat(splat, pose, place, camera, *, cfg: GsplatCfg, t: slice) -> dict:
     """gsplat's CUDA rasteriser (full frame)."""

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from dag import stage
+from dag import StageConfig, stage
 
 GAUSSIANS = {"means": "f32[N,3] m object-frame",
              "log_scales": "f32[N,3] log m",
@@ -28,8 +28,7 @@ def _result(g, out_dir) -> dict:
     return arrays
 
 
-class BuiltinCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class BuiltinCfg(StageConfig):
     kind: str = Field("gold_bangle", description="a built-in bracelet: gold_bangle, stone_bangle, ...")
     inner_radius: float = Field(0.034, gt=0.005, lt=0.2, description="m")
     n: int = Field(20000, ge=100, le=2_000_000, description="number of Gaussians")
@@ -51,8 +50,7 @@ def splat_builtin(*, cfg: BuiltinCfg, out_dir) -> dict:
                                        seed=cfg.seed), out_dir)
 
 
-class PlyCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class PlyCfg(StageConfig):
     path: str = Field(..., description="3DGS PLY (INRIA layout, SH 0-3, or reduced)")
     units: Units = "m"
     scale: float = Field(1.0, gt=0)
@@ -68,8 +66,7 @@ def splat_ply(*, cfg: PlyCfg, out_dir) -> dict:
     return _result(read_ply(cfg.path, units=cfg.units, scale=cfg.scale), out_dir)
 
 
-class MeshCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class MeshCfg(StageConfig):
     path: str = Field(..., description="mesh: obj, glb, gltf, ply, stl")
     n: int = Field(20000, ge=100, le=2_000_000)
     units: Units = "m"

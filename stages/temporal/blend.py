@@ -2,20 +2,18 @@
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict
 
-from dag import stage
-from stages.common.frames import frame_dims as _dims
+from dag import StageConfig, stage
 
 
-class BlendCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class BlendCfg(StageConfig):
+    pass
 
 
-@stage("blend", impl="mask", config=BlendCfg, per_frame=True,
+@stage("blend", impl="mask", config=BlendCfg, kind="per_frame",
        outputs={"frames": "u8[T,H,W,3] sRGB, I_smooth (the final video)"},
        inputs={"bracelet": "smooth-bracelet", "shadow": "smooth-shadow", "regions": "regions"},
-       prepare=lambda c, bracelet, shadow, regions: _dims(shadow), default=True, version=1)
+       dims_from="shadow", default=True, version=1)
 def blend(bracelet, shadow, regions, *, cfg: BlendCfg, t: slice) -> dict:
     """I_smooth = M * I_rerender + (1 - M) * I_interp."""
     import numpy as np

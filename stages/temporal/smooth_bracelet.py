@@ -4,16 +4,14 @@ frames), smooth-shadow (keyframe interpolation of the shadow with optical flow) 
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field, field_validator
 
-from dag import stage
-from stages.common.frames import frame_dims as _dims
+from dag import StageConfig, stage
 
 REBRACELET = {"rgb": "f16[T,H,W,3] sRGB 0..1, the re-rendered bracelet (not premultiplied)"}
 
 
-class ShWindowCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class ShWindowCfg(StageConfig):
     window: int = Field(5, ge=1, le=31, description="W frames (odd) around each frame")
     sigma: float | None = Field(None, gt=0, description="Gaussian window std-dev, frames "
                                                         "(default W/4)")
@@ -24,14 +22,21 @@ class ShWindowCfg(BaseModel):
     lr_dc: float = Field(1e-2, gt=0)
     lr_rest: float = Field(1e-4, gt=0)
 
+    @field_validator("window")
+    @classmethod
+    def _odd(cls, v: int) -> int:
+        if v % 2 == 0:
+            raise ValueError(f"window must be odd (the frame and as many on each side), got {v}")
+        return v
+
 
 @stage("smooth-bracelet", impl="sh-window", config=ShWindowCfg, outputs=REBRACELET,
        inputs={"splat": "splat", "pose": "pose", "place": "place", "camera": "camera",
                "srgb": "srgb", "regions": "regions"}, default=True, version=1)
-def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindowCfg) -> dict:
+def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindowCfg,
+                     progress) -> dict:
     """Per frame, the bracelet's SH colours fitted (Adam) to the refined frames of a window."""
     import numpy as np
-    from tqdm import tqdm
 
     from stages.geometry._track import FrameCache
     from stages.splat.gaussians import from_view, sh_basis
@@ -45,8 +50,9 @@ def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindow
     scale = float(place.attrs.get("scale", 1.0))
     poses = pose["poses"][:]
     frames = []
-    for t in tqdm(range(T), desc="smooth-bracelet (raster)", unit="frame", leave=False,
-                  disable=None):
+    tick = progress(T, "raster")
+    for t in range(T):
+        tick()
         wt = weights(g, viewmat=poses[t], K=K, width=W, height=H, scale=scale)
         if wt is None:
             frames.append(None)
@@ -55,10 +61,8 @@ def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindow
         target = np.asarray(SRGB[t][y0:y1, x0:x1], np.float32) / 255.0
         mask = np.asarray(BR[t][y0:y1, x0:x1], np.float32)
         frames.append((wt, sh_basis(wt.dirs, g.degree), target, mask))
-    with tqdm(total=T, desc="smooth-bracelet (SH)", unit="frame", leave=False,
-              disable=None) as bar:
-        shs = optimise_sh(g.sh, frames, cfg.window, steps=cfg.steps, lr_dc=cfg.lr_dc,
-                          lr_rest=cfg.lr_rest, sigma=cfg.sigma, progress=bar.update)
+    shs = optimise_sh(g.sh, frames, cfg.window, steps=cfg.steps, lr_dc=cfg.lr_dc,
+                      lr_rest=cfg.lr_rest, sigma=cfg.sigma, progress=progress(T, "SH"))
     rgb = np.zeros((T, H, W, 3), np.float16)
     change = []
     for t, (fr, sh) in enumerate(zip(frames, shs)):
@@ -74,13 +78,13 @@ def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindow
     return {"rgb": rgb, "attrs": {"mean_dc_change": change}}
 
 
-class NoSmoothCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class NoSmoothCfg(StageConfig):
+    pass
 
 
-@stage("smooth-bracelet", impl="none", config=NoSmoothCfg, outputs=REBRACELET, per_frame=True,
+@stage("smooth-bracelet", impl="none", config=NoSmoothCfg, outputs=REBRACELET, kind="per_frame",
        inputs={"srgb": "srgb", "camera": "camera"},
-       prepare=lambda c, srgb, camera: _dims(camera), version=1)
+       dims_from="camera", version=1)
 def smooth_none(srgb, camera, *, cfg: NoSmoothCfg, t: slice) -> dict:
     """No SH smoothing: the refined frames themselves."""
     import numpy as np

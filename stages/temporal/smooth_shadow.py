@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from dag import stage
-from stages.common.frames import frame_dims as _dims
+from dag import StageConfig, stage
 from stages.temporal.smooth_bracelet import NoSmoothCfg
 
 
-class FlowCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class FlowCfg(StageConfig):
     every: int = Field(8, ge=1, description="a keyframe every n frames")
     eps: float = Field(1e-3, gt=0, description="linear-RGB floor of the ratio's denominator")
 
@@ -26,10 +24,10 @@ def _ratio(enh, src, bg, eps):
     return r.astype(np.float32)
 
 
-@stage("smooth-shadow", impl="flow", config=FlowCfg, per_frame=True,
+@stage("smooth-shadow", impl="flow", config=FlowCfg, kind="per_frame",
        outputs={"frames": "u8[T,H,W,3] sRGB, I_interp"},
        inputs={"srgb": "srgb", "preview": "preview", "regions": "regions"},
-       prepare=lambda c, srgb, preview, regions: _dims(preview), default=True, version=1)
+       dims_from="preview", default=True, version=1)
 def smooth_flow(srgb, preview, regions, *, cfg: FlowCfg, t: slice) -> dict:
     """Shadows at keyframes, carried to the other frames by optical flow of the source video
     (as a ratio to the source frame) and blended by temporal distance."""
@@ -76,9 +74,9 @@ def smooth_flow(srgb, preview, regions, *, cfg: FlowCfg, t: slice) -> dict:
     return {"frames": np.stack(out)}
 
 
-@stage("smooth-shadow", impl="none", config=NoSmoothCfg, per_frame=True,
+@stage("smooth-shadow", impl="none", config=NoSmoothCfg, kind="per_frame",
        outputs={"frames": "u8[T,H,W,3] sRGB, I_interp"}, inputs={"srgb": "srgb"},
-       prepare=lambda c, srgb: _dims(srgb), version=1)
+       dims_from="srgb", version=1)
 def smooth_shadow_none(srgb, *, cfg: NoSmoothCfg, t: slice) -> dict:
     """No shadow interpolation: the refined frames."""
     return {"frames": srgb["frames"][t]}
