@@ -22,7 +22,7 @@ import sys
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, get_origin
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -233,103 +233,8 @@ def load_modules(extra: tuple[str, ...] | list[str] = ()) -> None:
 # ---------------------------------------------------------------------------------------------
 # code fingerprints
 # ---------------------------------------------------------------------------------------------
-class _StripDocstrings(ast.NodeTransformer):
-    def _strip(self, node):
-        self.generic_visit(node)
-        body = getattr(node, "body", None)
-        if body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant) \
-                and isinstance(body[0].value.value, str):
-            node.body = body[1:] or [ast.Pass()]
-        return node
-
-    visit_Module = visit_FunctionDef = visit_AsyncFunctionDef = visit_ClassDef = _strip
-
-
-_FP_MEMO: dict[tuple, str] = {}
-
-
-def _module_file(modname: str) -> Path | None:
-    try:
-        spec = importlib.util.find_spec(modname)
-    except (ImportError, ValueError):
-        return None
-    if spec is None or not spec.origin or not spec.origin.endswith(".py"):
-        return None
-    return Path(spec.origin)
-
-
-def _local_imports(tree: ast.AST, modname: str, is_pkg: bool) -> set[str]:
-    """Project modules imported anywhere in `tree` (inside functions too)."""
-    pkg = modname if is_pkg else modname.rpartition(".")[0]
-    found = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            names = [a.name for a in node.names]
-        elif isinstance(node, ast.ImportFrom):
-            if node.level:
-                base = pkg.split(".") if pkg else []
-                base = base[: len(base) - (node.level - 1)] if node.level > 1 else base
-                mod = ".".join(base + ([node.module] if node.module else []))
-            else:
-                mod = node.module or ""
-            names = [mod] + [f"{mod}.{a.name}" for a in node.names]
-        else:
-            continue
-        for n in names:
-            if n and n.split(".")[0] in PROJECT_PACKAGES:
-                found.add(n)
-    return found
-
-
-def _is_stage_def(node: ast.AST) -> bool:
-    """A top-level function decorated with @stage(...) (or @dag.stage(...))."""
-    if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
-        return False
-    for d in node.decorator_list:
-        f = d.func if isinstance(d, ast.Call) else d
-        if (isinstance(f, ast.Name) and f.id == "stage") or \
-                (isinstance(f, ast.Attribute) and f.attr == "stage"):
-            return True
-    return False
-
-
-def _module_parts(m: str, path: Path) -> list[tuple[str | None, str, list[str]]]:
-    """(stage function name or None, digest, project imports) of each top-level statement,
-    docstrings stripped and positions dropped; memoised by path, size and mtime."""
-    st = path.stat()
-    memo_key = (str(path), st.st_size, st.st_mtime_ns)
-    cached = _FP_MEMO.get(memo_key)
-    if cached is None:
-        tree = _StripDocstrings().visit(ast.parse(path.read_text(), filename=str(path)))
-        is_pkg = path.name == "__init__.py"
-        cached = [(node.name if _is_stage_def(node) else None,
-                   tokenize(ast.dump(node, include_attributes=False)),
-                   sorted(_local_imports(node, m, is_pkg))) for node in tree.body]
-        _FP_MEMO[memo_key] = cached
-    return cached
-
-
-def fingerprint(modname: str, entry: str | None = None) -> str:
-    """Hash of the normalised source (AST without docstrings) of a stage's module and of the
-    project modules it imports, transitively. Comments and formatting don't change it.
-
-    entry: the stage function's name; the other @stage functions of its module are left out,
-    so editing one stage does not re-key its neighbours (their shared helpers still count).
-    """
-    seen: dict[str, str] = {}
-    todo = [(modname, entry)]
-    while todo:
-        m, fn_name = todo.pop()
-        if m in seen:
-            continue
-        path = _module_file(m)
-        if path is None:
-            continue
-        parts = [p for p in _module_parts(m, path) if p[0] is None or fn_name is None
-                 or p[0] == fn_name]
-        seen[m] = tokenize([p[1] for p in parts])
-        todo.extend((d, None) for p in parts for d in p[2] if d not in seen)
-    return tokenize(seen)
+# Symbol-level: a stage is keyed on the code its function reaches (store/fingerprint.py).
+from store.fingerprint import dependencies, fingerprint  # noqa: E402,F401
 
 
 # ---------------------------------------------------------------------------------------------
@@ -386,11 +291,13 @@ def _model_error(what: str, err, model: type) -> ConfigError:
         return ConfigError(f"{what}: {loc}: unknown key; valid keys: "
                            f"{', '.join(sorted(model.model_fields))}")
     if model is SweepSpec and e["loc"] and e["loc"][0] == "grid":
-        where = ".".join(str(x) for x in e["loc"][1:2]) or "grid"
+        detail = (f"{e['loc'][1]}: got {e.get('input')!r}" if len(e["loc"]) > 1
+                  else e["msg"].removeprefix("Value error, "))
         return ConfigError(f"{what}: grid: expected a mapping of dotted keys to non-empty "
-                           f"lists ({where}: got {e.get('input')!r})")
+                           f"lists ({detail})")
     fld = model.model_fields.get(str(e["loc"][0])) if e["loc"] else None
     ann = getattr(fld, "annotation", None)
+    ann = get_origin(ann) or ann  # list[str] -> list
     expected = f"expected {_type_name(ann)}, " if isinstance(ann, type) else ""
     return ConfigError(f"{what}: {loc}: {expected}{e['msg'].lower()} (got {e.get('input')!r})")
 

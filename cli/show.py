@@ -113,7 +113,7 @@ def _plot_gaussians(group, path: Path) -> Path:
 
 def save_artifact_picture(art, impl, output: str | None, frame: int | None, path: Path) -> Path:
     """Write a PNG (one frame) or an MP4 (all frames) of one output of a done artifact."""
-    from stages.io._video import encode_mp4, write_png
+    from stages.io._video_out import encode_mp4, write_png
 
     g = art.group("r")
     names = list(impl.outputs)

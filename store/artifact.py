@@ -45,14 +45,24 @@ def _atomic_json(path: Path, obj) -> None:
 
 
 def _cast(data: np.ndarray, dtype) -> np.ndarray:
-    """C-contiguous copy in `dtype`. float32 -> float16 goes through torch when a stage has
-    already imported it: numpy's float16 cast is ~30x slower on values that are float16
-    subnormals (tiny normal components, dark shading); torch rounds the same way (tested)."""
+    """C-contiguous array in `dtype` (`data` itself when it already is one): the project's one
+    float32 -> float16 cast (stages reach it through ``stages.common.frames._f16``).
+
+    float32 -> float16 always goes through torch, a hard dependency, imported here on first use
+    (never at import: a run that writes no float16 array, e.g. a no-op `flow run`, does not
+    load it). Why torch: numpy's cast is ~10x slower on values that become float16 subnormals
+    (|x| < 6.1e-5: tiny normal components, dark shading, float noise) than on others, ~30x
+    slower than torch's there. Both round to nearest even, so the bytes are numpy's exact
+    ``astype(np.float16)`` for every float32 but a signalling NaN, which torch returns quiet
+    (tests/test_common.py); they no longer depend on what the process imported before (a
+    resumed run used to write other bytes than an uninterrupted one). Other casts: numpy.
+    """
     dtype = np.dtype(dtype)
-    if dtype == np.float16 and data.dtype == np.float32 and "torch" in sys.modules:
+    if dtype == np.float16 and data.dtype == np.float32:
         import torch
 
-        return torch.from_numpy(np.ascontiguousarray(data)).to(torch.float16).numpy()
+        src = np.require(data, requirements=("C", "W"))   # torch wants writable memory
+        return torch.from_numpy(src).to(torch.float16).numpy()
     return np.ascontiguousarray(data, dtype=dtype)
 
 

@@ -54,3 +54,39 @@ class SumCfg(StageConfig):
 def t_sum(m, *, cfg):
     a = np.asarray(m["img"][...], dtype=np.float64)
     return {"total": a.sum(axis=(1, 2)) + cfg.offset}
+
+
+class TalkCfg(StageConfig):
+    steps: int = 3
+
+
+@stage("t_talk", impl="np", config=TalkCfg, auto=False, inputs={"m": "t_map"},
+       outputs={"n": "i64[1] count"}, aliases=("talk",))
+def t_talk(m, *, cfg, log, progress):
+    """A whole-clip stage that reports through the engine's log and progress."""
+    tick = progress(cfg.steps, "steps")
+    for _ in range(cfg.steps):
+        tick()
+    log(f"counted {cfg.steps} steps over {m['img'].shape[0]} frames")
+    return {"n": np.array([cfg.steps])}
+
+
+@stage("t_frames", impl="gen", config=SrcCfg, kind="per_frame", auto=False,
+       outputs={"frames": "u8[T,H,W,3] sRGB"},
+       prepare=lambda c: {"dims": {"T": c.frames, "H": c.size, "W": c.size + 4}})
+def t_frames(*, cfg, t):
+    n = t.stop - t.start
+    return {"frames": np.full((n, cfg.size, cfg.size + 4, 3), 7, np.uint8)}
+
+
+class NoCfg(StageConfig):
+    pass
+
+
+@stage("t_like", impl="sized", config=NoCfg, kind="per_frame", auto=False,
+       inputs={"src": "t_frames"}, dims_from="src",
+       outputs={"mask": "f32[T,H,W] sized like t_frames"})
+def t_like(src, *, cfg, t, log):
+    if t.start == 0:
+        log("first chunk")
+    return {"mask": np.asarray(src["frames"][t][..., 0], np.float32) / 255.0}

@@ -209,9 +209,33 @@ def test_flow_run_with_a_diffusion_enhancer_in_a_fresh_process(tmp_path):
     threads at once (this once failed with "diffusers.models has no attribute
     autoencoders": diffusers' lazy imports are not thread safe)."""
     ck = _tiny_checkpoints(tmp_path)["f_br"]
+    base = ["chunk=2", "scene.frames=4", "splat.n=2000"]
+    learned = base + ["relight.impl=diffusion", f"relight.checkpoint={ck}"]
+    store = tmp_path / "st"
     r = subprocess.run([sys.executable, "-m", "cli", "run", "--until", "relight", "--workers",
-                        "2", "--set", "chunk=2", "--set", "scene.frames=4", "--set",
-                        "splat.n=2000", "--set", "relight.impl=diffusion", "--set",
-                        f"relight.checkpoint={ck}", "--store", str(tmp_path / "st"), "-q"],
-                       capture_output=True, text=True, cwd=ROOT, timeout=600)
+                        "2", *(a for s in learned for a in ("--set", s)), "--store", str(store),
+                        "-q"], capture_output=True, text=True, cwd=ROOT, timeout=600)
     assert r.returncode == 0, r.stderr
+    # ... and the network made the shading: the physical relight on the same inputs (every
+    # upstream artifact the CLI run wrote, reused) gives another shading in the bracelet
+    pn = dag.plan(dag.load_config(None, learned), until="relight", store=store)
+    pp = dag.plan(dag.load_config(None, base), until="relight", store=store)
+    assert pn.nodes["relight"].impl.impl == "diffusion" and pp.nodes["relight"].impl.impl \
+        == "physical"
+    assert {k: n.key for k, n in pp.nodes.items() if k != "relight"} == \
+        {k: n.key for k, n in pn.nodes.items() if k != "relight"}
+    assert executor.run(pp, quiet=True, workers=2).ran == ["relight"]
+
+    def a(p, stage, name):
+        return np.asarray(p.store.artifact(stage, p.nodes[stage].key).group()[name][...],
+                          np.float32)
+
+    M = a(pn, "regions", "bracelet") > 0.5
+    assert M.sum() > 500                                   # the bracelet is in the frames
+    net, phys = a(pn, "relight", "shading")[M], a(pp, "relight", "shading")[M]
+    diff = np.abs(net - phys).mean()
+    print(f"relight shading in M (mean, linear): diffusion {net.mean():.3f}, physical "
+          f"{phys.mean():.3f}, mean |difference| {diff:.3f}")
+    # Margin: float16 storage and float noise between two runs of one impl are ~1e-3; the
+    # untrained net's output is unrelated to the physical shading: measured MEASURED.
+    assert diff > 0.05

@@ -201,5 +201,5 @@ def test_cast_shadow_darkens_table(mid):
 
 
 def test_bad_range_raises():
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"frame range \[5, 9\) outside \[0, 8\)"):
         S.render(SMALL, 5, 9)

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from stages.io import _video as V
+from stages.io import _video_out as V_out
 
 VIDEOS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "videos"
 CAM1 = VIDEOS / "handpose3d_cam1_test.mp4"
@@ -144,7 +145,7 @@ def test_round_trip_real_clip(tmp_path, cam1):
     info = V.probe(CAM1, start=100, end=130, max_side=256)
     src = list(V.iter_frames(info))
     out = tmp_path / "rt.mp4"
-    V.encode_mp4(src, out, fps=info.fps)
+    V_out.encode_mp4(src, out, fps=info.fps)
     back_info = V.probe(out)
     back = list(V.iter_frames(back_info))
     assert back_info.frames == 30 and back_info.fps == pytest.approx(30.0, abs=1e-6)
@@ -159,15 +160,15 @@ def test_round_trip_real_clip(tmp_path, cam1):
 @pytest.mark.parametrize("fps", [30000 / 1001, 29.97, 12.5])
 def test_fractional_fps_preserved(tmp_path, fps):
     out = tmp_path / "f.mp4"
-    V.encode_mp4(_frames(12, 32, 32), out, fps=fps)
+    V_out.encode_mp4(_frames(12, 32, 32), out, fps=fps)
     info = V.probe(out)
     assert info.frames == 12 and abs(info.src_fps - fps) < 0.01
 
 
 def test_fps_rational():
-    assert V._fps_arg(30000 / 1001) == "30000/1001"
-    assert V._fps_arg(30000 / 1001 / 7) == "30000/7007"
-    assert V._fps_arg(20.0) == "20/1"
+    assert V_out._fps_arg(30000 / 1001) == "30000/1001"
+    assert V_out._fps_arg(30000 / 1001 / 7) == "30000/7007"
+    assert V_out._fps_arg(20.0) == "20/1"
 
 
 def test_audio_copied_when_present(tmp_path):
@@ -176,17 +177,17 @@ def test_audio_copied_when_present(tmp_path):
     no_a = _lavfi_clip(tmp_path / "na.mp4", "testsrc=size=64x48:rate=10", None)
     assert V.probe(with_a).has_audio and not V.probe(no_a).has_audio
     out = tmp_path / "out_a.mp4"
-    V.encode_mp4(_frames(15), out, fps=10, audio_from=str(with_a), audio_start_s=0.5)
+    V_out.encode_mp4(_frames(15), out, fps=10, audio_from=str(with_a), audio_start_s=0.5)
     info = V.probe(out)
     assert info.has_audio and info.frames == 15  # audio never shortens the video
     assert re.search(r"Audio: aac", _ffmpeg_log(out))
     out2 = tmp_path / "out_na.mp4"
-    V.encode_mp4(_frames(15), out2, fps=10, audio_from=str(no_a))
+    V_out.encode_mp4(_frames(15), out2, fps=10, audio_from=str(no_a))
     assert not V.probe(out2).has_audio and "Audio:" not in _ffmpeg_log(out2)
     with pytest.raises(V.VideoError, match=r"a\.mp4: audio_start_s=5.0 is outside its audio"):
-        V.encode_mp4(_frames(3), out2, fps=10, audio_from=str(with_a), audio_start_s=5.0)
+        V_out.encode_mp4(_frames(3), out2, fps=10, audio_from=str(with_a), audio_start_s=5.0)
     with pytest.raises(V.VideoError, match=r"gone\.wav: audio source not found"):
-        V.encode_mp4(_frames(3), out2, fps=10, audio_from=str(tmp_path / "gone.wav"))
+        V_out.encode_mp4(_frames(3), out2, fps=10, audio_from=str(tmp_path / "gone.wav"))
 
 
 def test_encode_errors_leave_nothing(tmp_path, monkeypatch):
@@ -197,23 +198,23 @@ def test_encode_errors_leave_nothing(tmp_path, monkeypatch):
         raise RuntimeError("producer crashed")
 
     with pytest.raises(RuntimeError, match="producer crashed"):
-        V.encode_mp4(exploding(), out, fps=10)
+        V_out.encode_mp4(exploding(), out, fps=10)
     with pytest.raises(V.VideoError, match=r"odd"):
-        V.encode_mp4(_frames(2, 33, 20), out, fps=10)
+        V_out.encode_mp4(_frames(2, 33, 20), out, fps=10)
     with pytest.raises(V.VideoError, match=r"frame 1 has shape"):
-        V.encode_mp4([_frames(1)[0], _frames(1, 32, 32)[0]], out, fps=10)
+        V_out.encode_mp4([_frames(1)[0], _frames(1, 32, 32)[0]], out, fps=10)
     with pytest.raises(V.VideoError, match=r"no frames"):
-        V.encode_mp4([], out, fps=10)
+        V_out.encode_mp4([], out, fps=10)
     with pytest.raises(V.VideoError, match=r"uint8"):
-        V.encode_mp4([np.zeros((8, 8, 3), np.float32)], out, fps=10)
+        V_out.encode_mp4([np.zeros((8, 8, 3), np.float32)], out, fps=10)
     with pytest.raises(V.VideoError, match=r"fps=0 is invalid"):
-        V.encode_mp4(_frames(2), out, fps=0)
+        V_out.encode_mp4(_frames(2), out, fps=0)
     fake = tmp_path / "fake_ffmpeg.sh"
     fake.write_text("#!/bin/sh\ncat > /dev/null\necho 'fake encoder exploded' >&2\nexit 3\n")
     fake.chmod(0o755)
-    monkeypatch.setattr(V, "_ffmpeg", lambda: str(fake))
+    monkeypatch.setattr(V_out, "_ffmpeg", lambda: str(fake))  # the writer's ffmpeg
     with pytest.raises(V.VideoError, match=r"x\.mp4: ffmpeg failed .*exit 3.*fake encoder exploded"):
-        V.encode_mp4(_frames(3), out, fps=10)
+        V_out.encode_mp4(_frames(3), out, fps=10)
     assert list(tmp_path.iterdir()) == [fake]  # no output, no temp files
 
 
@@ -227,7 +228,7 @@ def _write_folder(folder: Path, n: int, w: int, h: int) -> list[np.ndarray]:
         img = np.zeros((h, w, 3), np.uint8)
         img[..., 0] = 10 * i                          # red channel encodes the frame number
         img[..., 1] = np.arange(w, dtype=np.uint8)[None, :] * 3
-        V.write_png(img, folder / f"f{i}.png")
+        V_out.write_png(img, folder / f"f{i}.png")
         imgs.append(img)
     (folder / "notes.txt").write_text("not an image")
     return imgs
@@ -263,7 +264,7 @@ def test_probe_errors(tmp_path):
         V.probe(tmp_path / "zero.mp4")
     odd = tmp_path / "odd"
     _write_folder(odd, 3, 32, 20)
-    V.write_png(np.zeros((20, 40, 3), np.uint8), odd / "f3.png")
+    V_out.write_png(np.zeros((20, 40, 3), np.uint8), odd / "f3.png")
     with pytest.raises(V.VideoError, match=r"f3\.png: image is 40x20 but f1\.png .* is 32x20"):
         V.probe(odd)
 
@@ -275,7 +276,7 @@ def test_truncated_mp4(tmp_path):
         V.probe(tmp_path / "trunc.mp4")
     # faststart file (index first, like encode_mp4 writes): data ends early
     full = tmp_path / "fs.mp4"
-    V.encode_mp4(_frames(60, 96, 64), full, fps=30, crf=10)
+    V_out.encode_mp4(_frames(60, 96, 64), full, fps=30, crf=10)
     data = full.read_bytes()
     (tmp_path / "fs_trunc.mp4").write_bytes(data[: int(len(data) * 0.3)])
     with pytest.raises(V.VideoError, match=r"fs_trunc\.mp4: video data is truncated or corrupt"):
@@ -302,17 +303,17 @@ def test_contact_sheet_grid(tmp_path):
 
     frames = np.stack(_frames(10, 64, 48))
     out = tmp_path / "sheet.png"
-    V.contact_sheet(frames, out, cols=4, tile_width=80)
+    V_out.contact_sheet(frames, out, cols=4, tile_width=80)
     sheet = cv2.imread(str(out))
-    g, lh = V.SHEET_GAP, V.SHEET_LABEL_H
+    g, lh = V_out.SHEET_GAP, V_out.SHEET_LABEL_H
     assert sheet.shape == (3 * (60 + lh) + 4 * g, 4 * 80 + 5 * g, 3)  # 3 rows, tiles 80x60
-    assert tuple(sheet[0, 0][::-1]) == V.SHEET_BG
+    assert tuple(sheet[0, 0][::-1]) == V_out.SHEET_BG
     label = sheet[g + 60:g + 60 + lh, g:g + 80]
     assert label.max() > 150  # text was drawn
-    V.contact_sheet(list(frames[:5]), out, labels=[f"t={i}" for i in range(5)], tile_width=40)
+    V_out.contact_sheet(list(frames[:5]), out, labels=[f"t={i}" for i in range(5)], tile_width=40)
     assert cv2.imread(str(out)).shape[:2] == (2 * (30 + lh) + 3 * g, 3 * 40 + 4 * g)
     with pytest.raises(ValueError, match="labels"):
-        V.contact_sheet(frames, out, labels=["a"])
+        V_out.contact_sheet(frames, out, labels=["a"])
 
 
 def test_write_png_rgb_and_grey(tmp_path):
@@ -320,10 +321,10 @@ def test_write_png_rgb_and_grey(tmp_path):
 
     img = np.zeros((4, 6, 3), np.uint8)
     img[..., 0] = 255
-    V.write_png(img, tmp_path / "sub" / "red.png")
+    V_out.write_png(img, tmp_path / "sub" / "red.png")
     assert tuple(cv2.imread(str(tmp_path / "sub" / "red.png"))[0, 0]) == (0, 0, 255)  # BGR file
     grey = np.arange(24, dtype=np.uint8).reshape(4, 6)
-    V.write_png(grey, tmp_path / "g.png")
+    V_out.write_png(grey, tmp_path / "g.png")
     assert np.array_equal(cv2.imread(str(tmp_path / "g.png"), cv2.IMREAD_UNCHANGED), grey)
     with pytest.raises(ValueError, match="uint8"):
-        V.write_png(np.zeros((4, 4), np.float32), tmp_path / "f.png")
+        V_out.write_png(np.zeros((4, 4), np.float32), tmp_path / "f.png")

@@ -30,7 +30,7 @@ import math
 import secrets
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from urllib.parse import parse_qs, urlparse
@@ -38,8 +38,6 @@ from urllib.parse import parse_qs, urlparse
 import numpy as np
 
 PAGE = Path(__file__).with_name("page.html")
-PLACEMENT_KEYS = ("frame", "center", "elbow", "hand", "width_px", "roll_deg", "pitch_deg",
-                  "scale")
 
 
 class GuiError(ValueError):
@@ -49,42 +47,56 @@ class GuiError(ValueError):
 @dataclass
 class Placement:
     """What `place: manual` reads: wrist centre, two forearm points, apparent wrist width (the
-    depth follows from it and the bracelet's inner radius), roll, pitch, scale, frame."""
+    depth follows from it and the bracelet's inner radius), roll, pitch, scale, frame.
+
+    The fields are `ManualCfg`'s keys of those names (stages/geometry/place.py): `from_dict`
+    validates with ManualCfg itself, so bounds and defaults are the place stage's own; the GUI
+    adds only what needs the clip (frame count, centre inside the frame) and a width."""
 
     frame: int
     center: list
     elbow: list
     hand: list
     width_px: float
-    roll_deg: float = 0.0
-    pitch_deg: float = 0.0
-    scale: float = 1.0
+    roll_deg: float
+    pitch_deg: float
+    scale: float
 
     @classmethod
     def from_dict(cls, d: dict, T: int, W: int, H: int) -> "Placement":
+        """From a JSON-like dict (numbers may be strings); missing roll_deg, pitch_deg, scale
+        take ManualCfg's defaults."""
+        from pydantic import ValidationError
+
+        from stages.geometry.place import ManualCfg
+
         try:
-            p = cls(frame=int(d["frame"]), center=[float(v) for v in d["center"]],
-                    elbow=[float(v) for v in d["elbow"]], hand=[float(v) for v in d["hand"]],
-                    width_px=float(d["width_px"]), roll_deg=float(d.get("roll_deg", 0.0)),
-                    pitch_deg=float(d.get("pitch_deg", 0.0)), scale=float(d.get("scale", 1.0)))
+            v = {"frame": int(d["frame"]), "width_px": float(d["width_px"])}
+            v.update({k: [float(x) for x in d[k]] for k in ("center", "elbow", "hand")})
+            v.update({k: float(d[k]) for k in ("roll_deg", "pitch_deg", "scale") if k in d})
         except (KeyError, TypeError, ValueError) as e:
             raise GuiError(f"placement: expected keys {', '.join(PLACEMENT_KEYS)} with numbers "
                            f"({type(e).__name__}: {e})") from None
-        if not 0 <= p.frame < T:
-            raise GuiError(f"placement: frame {p.frame} is outside the clip's {T} frames")
+        if not 0 <= v["frame"] < T:
+            raise GuiError(f"placement: frame {v['frame']} is outside the clip's {T} frames")
         for k in ("center", "elbow", "hand"):
-            v = getattr(p, k)
-            if len(v) != 2 or not all(math.isfinite(x) for x in v):
+            if len(v[k]) != 2 or not all(math.isfinite(x) for x in v[k]):
                 raise GuiError(f"placement: {k} must be [x, y]")
-        if not (0 <= p.center[0] < W and 0 <= p.center[1] < H):
-            raise GuiError(f"placement: center {p.center} is outside the {W}x{H} frame")
-        if not (p.width_px > 0 and 0 < p.scale <= 100 and -89 <= p.pitch_deg <= 89):
-            raise GuiError("placement: width_px and scale must be positive, pitch_deg within "
-                           "+-89")
-        return p
+        if not (0 <= v["center"][0] < W and 0 <= v["center"][1] < H):
+            raise GuiError(f"placement: center {v['center']} is outside the {W}x{H} frame")
+        try:
+            c = ManualCfg(**v)
+        except ValidationError as e:
+            err = e.errors()[0]
+            raise GuiError(f"placement: {'.'.join(map(str, err['loc']))}: "
+                           f"{err['msg'].lower()} (got {err.get('input')!r})") from None
+        return cls(**{k: getattr(c, k) for k in PLACEMENT_KEYS})
 
     def as_dict(self) -> dict:
         return {k: getattr(self, k) for k in PLACEMENT_KEYS}
+
+
+PLACEMENT_KEYS = tuple(f.name for f in fields(Placement))   # the place keys the GUI writes
 
 
 @dataclass
@@ -175,12 +187,13 @@ class Session:
                 d = _place.placement_from_pose(self.K, P1)
                 width = _place.width_at_depth(self.K, r_in, float(P1[2, 3]))
                 return Placement(c.frame, d["center"], d["elbow"], d["hand"], width,
-                                 float(d.get("roll_deg", 0.0)), float(d.get("pitch_deg", 0.0)),
-                                 c.scale)
+                                 float(d["roll_deg"]), float(d["pitch_deg"]), c.scale)
             except (dag.FlowError, ValueError):
                 pass
         cx, cy = self.W / 2, self.H / 2
-        return Placement(0, [cx, cy], [cx - self.W / 6, cy], [cx + self.W / 6, cy], self.W / 8)
+        d = {"frame": 0, "center": [cx, cy], "elbow": [cx - self.W / 6, cy],
+             "hand": [cx + self.W / 6, cy], "width_px": self.W / 8}
+        return Placement.from_dict(d, self.T, self.W, self.H)     # ManualCfg's roll, pitch, scale
 
     def state(self) -> dict:
         with self.lock:
@@ -452,6 +465,11 @@ def make_handler(session: Session, token: str):
                 raise GuiError("request body must be a JSON object")
             return d
 
+        @staticmethod
+        def _placement(d: dict) -> Placement:
+            """The request's `placement`, checked against the session's clip."""
+            return Placement.from_dict(d.get("placement") or {}, session.T, session.W, session.H)
+
         def _dispatch(self, method: str) -> None:
             if not self._authorised():
                 self._json(403, {"error": "missing or wrong token (open the URL flow gui "
@@ -469,23 +487,16 @@ def make_handler(session: Session, token: str):
                                      "anchors_source": st["anchors_source"]})
                 elif method == "POST" and path == "/api/preview":
                     d = self._body()
-                    pl = Placement.from_dict(d.get("placement") or {}, session.T, session.W,
-                                             session.H)
+                    pl = self._placement(d)
                     img, info = session.preview(pl, int(d.get("t", pl.frame)))
                     self._send(200, _jpeg(img), "image/jpeg",
                                {"X-Preview-Info": json.dumps(info)})
                 elif method == "POST" and path == "/api/anchors":
                     self._json(200, session.edit_anchors(self._body()))
                 elif method == "POST" and path == "/api/track":
-                    d = self._body()
-                    pl = Placement.from_dict(d.get("placement") or {}, session.T, session.W,
-                                             session.H)
-                    self._json(200, session.track(pl))
+                    self._json(200, session.track(self._placement(self._body())))
                 elif method == "POST" and path == "/api/save":
-                    d = self._body()
-                    pl = Placement.from_dict(d.get("placement") or {}, session.T, session.W,
-                                             session.H)
-                    self._json(200, session.save(pl))
+                    self._json(200, session.save(self._placement(self._body())))
                 else:
                     self._json(404, {"error": f"no such endpoint: {method} {path}"})
             except ValueError as e:                 # GuiError, config and stage errors

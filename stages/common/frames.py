@@ -32,17 +32,10 @@ def blend_u8(base: np.ndarray, weight: np.ndarray, rgb: np.ndarray) -> np.ndarra
 
 
 def _f16(a):
-    """float16 copy, NaN -> 0. numpy's float16 cast is ~30x slower on values that become
-    float16 subnormals (tiny normal components, float noise in the residual): cast by torch
-    when a stage already imported it, else flush those values to 0 (an error < 6.1e-5)."""
-    import sys
-
-    import numpy as np
+    """float16 copy of `a` (cast to float32 first), NaN and +-inf -> 0: the store's one
+    float32 -> float16 cast (``store.artifact._cast``: by torch, the same bytes as numpy's
+    exact cast, but fast on float16 subnormals, whatever the process imported before)."""
+    from store.artifact import _cast
 
     a = np.nan_to_num(np.asarray(a, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
-    if "torch" in sys.modules:
-        import torch
-
-        return torch.from_numpy(np.ascontiguousarray(a)).to(torch.float16).numpy()
-    # without torch: flush what would be a float16 subnormal (|x| < 6.1e-5) to 0 first
-    return np.where(np.abs(a) < 6.104e-05, np.float32(0), a).astype(np.float16)
+    return _cast(a, np.float16)

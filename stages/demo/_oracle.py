@@ -30,7 +30,7 @@ import numpy as np
 
 from stages.demo import _scene as S
 from stages.splat._bracelets import BAND_THICKNESS, BAND_WIDTH, GOLD
-from stages.common.colour import srgb_to_linear
+from stages.common.colour import LUMA64, srgb_to_linear
 
 _GOLD_F0 = np.array([1.0, 0.766, 0.336])          # linear F0 of gold (as _bracelets.GOLD)
 _GOLD_ALB = srgb_to_linear(np.array(GOLD.base))    # linear diffuse albedo = lin(GOLD.base)
@@ -156,7 +156,7 @@ def _shade_skin_vis(c, fr, pid, px, py, pz, vis):
     fres = 0.028 + 0.972 * S._pw(1.0 - np.clip(S._dot(v, *nb), 0, 1), 5)
     spec = np.maximum(ndl, 0) * fres * oil * occ * (0.6 * S._pw(ndh, 14) + 2.2 * S._pw(ndh, 64))
     rgb = alb * E + (S._L_INT * S._L_COLOR) * (spec * vis)[:, None]
-    return rgb.astype(np.float32), (E @ S._LUM).astype(np.float32)
+    return rgb.astype(np.float32), (E @ LUMA64).astype(np.float32)
 
 
 def _trace_scene(fr, rx, ry):

@@ -37,6 +37,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from stages.common.checks import one_line, torch_device
+
 FORMAT = "wristflow_net"
 FORMAT_VERSION = 1
 CONFIG_FILE = "wristflow_net.json"
@@ -51,28 +53,12 @@ class NetError(ValueError):
     """A user-facing problem with an enhancement network, its folder or its inputs (one line)."""
 
 
-def _one_line(e: BaseException) -> str:
-    s = str(e).strip()
-    return s.splitlines()[0] if s else type(e).__name__
-
-
 def _diffusers():
     try:
         import diffusers
     except ImportError:
         raise NetError(_NO_DIFFUSERS) from None
     return diffusers
-
-
-def _torch_device(device):
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError):
-        raise NetError(f"enhancement network device {device!r} is not a torch device") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise NetError(f"enhancement network device {device!r} requested but CUDA is not "
-                       f"available")
-    return dev
 
 
 def _public(cfg) -> dict:
@@ -408,7 +394,7 @@ def _assemble(unet, vae, *, n_cond: int, null_embed, null_text: str, ef_config=N
     except NetError:
         raise
     except Exception as e:  # KeyError/TypeError from a hand-edited config, diffusers' errors
-        raise NetError(f"{where}: invalid feature_encoder (E_f) config ({_one_line(e)})") \
+        raise NetError(f"{where}: invalid feature_encoder (E_f) config ({one_line(e)})") \
             from None
     if init_ef:
         ef.init_from(vae.encoder)
@@ -431,7 +417,7 @@ def _build(unet_cfg: dict, vae_cfg: dict, *, seed: int = 0, n_cond: int = N_COND
             unet = d.UNet2DConditionModel.from_config(dict(unet_cfg))
             vae = d.AutoencoderKL.from_config(dict(vae_cfg))
         except Exception as e:  # diffusers raises many types for bad configs
-            raise NetError(f"{where}: invalid unet/vae config ({_one_line(e)})") from None
+            raise NetError(f"{where}: invalid unet/vae config ({one_line(e)})") from None
         null = torch.zeros(1, int(null_embed_len), int(unet.config.cross_attention_dim))
         return _assemble(unet, vae, n_cond=n_cond, null_embed=null, null_text=null_text,
                          ef_config=ef_config, init_ef=init_ef, where=where)
@@ -455,7 +441,7 @@ def _clip_null_embed(p: Path, dim: int):
         te = CLIPTextModel.from_pretrained(str(p), subfolder="text_encoder",
                                            local_files_only=True).float().eval()
     except Exception as e:
-        raise NetError(f"{p}: could not load text_encoder/ + tokenizer/ ({_one_line(e)})") \
+        raise NetError(f"{p}: could not load text_encoder/ + tokenizer/ ({one_line(e)})") \
             from None
     n = int(min(tok.model_max_length, te.config.max_position_embeddings))
     ids = tok("", padding="max_length", max_length=n, truncation=True,
@@ -473,7 +459,7 @@ def _from_pretrained(path, device, null_text: str):
     _check_folder(p, "Stable Diffusion folder")
     if null_text not in ("auto", "clip", "zeros"):
         raise NetError(f"null_text must be 'auto', 'clip' or 'zeros', got {null_text!r}")
-    dev = _torch_device(device)
+    dev = torch_device(device, "enhancement network", NetError)
     missing = [s for s in ("unet/config.json", "vae/config.json") if not (p / s).is_file()]
     if missing:
         hint = (" (it is a wristflow checkpoint: use load_checkpoint)"
@@ -487,7 +473,7 @@ def _from_pretrained(path, device, null_text: str):
             models[sub] = cls.from_pretrained(str(p), subfolder=sub, local_files_only=True,
                                               torch_dtype=torch.float32)
         except Exception as e:  # diffusers/safetensors raise many types; report one line
-            raise NetError(f"{p / sub}: could not load the {cls.__name__} ({_one_line(e)})") \
+            raise NetError(f"{p / sub}: could not load the {cls.__name__} ({one_line(e)})") \
                 from None
     dim = int(models["unet"].config.cross_attention_dim) \
         if isinstance(models["unet"].config.cross_attention_dim, int) else 0
@@ -531,7 +517,7 @@ def save_checkpoint(net, folder, extra: dict | None = None) -> Path:
         extra_j = json.loads(json.dumps({} if extra is None else dict(extra)))
     except (TypeError, ValueError) as e:
         raise NetError(f"save_checkpoint: extra must be a JSON-serialisable dict "
-                       f"({_one_line(e)})") from None
+                       f"({one_line(e)})") from None
     cfg = {"format": FORMAT, "version": FORMAT_VERSION, "n_cond": net.n_cond,
            "timestep": net.timestep,
            "null_text": {"source": net.null_text, "length": int(net.null_embed.shape[1])},
@@ -551,7 +537,7 @@ def _read_config(f: Path) -> dict:
     try:
         d = json.loads(f.read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise NetError(f"{f}: invalid JSON ({_one_line(e)})") from None
+        raise NetError(f"{f}: invalid JSON ({one_line(e)})") from None
     if not isinstance(d, dict) or d.get("format") != FORMAT:
         raise NetError(f"{f}: not a wristflow network config (expected \"format\": {FORMAT!r})")
     if d.get("version") != FORMAT_VERSION:
@@ -573,7 +559,7 @@ def load_checkpoint(folder, device="cpu") -> tuple[Any, dict]:
     (no base model folder) and the weights loaded strictly. The net is in eval mode."""
     p = Path(folder)
     _check_folder(p, "network checkpoint folder")
-    dev = _torch_device(device)
+    dev = torch_device(device, "enhancement network", NetError)
     missing = [s for s in (CONFIG_FILE, WEIGHTS_FILE) if not (p / s).is_file()]
     if missing:
         hint = (" (it is a diffusers folder: use EnhanceNet.from_pretrained)"
@@ -596,7 +582,7 @@ def _load_weights(net, f: Path) -> None:
     try:
         sd = load_file(str(f))
     except Exception as e:  # SafetensorError, OSError, ...
-        raise NetError(f"{f}: corrupt or unreadable weights ({_one_line(e)})") from None
+        raise NetError(f"{f}: corrupt or unreadable weights ({one_line(e)})") from None
     own = net.state_dict()
     unexpected = [k for k in sd if k not in own]
     if unexpected:

@@ -1,8 +1,10 @@
-"""Realism enhancement with embedded defaults (paper Sec. 3.2.1): decompose -> normals ->
-regions -> relight -> shadow -> srgb (`flow run --until enhance` is `--until srgb`).
+"""The `decompose` stage, first step of realism enhancement (paper Sec. 3.2.1): decompose ->
+normals -> regions -> relight -> shadow -> srgb (`flow run --until enhance` is `--until srgb`).
 
-Every step is physically based and needs no weights; relight, shadow and srgb are plug-in
-points where the learned networks of Sec. 3.2.2 will go. See stages/enhance/relight.py for the maths.
+linear I = A x S + R: `retinex` (the default, no weights) takes an edge-aware multi-scale
+shading of log luminance times the illuminant colour (shades of grey); albedo is capped at 1
+and the rest is the residual R. `intrinsic` is the plug-in point for a learned model (no
+adapter yet). Colour conventions: stages/common/colour.py (the paper's gamma 2.2).
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""normals: see the functions below."""
+"""The `normals` stage: unit camera-frame scene normals f16[T,H,W,3] from the depth stage's
+z-depth (kornia), facing the camera, 0 where unknown (no depth, or across a depth edge)."""
 
 from __future__ import annotations
 
@@ -18,6 +19,8 @@ def normals_from_depth(D: np.ndarray, K: np.ndarray, *, smooth: float = 1.0,
     import torch
     from kornia.geometry.depth import depth_to_normals
 
+    from stages.common.camera import scale_intrinsics
+
     D = np.asarray(D, np.float32)
     bad = ~np.isfinite(D) | (D <= 0)
     D = np.where(bad, 0.0, D)
@@ -32,12 +35,7 @@ def normals_from_depth(D: np.ndarray, K: np.ndarray, *, smooth: float = 1.0,
     f = resolution
     h, w = max(2, int(round(H * f))), max(2, int(round(W * f)))
     Ds = np.stack([cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST) for d in D])
-    sx, sy = w / W, h / H                       # K at the lower resolution (pixel centres)
-    Ks = K.copy()
-    Ks[0] *= sx
-    Ks[1] *= sy
-    Ks[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
-    Ks[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    Ks = scale_intrinsics(K, (W, H), (w, h))    # K at the lower resolution (pixel centres)
     Kt = torch.as_tensor(Ks, dtype=torch.float32)[None].expand(n_, 3, 3)
     with torch.no_grad():
         ns = depth_to_normals(torch.from_numpy(Ds)[:, None], Kt).permute(0, 2, 3, 1).numpy()

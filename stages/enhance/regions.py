@@ -1,4 +1,9 @@
-"""regions: see the functions below."""
+"""The `regions` stage (paper Sec. 3.2.1): the three masks enhancement works in, per frame.
+
+M (`bracelet`, f16 0..1) is occlude's soft bracelet weight; M_bg (`background`, u8 0/1) is
+everything outside M's box grown by `expand` (those pixels keep the input's bytes); M_surr
+(`surround`, f16) = 1 - M_bg - M, the skin next to the bracelet that shadow may darken.
+"""
 
 from __future__ import annotations
 

@@ -1,5 +1,7 @@
-"""Shading-driven realism enhancement without weights (paper Sec. 3.2.1): intrinsic
-decomposition, SH lighting fit and relighting, shadows, and the sRGB recombination.
+"""The `relight` stage (paper Sec. 3.2.1, physical default): order-2 SH irradiance fitted
+(robustly) to the forearm's shading around the bracelet, evaluated at the bracelet's normals and
+blended with its own shading by beta; the SH maths (sh9, fit_sh, eval_sh, dominant_direction)
+lives here and shadow uses it.
 
 Colour spaces are named in every variable: `*_srgb` display values 0..1, `*_lin` linear RGB
 (the paper's gamma 2.2, not the piecewise sRGB curve). Shading is RGB: a grey shading times the

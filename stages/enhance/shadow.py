@@ -1,4 +1,10 @@
-"""shadow: see the functions below."""
+"""The `shadow` stage (paper Sec. 3.2.1, physical default): the bracelet's shadow on the skin.
+
+A shadow map of the bracelet's Gaussians toward the light fitted by relight (the dominant
+direction of the SH irradiance) plus contact occlusion near the band, applied as a darkening
+of the shading S in M_surr only (never in M_bg). Output: the enhanced shading S (linear RGB)
+and the shadow's visibility factor (1 = unshadowed).
+"""
 
 from __future__ import annotations
 

@@ -1,4 +1,6 @@
-"""srgb: see the functions below."""
+"""The `srgb` stage (paper Sec. 3.2.1): I_refined = A x S_enhanced + R, back to sRGB u8, with
+highlights following the new shading; M_bg keeps the input's bytes exactly. It is the last step
+of enhancement, so `flow run --until enhance` stops here (the stage declares the alias)."""
 
 from __future__ import annotations
 

@@ -31,6 +31,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from stages.common.checks import one_line, torch_device
+
 OPENAI_CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 OPENAI_CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 _HF_WEIGHTS = ("model.safetensors", "model.safetensors.index.json", "pytorch_model.bin",
@@ -46,16 +48,11 @@ class ClipModelError(ValueError):
     """A user-facing problem with a CLIP model folder or the metric inputs (one line of text)."""
 
 
-def _one_line(e: BaseException) -> str:
-    s = str(e).strip()
-    return s.splitlines()[0] if s else type(e).__name__
-
-
 def _read_json(f: Path) -> dict:
     try:
         d = json.loads(f.read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ClipModelError(f"{f}: invalid JSON ({_one_line(e)})") from None
+        raise ClipModelError(f"{f}: invalid JSON ({one_line(e)})") from None
     if not isinstance(d, dict):
         raise ClipModelError(f"{f}: expected a JSON object, got {type(d).__name__}")
     return d
@@ -180,18 +177,6 @@ class ClipEmbedder:
                            device=self.device)
 
 
-def _torch_device(device: str):
-    import torch
-
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError):
-        raise ClipModelError(f"CLIP model device {device!r} is not a torch device") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ClipModelError(f"CLIP model device {device!r} requested but CUDA is not available")
-    return dev
-
-
 def _load_transformers(p: Path, cfg: dict, dev) -> ClipEmbedder:
     mt = cfg.get("model_type")
     if not any((p / w).is_file() for w in _HF_WEIGHTS):
@@ -207,7 +192,7 @@ def _load_transformers(p: Path, cfg: dict, dev) -> ClipEmbedder:
         model, info = cls.from_pretrained(str(p), local_files_only=True,
                                           output_loading_info=True)
     except Exception as e:  # transformers/safetensors raise many types; report one line
-        raise ClipModelError(f"{p}: could not load the CLIP model ({_one_line(e)})") from None
+        raise ClipModelError(f"{p}: could not load the CLIP model ({one_line(e)})") from None
     missing = sorted(k for k in info.get("missing_keys", ())
                      if k.startswith(("vision_model.", "visual_projection.")))
     if missing:
@@ -240,7 +225,7 @@ def _load_open_clip(p: Path, dev) -> ClipEmbedder:
         import open_clip
     except Exception as e:  # ImportError, or torchvision failing inside it
         raise ClipModelError(f"{p}: open_clip folder but open_clip is not importable "
-                             f"({_one_line(e)}; it needs torchvision); use a transformers CLIP "
+                             f"({one_line(e)}; it needs torchvision); use a transformers CLIP "
                              f"folder instead") from None
     mc = cfg.get("model_cfg")
     if not isinstance(mc, dict) or not isinstance(mc.get("vision_cfg"), dict):
@@ -264,7 +249,7 @@ def _load_open_clip(p: Path, dev) -> ClipEmbedder:
             model = open_clip.CLIP(**mc)
         open_clip.load_checkpoint(model, str(weights))
     except Exception as e:
-        raise ClipModelError(f"{p}: could not load the open_clip model ({_one_line(e)})") from None
+        raise ClipModelError(f"{p}: could not load the open_clip model ({one_line(e)})") from None
     model = model.float().eval().to(dev)
     return ClipEmbedder(model, model.encode_image, path=str(p), device=dev, image_size=size,
                         resize=size, mean=mean, std=std)
@@ -281,7 +266,7 @@ def load_clip(path: str | os.PathLike, device: str = "cpu") -> ClipEmbedder:
         raise ClipModelError(f"CLIP model folder not found: {p}")
     if not p.is_dir():
         raise ClipModelError(f"{p}: expected a CLIP model folder, got a file")
-    dev = _torch_device(device)
+    dev = torch_device(device, "CLIP model", ClipModelError)
     if (p / "config.json").is_file():
         cfg = _read_json(p / "config.json")
         mt = cfg.get("model_type")

@@ -1,4 +1,4 @@
-"""Occlusion (supplement Sec. B) and the preview composite.
+"""The `occlude` stage: occlusion (supplement Sec. B).
 
 `occlude`: per frame, the closed-form depth scale s_t = sum(D x z) / sum(D^2) over the tracked
 inlier anchors (D = scene depth at the track, z = anchor depth under the frame's pose), then
@@ -7,8 +7,7 @@ where the scene is in front and the preview then weights the bracelet by blur(O_
 inverted. Here the bracelet's weight is M = alpha x (G_sigma * F), with F = 1 where the bracelet
 is in front of the scene; the blur is normalised over the bracelet's own pixels, so neither a
 hidden part's faint edge nor the silhouette of a visible part takes the outside's value.
-
-`preview`: I_preview = M x I_bracelet + (1 - M) x I_scene, in sRGB as the paper writes it.
+The preview composite is the next stage (stages/geometry/preview.py).
 """
 
 from __future__ import annotations

@@ -44,25 +44,28 @@ class _Common(StageConfig):
     proxy_hand: float = Field(2.0, gt=0, description="proxy length toward the hand, radii")
 
 
-class ManualCfg(_Common):
+class _Pose(StageConfig):
+    """A placement's depth (or the apparent width that gives it), roll and pitch: `manual`
+    reads them, `hand` takes them over the landmarks' guess, the GUI edits them (its
+    `Placement` validates with `ManualCfg`)."""
+
+    depth: float | None = Field(None, gt=0, description="camera z of the bracelet centre, m")
+    width_px: float | None = Field(None, gt=0, description="apparent wrist width, px (gives the "
+                                                           "depth when depth is unset; `hand`: "
+                                                           "default from the palm width)")
+    roll_deg: float = 0.0
+    pitch_deg: float = Field(0.0, ge=-89, le=89, description="hand end toward the camera")
+
+
+class ManualCfg(_Pose, _Common):
     center: Pixel = Field(..., min_length=2, max_length=2, description="wrist centre [x, y] px")
     elbow: Pixel = Field(..., min_length=2, max_length=2, description="forearm point, elbow side")
     hand: Pixel = Field(..., min_length=2, max_length=2, description="forearm point, hand side")
-    depth: float | None = Field(None, gt=0, description="camera z of the bracelet centre, m")
-    width_px: float | None = Field(None, gt=0, description="apparent wrist width, px "
-                                                           "(gives the depth when depth is unset)")
-    roll_deg: float = 0.0
-    pitch_deg: float = Field(0.0, ge=-89, le=89, description="hand end toward the camera")
 
 
-class HandCfg(_Common):
+class HandCfg(_Pose, _Common):
     hand_index: int = Field(0, ge=0, description="which detected hand, best score first")
     min_score: float = Field(0.5, ge=0, le=1, description="least MediaPipe hand confidence")
-    depth: float | None = Field(None, gt=0, description="camera z of the bracelet centre, m")
-    width_px: float | None = Field(None, gt=0, description="apparent wrist width, px (default: "
-                                                           "from the palm width)")
-    roll_deg: float = 0.0
-    pitch_deg: float = Field(0.0, ge=-89, le=89, description="hand end toward the camera")
 
 
 class ScenePlaceCfg(_Common):
@@ -213,9 +216,8 @@ def place_hand(camera, splat, depth=None, *, cfg: HandCfg) -> dict:
     pl = _hand.placement_from_hand(h, W, H)
     if cfg.width_px is not None:
         pl["width_px"] = cfg.width_px
-    common = cfg.model_dump(include=set(_Common.model_fields))
-    man = ManualCfg(**common, **pl, depth=cfg.depth, roll_deg=cfg.roll_deg,
-                    pitch_deg=cfg.pitch_deg)
+    kept = cfg.model_dump(include=set(_Common.model_fields) | set(_Pose.model_fields))
+    man = ManualCfg(**{**kept, **pl})        # pl's centre, forearm points and width_px win
     out = _manual(man, camera, splat, depth)
     out["attrs"]["placement"] = {**pl, "score": h.score, "handedness": h.handedness}
     return out

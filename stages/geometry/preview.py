@@ -1,4 +1,5 @@
-"""preview: see the functions below."""
+"""The `preview` stage: I_preview = M x I_bracelet + (1 - M) x I_scene in sRGB (as the paper
+writes it), with M occlude's soft bracelet weight; the composite before any enhancement."""
 
 from __future__ import annotations
 

@@ -1,5 +1,6 @@
-"""Video I/O stages: `decode` (a video file, a folder of frames, or the demo scene) and `encode`
-(H.264 mp4 through imageio-ffmpeg with the source audio, plus a contact-sheet PNG)."""
+"""The `decode` stage: frames u8[T,H,W,3] sRGB of a video file or a folder of images (`file`,
+streamed chunk by chunk; `start`, `end`, `stride`, `max_side`), or of the demo scene (`scene`).
+Reading and probing are in stages/io/_video.py."""
 
 from __future__ import annotations
 
@@ -12,6 +13,13 @@ from dag import StageConfig, stage
 FRAMES = {"frames": "u8[T,H,W,3] sRGB"}
 
 
+def _check_range(cfg):
+    """Both decode configs: `end` (one past the last source frame) must come after `start`."""
+    if cfg.end is not None and cfg.end <= cfg.start:
+        raise ValueError(f"end ({cfg.end}) must be greater than start ({cfg.start})")
+    return cfg
+
+
 class DecodeFileCfg(StageConfig):
     path: str = Field(..., description="video file or folder of frames")
     start: int = Field(0, ge=0, description="first source frame")
@@ -19,11 +27,7 @@ class DecodeFileCfg(StageConfig):
     stride: int = Field(1, ge=1, description="keep every n-th frame")
     max_side: int | None = Field(None, ge=16, description="downscale so the longer side fits")
 
-    @model_validator(mode="after")
-    def _end_after_start(self):
-        if self.end is not None and self.end <= self.start:
-            raise ValueError(f"end ({self.end}) must be greater than start ({self.start})")
-        return self
+    _end_after_start = model_validator(mode="after")(_check_range)
 
 
 def _probe(cfg: DecodeFileCfg):
@@ -78,11 +82,7 @@ class DecodeSceneCfg(StageConfig):
     end: int | None = Field(None, ge=1)
     stride: int = Field(1, ge=1)
 
-    @model_validator(mode="after")
-    def _end_after_start(self):
-        if self.end is not None and self.end <= self.start:
-            raise ValueError(f"end ({self.end}) must be greater than start ({self.start})")
-        return self
+    _end_after_start = model_validator(mode="after")(_check_range)
 
 
 def _scene_indices(cfg: DecodeSceneCfg, n_src: int) -> list[int]:

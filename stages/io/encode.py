@@ -1,4 +1,6 @@
-"""encode: see the functions below."""
+"""The `encode` stage: H.264 mp4 of a frames artifact at the source frame rate with the
+source's audio (imageio-ffmpeg's ffmpeg; stages/io/_video_out.py), a contact-sheet PNG, and
+optionally a side-by-side video of several stages (e.g. input | preview | final)."""
 
 from __future__ import annotations
 
@@ -33,7 +35,7 @@ def encode(frames, source, *, cfg: EncodeCfg, out_dir, **sides) -> dict:
     """Encode frames as H.264 mp4 at the source fps, with the source audio, and a contact sheet."""
     import numpy as np
 
-    from stages.io._video import contact_sheet, encode_mp4
+    from stages.io._video_out import contact_sheet, encode_mp4
 
     arr = frames["frames"]
     T = arr.shape[0]
@@ -62,7 +64,7 @@ def _side_by_side(arrays, labels, path, fps: float, crf: int) -> None:
     import cv2
     import numpy as np
 
-    from stages.io._video import encode_mp4
+    from stages.io._video_out import encode_mp4
 
     T = min(a.shape[0] for a in arrays)
     chunk = arrays[-1].chunks[0]

@@ -1,4 +1,6 @@
-"""blend: see the functions below."""
+"""The `blend` stage (paper Sec. 3.3): the final video, I_smooth = M x I_rerender + (1 - M) x
+I_interp, with M the bracelet mask, I_rerender smooth-bracelet's re-rendered bracelet and
+I_interp smooth-shadow's frames; pixels where M = 0 keep smooth-shadow's bytes."""
 
 from __future__ import annotations
 

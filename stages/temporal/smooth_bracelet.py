@@ -1,6 +1,7 @@
-"""Temporal smoothing (paper Sec. 3.3): smooth-bracelet (SH colours optimised over a window of
-frames), smooth-shadow (keyframe interpolation of the shadow with optical flow) and blend
-(I_smooth = M * I_rerender + (1 - M) * I_interp). See stages/temporal/_smooth.py."""
+"""The `smooth-bracelet` stage (paper Sec. 3.3): per frame, the bracelet's SH colour
+coefficients optimised with Adam against the refined frames of a Gaussian window of W frames
+(warm-started from the previous frame), then the bracelet re-rendered from the compositing
+weights. The maths is in stages/temporal/_smooth.py; `none` passes srgb's frames through."""
 
 from __future__ import annotations
 

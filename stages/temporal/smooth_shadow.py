@@ -1,4 +1,7 @@
-"""smooth shadow: see the functions below."""
+"""The `smooth-shadow` stage (paper Sec. 3.3): the shadow at uniform keyframes, carried to the
+other frames as a ratio to the source frame (linear RGB), warped by DIS optical flow of the
+source video and blended by temporal distance; only the box around the bracelet's region is
+computed. `none` passes the enhanced frames through."""
 
 from __future__ import annotations
 

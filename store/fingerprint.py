@@ -1,0 +1,643 @@
+"""Symbol-level code fingerprints: a stage is keyed on the code it can reach, not on its file.
+
+`fingerprint(module, entry)` hashes the normalised AST (docstrings, comments, formatting and
+positions dropped) of function `entry` of `module`, decorators included, and of every project
+symbol it reaches, transitively:
+
+* a name resolves to the top-level definitions of its module that bind it (a function, a whole
+  class body, every assignment to it), or to what an import binds it to: `from X import n` is
+  symbol n of X (a submodule if n is one), `import a.b as m` / `from a import b` (b a module) then
+  `m.attr` is symbol attr of that module, a module used bare (passed on, `getattr`) is all of it;
+  re-exports are followed to the definition; relative imports and imports inside function
+  bodies (bindings of that function) count alike; a string constant naming a project module
+  (`"stages.x.y"`, e.g. for importlib) is all of that module;
+* taking anything from a module also takes its import-time statements that bind no name
+  (module-level `if` / `try` / calls / registrations), those of its parent packages and of the
+  project modules it imports at its top level;
+* which module an imported name comes from is part of the hash (also for third-party modules,
+  whose own code is not followed), so `import numpy as np` -> `import cupy as np` re-keys.
+
+Names that resolve to nothing in the project (builtins, locals, third-party) are ignored; names
+that merely look alike (a local variable named like a module-level function) are followed too:
+over-inclusion costs a needless rerun, under-inclusion a stale cache.
+
+Project modules are those under `packages` (default: `stages`, `store`) and the entry module's
+own top-level package. Files are located without importing anything (a no-op `flow run` must
+not import stage implementations). Each file's analysis is memoised in-process by (path, size,
+mtime_ns) and on disk by the sha256 of its bytes (so a fresh process does not parse the project
+again): `$WRISTFLOW_CACHE` (`off` disables it), else `$XDG_CACHE_HOME/wristflow`, else
+`~/.cache/wristflow`.
+
+The hash depends only on module names, symbol names and AST dumps, sorted: it is the same in
+every process and on every machine with the same Python minor version (the AST dump format
+differs between Python versions).
+"""
+
+from __future__ import annotations
+
+import ast
+import hashlib
+import importlib.machinery
+import importlib.util
+import json
+import os
+import re
+import sys
+import threading
+from pathlib import Path
+
+from .hashing import tokenize
+
+PROJECT_PACKAGES = ("stages", "store")
+FORMAT = 2  # bump when the per-file analysis below changes (invalidates the disk cache)
+
+_DOTTED = re.compile(r"[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)+")
+_COMPOUND = (ast.If, ast.For, ast.AsyncFor, ast.While, ast.With, ast.AsyncWith, ast.Try,
+             ast.Match) + ((ast.TryStar,) if hasattr(ast, "TryStar") else ())
+_DYNAMIC = ("globals", "eval", "exec")  # a statement using these may read any module-level name
+
+
+# ---------------------------------------------------------------------------------------------
+# per-file analysis (pure function of the source bytes; JSON-able so it can be cached on disk)
+# ---------------------------------------------------------------------------------------------
+def _is_noop(s: ast.stmt) -> bool:
+    """Docstrings and other bare constants, `pass`: no effect at run time."""
+    return isinstance(s, ast.Pass) or (isinstance(s, ast.Expr) and isinstance(s.value, ast.Constant))
+
+
+class _Strip(ast.NodeTransformer):
+    """Drop docstrings (and any bare constant statement, `pass`) from every statement list."""
+
+    def generic_visit(self, node):
+        super().generic_visit(node)
+        for fld in ("body", "orelse", "finalbody"):
+            stmts = getattr(node, fld, None)
+            if isinstance(stmts, list) and any(isinstance(s, ast.stmt) and _is_noop(s) for s in stmts):
+                kept = [s for s in stmts if not _is_noop(s)]
+                setattr(node, fld, kept or ([ast.Pass()] if fld == "body" else []))
+        return node
+
+
+def _is_main_guard(node: ast.stmt) -> bool:
+    """`if __name__ == "__main__":` (not run on import)."""
+    t = getattr(node, "test", None)
+    return (isinstance(node, ast.If) and not node.orelse and isinstance(t, ast.Compare)
+            and isinstance(t.left, ast.Name) and t.left.id == "__name__" and len(t.ops) == 1
+            and isinstance(t.ops[0], ast.Eq) and isinstance(t.comparators[0], ast.Constant)
+            and t.comparators[0].value == "__main__")
+
+
+def _import_specs(node) -> list[list]:
+    if isinstance(node, ast.Import):
+        return [["i", a.name, a.asname] for a in node.names]
+    return [["f", node.level or 0, node.module or "", a.name, a.asname] for a in node.names]
+
+
+class _Scan(ast.NodeVisitor):
+    """Names a statement uses (with their attribute chains), the imports in it (at module scope
+    or inside a function / class body), and string constants that look like module names."""
+
+    def __init__(self):
+        self.refs: set[tuple[str, tuple[str, ...]]] = set()
+        self.mods: set[str] = set()
+        self.top: list[list] = []
+        self.local: list[list] = []
+        self.depth = 0
+
+    def visit_Name(self, n):
+        self.refs.add((n.id, ()))
+
+    def visit_Attribute(self, n):
+        chain, cur = [], n
+        while isinstance(cur, ast.Attribute):
+            chain.append(cur.attr)
+            cur = cur.value
+        if isinstance(cur, ast.Name):
+            self.refs.add((cur.id, tuple(reversed(chain))))
+        else:
+            self.visit(cur)
+
+    def _scope(self, n):
+        self.depth += 1
+        self.generic_visit(n)
+        self.depth -= 1
+
+    visit_FunctionDef = visit_AsyncFunctionDef = visit_ClassDef = visit_Lambda = _scope
+
+    def _import(self, n):
+        (self.top if self.depth == 0 else self.local).extend(_import_specs(n))
+
+    visit_Import = visit_ImportFrom = _import
+
+    def visit_Constant(self, n):
+        if isinstance(n.value, str) and len(n.value) < 200 and _DOTTED.fullmatch(n.value):
+            self.mods.add(n.value)
+
+
+def _bound(node: ast.AST) -> set[str]:
+    """Names a module-level statement binds (or deletes) in the module namespace."""
+    out: set[str] = set()
+
+    def walk(n):
+        if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            out.add(n.name)
+            return
+        if isinstance(n, (ast.Lambda, ast.ListComp, ast.SetComp, ast.DictComp, ast.GeneratorExp,
+                          ast.Import, ast.ImportFrom)):
+            return
+        if isinstance(n, ast.Name) and isinstance(n.ctx, (ast.Store, ast.Del)):
+            out.add(n.id)
+        elif isinstance(n, ast.ExceptHandler) and n.name:
+            out.add(n.name)
+        elif isinstance(n, (ast.MatchAs, ast.MatchStar)) and n.name:
+            out.add(n.name)
+        elif isinstance(n, ast.MatchMapping) and n.rest:
+            out.add(n.rest)
+        for c in ast.iter_child_nodes(n):
+            walk(c)
+
+    walk(node)
+    return out
+
+
+def _mutates(targets) -> bool:
+    """An assignment target that changes an existing object (`X[k] = v`, `X.a = v`)."""
+    return any(isinstance(n, (ast.Attribute, ast.Subscript)) and isinstance(n.ctx, ast.Store)
+               for t in targets for n in ast.walk(t))
+
+
+def _analyse(source: bytes, filename: str) -> list[list]:
+    """One record per module-level statement that matters:
+    [digest, kind, bound names, module-scope imports, nested imports, refs ("name.attr.attr"),
+    module strings];
+    kind: "import", "def" (binds names), "init" (binds none: run on import), "both"."""
+    try:
+        tree = ast.parse(source, filename=filename)
+    except (SyntaxError, ValueError):
+        # cannot be imported either; key on its bytes so any edit re-keys
+        return [[tokenize(source), "init", [], [], [], [], []]]
+    tree = _Strip().visit(tree)
+    out = []
+    for node in tree.body:
+        if _is_noop(node) or _is_main_guard(node) or isinstance(node, (ast.Global, ast.Nonlocal)):
+            continue
+        if isinstance(node, (ast.Import, ast.ImportFrom)):
+            out.append([None, "import", [], _import_specs(node), [], [], []])
+            continue
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            names, kind = [node.name], "def"
+        elif isinstance(node, (ast.Assign, ast.AnnAssign, ast.AugAssign)) or \
+                type(node).__name__ == "TypeAlias":
+            targets = node.targets if isinstance(node, ast.Assign) else [getattr(node, "target", None)
+                                                                         or node.name]
+            names = sorted(set().union(*(_bound(t) for t in targets)))
+            kind = ("both" if _mutates(targets) else "def") if names else "init"
+        elif isinstance(node, _COMPOUND) or isinstance(node, ast.Delete):
+            names, kind = sorted(_bound(node)), "both"
+        else:  # expressions (calls, registrations), raise, assert
+            names, kind = [], "init"
+        sc = _Scan()
+        sc.visit(node)
+        refs = sorted(".".join((r,) + c) for r, c in sc.refs)
+        out.append([tokenize(ast.dump(node, include_attributes=False)), kind, names, sc.top,
+                    sc.local, refs, sorted(sc.mods)])
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# memo (in-process by path, size, mtime; on disk by content)
+# ---------------------------------------------------------------------------------------------
+def _bind_name(spec: list) -> str:
+    if spec[0] == "i":
+        return spec[2] or spec[1].split(".")[0]
+    return spec[4] or spec[3]
+
+
+class _Module:
+    """A parsed module: statements and who binds which name."""
+
+    __slots__ = ("stmts", "defs", "imps", "stars", "init", "top", "is_pkg")
+
+    def __init__(self, records: list[list], is_pkg: bool):
+        self.is_pkg = is_pkg
+        self.stmts = []
+        self.defs: dict[str, list[int]] = {}  # name -> statements (not imports) binding it
+        self.imps: dict[str, list[list]] = {}  # name -> import specs binding it, in source order
+        self.stars: list[list] = []
+        self.init: list[int] = []  # statements run on import that bind no name (or compound)
+        self.top: list[list] = []  # every module-scope import spec
+        for digest, kind, names, top, local, refs, mods in records:
+            limps: dict[str, list[list]] = {}
+            for spec in local:
+                if spec[0] == "i" or spec[3] != "*":
+                    limps.setdefault(_bind_name(spec), []).append(spec)
+            for spec in top:
+                self.top.append(spec)
+                if spec[0] == "f" and spec[3] == "*":
+                    self.stars.append(spec)
+                else:
+                    self.imps.setdefault(_bind_name(spec), []).append(spec)
+            if kind == "import":
+                continue
+            i = len(self.stmts)
+            split = [r.split(".") for r in refs]
+            self.stmts.append((digest, limps, [(r[0], tuple(r[1:])) for r in split], mods))
+            for n in names:
+                self.defs.setdefault(n, []).append(i)
+            if kind in ("init", "both"):
+                self.init.append(i)
+
+
+_MEMO: dict[tuple, _Module] = {}
+_MEMO_LOCK = threading.Lock()
+
+
+def _cache_dir() -> Path | None:
+    d = os.environ.get("WRISTFLOW_CACHE")
+    if d == "off":
+        return None
+    try:
+        base = Path(d) if d else Path(os.environ.get("XDG_CACHE_HOME") or
+                                      Path.home() / ".cache") / "wristflow"
+    except RuntimeError:  # no home directory
+        return None
+    return base / f"fingerprint-{FORMAT}-py{sys.version_info[0]}{sys.version_info[1]}"
+
+
+def _records(path: Path) -> list[list]:
+    data = path.read_bytes()
+    key = hashlib.sha256(data).hexdigest()
+    cdir = _cache_dir()
+    cfile = cdir / key[:2] / f"{key}.json" if cdir is not None else None
+    if cfile is not None:
+        try:
+            return json.loads(cfile.read_text())
+        except (OSError, ValueError):
+            pass
+    records = _analyse(data, str(path))
+    if cfile is not None:
+        try:
+            cfile.parent.mkdir(parents=True, exist_ok=True)
+            tmp = cfile.with_name(f".{key}.{os.getpid()}.{threading.get_ident()}.tmp")
+            tmp.write_text(json.dumps(records, separators=(",", ":")))
+            os.replace(tmp, cfile)
+        except OSError:
+            pass
+    return records
+
+
+def _parse(path: str, st: os.stat_result) -> _Module:
+    memo_key = (path, st.st_size, st.st_mtime_ns)
+    mod = _MEMO.get(memo_key)
+    if mod is None:
+        mod = _Module(_records(Path(path)), os.path.basename(path) == "__init__.py")
+        with _MEMO_LOCK:
+            for k in [k for k in _MEMO if k[0] == path]:  # older versions of the file
+                del _MEMO[k]
+            _MEMO[memo_key] = mod
+    return mod
+
+
+_EMPTY_PKG = _Module([], True)  # a namespace package (a folder without __init__.py)
+
+
+# ---------------------------------------------------------------------------------------------
+# resolution
+# ---------------------------------------------------------------------------------------------
+class _Resolver:
+    """Closures of the nodes entries reach. Nodes: ("sym", M, name): the statements of M that
+    bind name; ("bind", M, name): the imports that bind name in M; ("mod", M): all of M;
+    ("init", M): M's import-time statements that bind no name.
+
+    It remembers every file it read and every folder it listed (with their size / mtime), so
+    it can be reused for as long as none of them changed (`valid`)."""
+
+    def __init__(self, roots, path=None):
+        self.roots = set(roots)
+        self.path = path
+        self.files: dict[str, tuple[int, int]] = {}  # path -> (size, mtime_ns) when read
+        self.dirs: dict[str, tuple[int, dict[str, bool]]] = {}  # dir -> (mtime_ns, {name: is dir})
+        self._loc: dict[str, tuple | None] = {}
+        self._mods: dict[str, _Module | None] = {}
+        self._lk: dict[tuple[str, str], list[tuple]] = {}
+        self._exp: dict[tuple, tuple[str, list[tuple]]] = {}
+        self._closures: dict[tuple, tuple[list[str], set]] = {}
+        self._stack: set[tuple[str, str]] = set()
+        self._cycle = False
+
+    def valid(self) -> bool:
+        try:
+            for f, sig in self.files.items():
+                st = os.stat(f)
+                if (st.st_size, st.st_mtime_ns) != sig:
+                    return False
+            for d, (mt, _) in self.dirs.items():
+                if os.stat(d).st_mtime_ns != mt:
+                    return False
+        except OSError:
+            return False
+        return True
+
+    # -- modules --------------------------------------------------------------------------------
+    def _listing(self, d: str) -> dict[str, bool]:
+        got = self.dirs.get(d)
+        if got is None:
+            try:
+                mt = os.stat(d).st_mtime_ns
+                with os.scandir(d) as it:
+                    names = {e.name: e.is_dir() for e in it}
+            except OSError:
+                mt, names = -1, {}
+            got = self.dirs[d] = (mt, names)
+        return got[1]
+
+    def _locate(self, m: str):
+        """(file or None, package dirs or None) of project module m, without importing it."""
+        if m in self._loc:
+            return self._loc[m]
+        loc = None
+        parts = m.split(".")
+        if parts[0] in self.roots and all(parts):
+            if len(parts) == 1:
+                loc = self._locate_root(m)
+            else:
+                parent = self._locate(".".join(parts[:-1]))
+                if parent is not None and parent[1]:
+                    loc = self._find_in(parent[1], parts[-1])
+            if loc is None and self.path is None:
+                loc = self._from_sys_modules(m)
+        self._loc[m] = loc
+        return loc
+
+    def _locate_root(self, m: str):
+        try:
+            if self.path is None:
+                spec = importlib.util.find_spec(m)
+            else:
+                spec = importlib.machinery.PathFinder.find_spec(m, list(self.path))
+        except (ImportError, ValueError):
+            return None
+        if spec is None:
+            return None
+        dirs = [str(d) for d in spec.submodule_search_locations or []] or None
+        origin = spec.origin if spec.has_location and spec.origin else None
+        if origin is not None and not origin.endswith(".py"):
+            return None  # an extension module: nothing to parse
+        if origin is None and dirs is None:
+            return None
+        for d in dirs or ():
+            self._listing(d)
+        return (origin, dirs)
+
+    def _find_in(self, dirs, name: str):
+        namespace = []
+        for d in dirs:
+            entries = self._listing(d)
+            sub = os.path.join(d, name)
+            if entries.get(name) is True:
+                if self._listing(sub).get("__init__.py") is False:
+                    return (os.path.join(sub, "__init__.py"), [sub])
+            if entries.get(name + ".py") is False:
+                return (os.path.join(d, name + ".py"), None)
+            if entries.get(name) is True:
+                namespace.append(sub)
+        return (None, namespace) if namespace else None
+
+    @staticmethod
+    def _from_sys_modules(m: str):
+        mod = sys.modules.get(m)
+        f = getattr(mod, "__file__", None)
+        if not f or not f.endswith(".py"):
+            return None
+        dirs = getattr(mod, "__path__", None)
+        return (f, [str(d) for d in dirs] if dirs else None)
+
+    def module(self, m: str) -> _Module | None:
+        if m in self._mods:
+            return self._mods[m]
+        loc = self._locate(m)
+        mod = None
+        if loc is not None and loc[0] is None:
+            mod = _EMPTY_PKG
+        elif loc is not None:
+            try:
+                st = os.stat(loc[0])
+                self.files[loc[0]] = (st.st_size, st.st_mtime_ns)
+                mod = _parse(loc[0], st)
+            except OSError:
+                pass
+        self._mods[m] = mod
+        return mod
+
+    @staticmethod
+    def _absolute(m: str, is_pkg: bool, level: int, name: str) -> str:
+        if not level:
+            return name
+        parts = m.split(".") if is_pkg else m.split(".")[:-1]
+        if level > 1:
+            parts = parts[:max(0, len(parts) - (level - 1))]
+        return ".".join(parts + ([name] if name else []))
+
+    # -- names ----------------------------------------------------------------------------------
+    def _spec_targets(self, m: str, mod: _Module, spec: list) -> list[tuple]:
+        """What an import spec of module m binds its name to (modules are ("mod", X))."""
+        if spec[0] == "i":
+            target = spec[1] if spec[2] else spec[1].split(".")[0]
+            out = [("init", spec[1])]
+            if self.module(target) is not None:
+                out.append(("mod", target))
+            return out
+        base = self._absolute(m, mod.is_pkg, spec[1], spec[2])
+        return [("init", base)] + self.lookup(base, spec[3])
+
+    def _spec_loads(self, m: str, mod: _Module, spec: list) -> list[tuple]:
+        """init nodes of the modules an import spec loads."""
+        if spec[0] == "i":
+            return [("init", spec[1])]
+        base = self._absolute(m, mod.is_pkg, spec[1], spec[2])
+        out = [("init", base)]
+        if spec[3] != "*" and self.module(f"{base}.{spec[3]}") is not None:
+            out.append(("init", f"{base}.{spec[3]}"))
+        return out
+
+    def lookup(self, m: str, name: str) -> list[tuple]:
+        """Nodes for attribute `name` of module m (following re-exports)."""
+        key = (m, name)
+        got = self._lk.get(key)
+        if got is not None:
+            return got
+        mod = self.module(m)
+        if mod is None:
+            return []
+        if key in self._stack:
+            self._cycle = True
+            return []
+        outer, self._cycle = self._cycle, False
+        self._stack.add(key)
+        try:
+            out: list[tuple] = [("init", m)]
+            if name in mod.defs:
+                out.append(("sym", m, name))
+            if name in mod.imps:
+                out.append(("bind", m, name))
+                for spec in mod.imps[name]:
+                    out += self._spec_targets(m, mod, spec)
+            if mod.is_pkg and self.module(f"{m}.{name}") is not None:
+                out.append(("mod", f"{m}.{name}"))
+            if len(out) == 1:
+                for spec in mod.stars:
+                    out += self.lookup(self._absolute(m, mod.is_pkg, spec[1], spec[2]), name)
+        finally:
+            self._stack.discard(key)
+        if not self._cycle:  # a result cut short by a cycle is not kept
+            self._lk[key] = out
+        self._cycle = self._cycle or outer
+        return out
+
+    def _chain(self, targets: list[tuple], chain: tuple[str, ...]) -> list[tuple]:
+        """Follow attribute accesses through modules; a symbol ends the chain."""
+        if not chain:
+            return targets
+        out = []
+        for t in targets:
+            if t[0] != "mod":
+                out.append(t)
+                continue
+            found = self.lookup(t[1], chain[0])
+            if not any(f[0] != "init" for f in found):
+                mod = self.module(t[1])
+                # set dynamically, or served by a module __getattr__: take the whole module
+                out += found + ([("sym", t[1], "__getattr__")] if "__getattr__" in mod.defs
+                                else [("mod", t[1])])
+            else:
+                out += self._chain(found, chain[1:])
+        return out
+
+    def _stmt_edges(self, m: str, mod: _Module, i: int) -> list[tuple]:
+        _digest, limps, refs, mods = mod.stmts[i]
+        out: list[tuple] = []
+        for specs in limps.values():
+            for spec in specs:
+                out += self._spec_loads(m, mod, spec)
+        for root, chain in refs:
+            targets: list[tuple] = []
+            for spec in limps.get(root, ()):
+                targets += self._spec_targets(m, mod, spec)
+            if root in mod.defs or root in mod.imps or mod.stars or mod.is_pkg:
+                targets += self.lookup(m, root)
+            if root in _DYNAMIC and not chain:
+                targets.append(("mod", m))
+            out += self._chain(targets, chain)
+        for s in mods:
+            if s.split(".")[0] in self.roots and self.module(s) is not None:
+                out.append(("mod", s))
+        return out
+
+    # -- nodes ----------------------------------------------------------------------------------
+    def expand(self, node: tuple) -> tuple[str, list[tuple]]:
+        """(digest string or "" when empty, edges) of a node."""
+        got = self._exp.get(node)
+        if got is not None:
+            return got
+        kind, m = node[0], node[1]
+        mod = self.module(m)
+        if mod is None:
+            got = self._exp[node] = ("", [])
+            return got
+        edges: list[tuple] = [] if kind == "init" else [("init", m)]
+        if kind == "sym":
+            idx = mod.defs.get(node[2], [])
+        elif kind == "bind":
+            idx = []
+        elif kind == "mod":
+            idx = range(len(mod.stmts))
+            for name, specs in mod.imps.items():
+                edges.append(("bind", m, name))
+                for spec in specs:
+                    edges += self._spec_targets(m, mod, spec)
+            for spec in mod.stars:
+                base = self._absolute(m, mod.is_pkg, spec[1], spec[2])
+                edges += [("init", base), ("mod", base)]
+        else:  # init
+            idx = mod.init
+            if "." in m:
+                edges.append(("init", m.rpartition(".")[0]))
+            for spec in mod.top:
+                edges += self._spec_loads(m, mod, spec)
+        for i in idx:
+            edges += self._stmt_edges(m, mod, i)
+        if kind == "bind":
+            body = json.dumps(mod.imps.get(node[2], []), separators=(",", ":"))
+        else:
+            body = ",".join(mod.stmts[i][0] for i in idx)
+        text = f"{kind}:{m}:{node[2] if len(node) > 2 else ''}:{body}" \
+            if body or kind in ("sym", "mod") else ""
+        got = self._exp[node] = (text, edges)
+        return got
+
+    def closure(self, start: tuple) -> tuple[list[str], set[tuple]]:
+        """(sorted digest strings, nodes with content) of everything `start` reaches."""
+        got = self._closures.get(start)
+        if got is not None:
+            return got
+        seen: set[tuple] = set()
+        texts, nodes = [], set()
+        todo = [start]
+        while todo:
+            n = todo.pop()
+            if n in seen:
+                continue
+            seen.add(n)
+            text, edges = self.expand(n)
+            if text:
+                texts.append(text)
+                nodes.add(n)
+            todo.extend(e for e in edges if e not in seen)
+        got = self._closures[start] = (sorted(texts), nodes)
+        return got
+
+
+_WORLDS: dict[tuple, _Resolver] = {}
+_WORLD_LOCK = threading.RLock()
+
+
+def _closure(modname: str, entry: str | None, packages, path) -> tuple[list[str], set[tuple]]:
+    roots = tuple(sorted(set(packages) | {modname.split(".")[0]}))
+    path = tuple(str(p) for p in path) if path is not None else None
+    key = (roots, path, tuple(sys.path) if path is None else None)
+    with _WORLD_LOCK:
+        r = _WORLDS.get(key)
+        if r is None or not r.valid():
+            if len(_WORLDS) >= 16:
+                _WORLDS.clear()
+            r = _WORLDS[key] = _Resolver(roots, path)
+        mod = r.module(modname)
+        if mod is None:
+            return [], set()
+        start = ("sym", modname, entry) if entry is not None and entry in mod.defs \
+            else ("mod", modname)
+        return r.closure(start)
+
+
+def fingerprint(modname: str, entry: str | None = None, *, packages=PROJECT_PACKAGES,
+                path=None) -> str:
+    """sha256 of the normalised code function `entry` of module `modname` reaches (all of the
+    module when entry is None or not a top-level name of it). path: directories to look for
+    the project packages in instead of the import system (for tests)."""
+    return tokenize(_closure(modname, entry, packages, path)[0])
+
+
+def dependencies(modname: str, entry: str | None = None, *, packages=PROJECT_PACKAGES,
+                 path=None) -> set[tuple[str, str]]:
+    """The (module, symbol) pairs `fingerprint(modname, entry)` hashes: a symbol's definition
+    or its import binding; (module, "*") for a whole module; (module, "<init>") for a module's
+    import-time statements (listed only where there are some)."""
+    out = set()
+    for n in _closure(modname, entry, packages, path)[1]:
+        if n[0] in ("sym", "bind"):
+            out.add((n[1], n[2]))
+        elif n[0] == "mod":
+            out.add((n[1], "*"))
+        else:
+            out.add((n[1], "<init>"))
+    return out
