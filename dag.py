@@ -1,18 +1,18 @@
-"""The wristflow engine: stage registry, keys, config validation and planning.
+"""The wristflow engine's model: stage registry, keys, config schemas and planning.
 
 A stage is a pure function registered with `@stage(...)`. Its key is a hash of the stage name,
-the implementation name, the normalised source of its module (and of the project modules it
-imports) plus an explicit version, its parameters, its input artifacts' keys and the content
-hash of its external files. Only stages whose key has no complete artifact run.
+the implementation name, a code fingerprint (the normalised source of the stage function and
+of the project code it really reaches, transitively: store/fingerprint.py), its `version`, its
+parameters, its input artifacts' keys and the content hash of its external files. Only stages
+whose key has no complete artifact run.
 
-This module imports no stage implementation's heavy dependencies: a no-op `flow run` reads
-done-markers and nothing else. Execution and sweeps live in `executor.py`, the click CLI
-in `cli.py`.
+This module imports no stage implementation's heavy dependencies, and not the executor: a
+no-op `flow run` reads done-markers and nothing else. Execution and sweeps live in
+`executor.py`, the click CLI in `cli/`.
 """
 
 from __future__ import annotations
 
-import ast
 import importlib
 import importlib.util
 import json

@@ -451,6 +451,20 @@ def _schedule(p: Plan, r: _Run, forced: set):
         raise error
 
 
+def default_workers() -> int:
+    """Threads for per-frame chunks when a run names none: $FLOW_WORKERS, else the CPU count."""
+    env = os.environ.get("FLOW_WORKERS", "").strip()
+    if env:
+        try:
+            n = int(env)
+        except ValueError:
+            raise ConfigError(f"FLOW_WORKERS={env!r}: expected a whole number of threads") from None
+        if n < 1:
+            raise ConfigError(f"FLOW_WORKERS={env!r}: expected at least 1")
+        return n
+    return os.cpu_count() or 1
+
+
 def run(p: Plan, *, force: str | None = None, workers: int | None = None,
         scheduler: str | None = None, quiet: bool = False, lock_timeout: float | None = None,
         argv: list[str] | None = None, nested: bool = False) -> RunResult:
@@ -464,7 +478,7 @@ def run(p: Plan, *, force: str | None = None, workers: int | None = None,
     if force is not None and force not in p.nodes:
         raise ConfigError(f"--force {force}: not in this run's stages: {', '.join(p.nodes)}")
     forced = p.downstream(force) if force else set()
-    r = _Run(p, workers or os.cpu_count() or 1, scheduler, quiet, lock_timeout, nested)
+    r = _Run(p, workers or default_workers(), scheduler, quiet, lock_timeout, nested)
     manifest = {"run": r.run_id, "started": time.time(), "config_source": p.config.source,
                 "config": p.config.resolved(), "argv": argv or [], "targets": p.targets,
                 "force": force, "workers": r.workers, "scheduler": scheduler or "threads",

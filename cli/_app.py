@@ -74,8 +74,8 @@ def main():
 @click.option("--force", metavar="STAGE", help="Recompute STAGE and everything downstream.")
 @SET_OPT
 @STORE_OPT
-@click.option("--workers", type=click.IntRange(1, 256), default=None,
-              help="Threads for per-frame stages (default: CPU count).")
+@click.option("--workers", type=click.IntRange(1, 256), default=None, envvar="FLOW_WORKERS",
+              help="Threads for per-frame stages (default: $FLOW_WORKERS, else the CPU count).")
 @click.option("--scheduler", metavar="ADDR", help="dask.distributed scheduler, e.g. tcp://host:8786.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars or logs.")
 @_user_errors

@@ -10,7 +10,8 @@ symbol it reaches, transitively:
   `m.attr` is symbol attr of that module, a module used bare (passed on, `getattr`) is all of it;
   re-exports are followed to the definition; relative imports and imports inside function
   bodies (bindings of that function) count alike; a string constant naming a project module
-  (`"stages.x.y"`, e.g. for importlib) is all of that module;
+  (`"stages.x.y"`, e.g. for importlib) is all of that module, one that is an identifier is
+  looked up like a name (forward references such as `x: "Cfg"`);
 * taking anything from a module also takes its import-time statements that bind no name
   (module-level `if` / `try` / calls / registrations), those of its parent packages and of the
   project modules it imports at its top level;
@@ -49,9 +50,10 @@ from pathlib import Path
 from .hashing import tokenize
 
 PROJECT_PACKAGES = ("stages", "store")
-FORMAT = 2  # bump when the per-file analysis below changes (invalidates the disk cache)
+FORMAT = 3  # bump when the per-file analysis below changes (invalidates the disk cache)
 
 _DOTTED = re.compile(r"[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)+")
+_NAME = re.compile(r"[A-Za-z_]\w*")
 _COMPOUND = (ast.If, ast.For, ast.AsyncFor, ast.While, ast.With, ast.AsyncWith, ast.Try,
              ast.Match) + ((ast.TryStar,) if hasattr(ast, "TryStar") else ())
 _DYNAMIC = ("globals", "eval", "exec")  # a statement using these may read any module-level name
@@ -130,8 +132,13 @@ class _Scan(ast.NodeVisitor):
     visit_Import = visit_ImportFrom = _import
 
     def visit_Constant(self, n):
-        if isinstance(n.value, str) and len(n.value) < 200 and _DOTTED.fullmatch(n.value):
-            self.mods.add(n.value)
+        if isinstance(n.value, str) and len(n.value) < 200:
+            if _DOTTED.fullmatch(n.value):
+                self.mods.add(n.value)  # maybe a module name (importlib)
+            if _NAME.fullmatch(n.value) or _DOTTED.fullmatch(n.value):
+                # maybe a forward reference ("Cfg" annotations pydantic resolves), getattr name
+                parts = n.value.split(".")
+                self.refs.add((parts[0], tuple(parts[1:])))
 
 
 def _bound(node: ast.AST) -> set[str]:
@@ -448,7 +455,7 @@ class _Resolver:
                 out.append(("mod", target))
             return out
         base = self._absolute(m, mod.is_pkg, spec[1], spec[2])
-        return [("init", base)] + self.lookup(base, spec[3])
+        return [("init", base)] + self.attribute(base, spec[3])
 
     def _spec_loads(self, m: str, mod: _Module, spec: list) -> list[tuple]:
         """init nodes of the modules an import spec loads."""
@@ -494,6 +501,17 @@ class _Resolver:
         self._cycle = self._cycle or outer
         return out
 
+    def attribute(self, m: str, name: str) -> list[tuple]:
+        """`lookup`, for a name that must exist (`from m import name`, `m.name`): one not
+        found statically is served by the module's `__getattr__` or set dynamically, so it
+        takes that `__getattr__`, else the whole module."""
+        found = self.lookup(m, name)
+        if found and not any(f[0] != "init" for f in found):
+            mod = self.module(m)
+            found = found + [("sym", m, "__getattr__") if "__getattr__" in mod.defs
+                             else ("mod", m)]
+        return found
+
     def _chain(self, targets: list[tuple], chain: tuple[str, ...]) -> list[tuple]:
         """Follow attribute accesses through modules; a symbol ends the chain."""
         if not chain:
@@ -503,14 +521,9 @@ class _Resolver:
             if t[0] != "mod":
                 out.append(t)
                 continue
-            found = self.lookup(t[1], chain[0])
-            if not any(f[0] != "init" for f in found):
-                mod = self.module(t[1])
-                # set dynamically, or served by a module __getattr__: take the whole module
-                out += found + ([("sym", t[1], "__getattr__")] if "__getattr__" in mod.defs
-                                else [("mod", t[1])])
-            else:
-                out += self._chain(found, chain[1:])
+            found = self.attribute(t[1], chain[0])
+            out += found if any(f[0] == "mod" and f[1] == t[1] for f in found) \
+                else self._chain(found, chain[1:])
         return out
 
     def _stmt_edges(self, m: str, mod: _Module, i: int) -> list[tuple]:
@@ -551,6 +564,7 @@ class _Resolver:
             idx = []
         elif kind == "mod":
             idx = range(len(mod.stmts))
+            edges += [("sym", m, name) for name in mod.defs]
             for name, specs in mod.imps.items():
                 edges.append(("bind", m, name))
                 for spec in specs:

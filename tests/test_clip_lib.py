@@ -344,7 +344,7 @@ def test_metrics_stage_reports_clip_with_a_local_model(clip_dir, tmp_path):
     sets = ["scene.frames=10", "splat.n=3000", f"metrics.clip={clip_dir}",
             f"metrics.output={out}"]
     p = dag.plan(dag.load_config(None, sets), until="metrics", store=tmp_path / "st")
-    executor.run(p, quiet=True, workers=2)
+    executor.run(p, quiet=True)  # workers: $FLOW_WORKERS or the CPU count
     m = json.loads(out.read_text())["clip"]
     assert m["reference"] == "plain render"
     for v in ("preview", "enhanced", "final"):

@@ -53,7 +53,7 @@ def test_float16_cast_is_numpys_exact_cast():
                                   want[::-1].view(np.uint16)[~signalling[::-1]])
 
 
-def test_float16_cast_does_not_depend_on_what_was_imported():
+def test_float16_cast_does_not_depend_on_what_was_imported(tmp_path):
     """The bytes are the same in a process that never imported torch before the cast (the
     resumed-run case) as in one that had; and importing the store does not import torch."""
     from stages.common.frames import _f16
@@ -68,11 +68,12 @@ def test_float16_cast_does_not_depend_on_what_was_imported():
     rng = np.random.default_rng(1)
     a = (rng.standard_normal((64, 64, 3)) * 1e-4).astype(np.float32)   # mostly subnormal
     a[0, 0] = [np.nan, np.inf, -np.inf]
-    tmp = Path(__import__("tempfile").mkdtemp())
+    tmp = tmp_path
     np.save(tmp / "a.npy", a)
     subprocess.run([sys.executable, "-c", code, str(tmp / "a.npy"), str(tmp / "c.npy"),
                     str(tmp / "f.npy")], cwd=ROOT, check=True)
-    assert np.array_equal(np.load(tmp / "c.npy").view(np.uint16), _cast(a, np.float16).view(np.uint16))
+    c = np.load(tmp / "c.npy")
+    assert np.array_equal(c.view(np.uint16), _cast(a, np.float16).view(np.uint16))
     f = np.load(tmp / "f.npy")
     assert np.array_equal(f.view(np.uint16), _f16(a).view(np.uint16))
     assert np.all(f[0, 0] == 0) and np.isfinite(f).all()          # NaN, +-inf -> 0
@@ -108,7 +109,8 @@ def test_pose_and_depth_libraries_use_the_shared_checks():
     with pytest.raises(_depth.DepthError, match="pose: not a rigid"):
         _depth.cylinder_depth(K, np.eye(4) * 2, 0.03, (0.0, 0.1), 24, 32)
     with pytest.raises(_pose.PoseError, match="ref_pose: expected a 4x4"):
-        _pose.check_pose(np.eye(3), "ref_pose", error=_pose.PoseError)
+        _pose.solve_poses(np.zeros((8, 3)), np.zeros((2, 8, 2)), np.ones((2, 8), bool), K,
+                          ref_frame=0, ref_pose=np.eye(3))
 
 
 def _rot(axis, deg):
@@ -120,7 +122,6 @@ def _rot(axis, deg):
 def test_check_pose_tolerance():
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = _rot([0.3, -0.5, 0.8], 40), [0.01, -0.02, 0.5]
-    assert check_pose(T) is not T or True
     np.testing.assert_array_equal(check_pose(T), T)
     near = T.copy()
     near[:3, :3] *= 1 + 0.4 * RIGID_TOL          # |R^T R - I| = 0.8 tol: accepted

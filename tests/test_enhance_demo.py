@@ -21,7 +21,7 @@ def run(tmp_path_factory):
     store = tmp_path_factory.mktemp("enh") / "flowstore"
     p = dag.plan(dag.load_config(None, SETS), until="enhance", store=store)
     assert "srgb" in p.nodes                               # `enhance` is srgb's alias
-    executor.run(p, quiet=True, workers=2)
+    executor.run(p, quiet=True)  # workers: $FLOW_WORKERS or the CPU count
     return p
 
 
@@ -92,7 +92,7 @@ def test_flow_show_draws_the_intrinsic_maps(run, tmp_path):
 @pytest.mark.slow
 def test_enhanced_frames_are_closer_to_the_oracle_than_the_preview(run):
     p = dag.plan(run.config, until="oracle", store=run.store.root)
-    executor.run(p, quiet=True, workers=2)
+    executor.run(p, quiet=True)  # workers: $FLOW_WORKERS or the CPU count
     oracle = _a(p, "oracle", "frames")
     prev, enh = _a(run, "preview", "frames"), _a(run, "srgb", "frames")
     region = ~_a(run, "regions", "background").astype(bool)     # M and M_surr

@@ -29,7 +29,7 @@ def _arrays(p, stage, *names):
 def _run(tmp, sets):
     cfg = dag.load_config(None, SETS + sets)
     p = dag.plan(cfg, until="preview", store=tmp)
-    executor.run(p, quiet=True, workers=2)
+    executor.run(p, quiet=True)  # workers: $FLOW_WORKERS or the CPU count
     return p
 
 

@@ -239,7 +239,7 @@ def test_place_hand_through_the_engine_on_the_pillow_clip(tmp_path):
             "place.quality=0.003", "place.min_anchors=4"]
     p = dag.plan(dag.load_config(None, sets), until="place", store=tmp_path / "st")
     assert p.nodes["place"].impl.impl == "hand"
-    r = executor.run(p, quiet=True, workers=2)
+    r = executor.run(p, quiet=True)  # workers: $FLOW_WORKERS or the CPU count
     assert "place" in r.ran
     g = p.store.artifact("place", p.nodes["place"].key).group()
     P = np.asarray(g["pose"][...])

@@ -21,7 +21,7 @@ def _run(tmp_path, until, **sections):
     values = {"store": str(tmp_path / "flowstore"), "chunk": 8}
     values.update(sections)
     p = dag.plan(dag.load_config(values=values), until=until)
-    return executor.run(p, quiet=True, workers=2), p
+    return executor.run(p, quiet=True)  # workers: $FLOW_WORKERS or the CPU count, p
 
 
 def _arr(p, stage, out):

@@ -207,7 +207,8 @@ def test_flow_train_command(data, tmp_path):
 def test_flow_run_with_a_diffusion_enhancer_in_a_fresh_process(tmp_path):
     """What a user runs: a fresh `flow run` whose frame chunks load the checkpoint on two
     threads at once (this once failed with "diffusers.models has no attribute
-    autoencoders": diffusers' lazy imports are not thread safe)."""
+    autoencoders": diffusers' lazy imports are not thread safe), and whose relight shading is
+    the network's, not the physical relight's."""
     ck = _tiny_checkpoints(tmp_path)["f_br"]
     base = ["chunk=2", "scene.frames=4", "splat.n=2000"]
     learned = base + ["relight.impl=diffusion", f"relight.checkpoint={ck}"]
@@ -222,6 +223,7 @@ def test_flow_run_with_a_diffusion_enhancer_in_a_fresh_process(tmp_path):
     pp = dag.plan(dag.load_config(None, base), until="relight", store=store)
     assert pn.nodes["relight"].impl.impl == "diffusion" and pp.nodes["relight"].impl.impl \
         == "physical"
+    assert all(dag.state_of(pn, k)["state"] == "done" for k in pn.nodes)   # the CLI's artifacts
     assert {k: n.key for k, n in pp.nodes.items() if k != "relight"} == \
         {k: n.key for k, n in pn.nodes.items() if k != "relight"}
     assert executor.run(pp, quiet=True, workers=2).ran == ["relight"]
@@ -236,6 +238,8 @@ def test_flow_run_with_a_diffusion_enhancer_in_a_fresh_process(tmp_path):
     diff = np.abs(net - phys).mean()
     print(f"relight shading in M (mean, linear): diffusion {net.mean():.3f}, physical "
           f"{phys.mean():.3f}, mean |difference| {diff:.3f}")
-    # Margin: float16 storage and float noise between two runs of one impl are ~1e-3; the
-    # untrained net's output is unrelated to the physical shading: measured MEASURED.
+    # The untrained net's output has nothing to do with the physical shading: measured mean
+    # |difference| 0.33 (mean shading 0.55 vs 0.25). 0.05 is 6x below that and 200x above the
+    # float16 storage's rounding (<= 2.4e-4 below 1), so it fails only if the network's output
+    # did not reach the stage's shading.
     assert diff > 0.05
