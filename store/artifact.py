@@ -17,7 +17,6 @@ vouch for is on disk, so an artifact that looks complete is complete.
 from __future__ import annotations
 
 import hashlib
-import sys
 import json
 import os
 import shutil

@@ -137,7 +137,7 @@ def test_check_pose_tolerance():
     with pytest.raises(CameraError, match="rigid"):
         check_pose(P)
     P[3, 0] = np.nan
-    with pytest.raises(CameraError, match="non-finite"):
+    with pytest.raises(CameraError, match="finite numbers"):
         check_pose(P)
 
 

@@ -89,8 +89,7 @@ def test_resume_recomputes_exactly_the_missing_chunks(tmp_path, monkeypatch, fra
 
 
 def test_fast_float16_cast_rounds_like_numpy():
-    import torch  # noqa: F401  (the fast path is taken when torch is imported)
-
+    """(The cast always goes through torch now; tests/test_common.py covers every regime.)"""
     from store.artifact import _cast
 
     rng = np.random.default_rng(0)

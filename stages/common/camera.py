@@ -38,20 +38,26 @@ def k_from_fov(width: int, height: int, fov_deg: float = 60.0) -> np.ndarray:
                      [0.0, 0.0, 1.0]], dtype=np.float64)
 
 
+def _finite_matrix(x, n: int, where: str, error: type[ValueError]) -> np.ndarray:
+    """``x`` as a finite f64[n, n], or ``error`` with one line starting with ``where``."""
+    try:
+        a = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise error(f"{where}: expected a {n}x{n} matrix of numbers") from None
+    if a.shape != (n, n):
+        raise error(f"{where}: expected a {n}x{n} matrix, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise error(f"{where}: all entries must be finite numbers, got {a.tolist()}")
+    return a
+
+
 def check_K(K, where: str = "K", error: type[ValueError] = CameraError) -> np.ndarray:
     """Validate and return ``K`` as f64[3,3]: finite, fx, fy > 0, K[1,0] == 0, K[2] == [0,0,1].
 
     ``where`` starts the one-line message; ``error`` is the exception class raised (a
     ``ValueError`` subclass: a library passes its own, e.g. ``PoseError``).
     """
-    try:
-        K = np.asarray(K, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise error(f"{where}: expected a 3x3 matrix of numbers") from None
-    if K.shape != (3, 3):
-        raise error(f"{where}: expected a 3x3 matrix, got shape {K.shape}")
-    if not np.all(np.isfinite(K)):
-        raise error(f"{where}: all entries must be finite numbers, got {K.tolist()}")
+    K = _finite_matrix(K, 3, where, error)
     if not (K[0, 0] > 0 and K[1, 1] > 0):
         raise error(f"{where}: fx and fy must be > 0, got fx={K[0, 0]}, fy={K[1, 1]}")
     if K[1, 0] != 0 or not np.array_equal(K[2], [0.0, 0.0, 1.0]):
@@ -67,22 +73,16 @@ def check_pose(pose, where: str = "pose", error: type[ValueError] = CameraError)
     """Validate and return ``pose`` as f64[4,4]: a finite rigid transform (orthonormal rotation
     with det +1, last row [0, 0, 0, 1]), each within :data:`RIGID_TOL` (1e-4, elementwise).
 
-    Why 1e-4: it is the loosest of the checks this one replaces (the pose library's; the depth
-    library's was ~1e-6 on the rotation and ~1e-5 on the last row), so no pose that any
-    stage accepted before is refused now, and every pose a stage computes (PnP, the bilateral
-    filter, the placement, poses read back from float32 files) is orthonormal to ~1e-7. A
-    rotation that far from orthonormal scales a point by at most ~5e-5, i.e. moves a point
-    0.5 m from the camera by < 30 um, far below a pixel. The rasteriser keeps its own, tighter
+    Why 1e-4: no check this one replaced was looser (the pose library allowed 1e-4 on the
+    rotation and 1e-9 on the last row, the depth library ~1e-6 and ~1e-5), so no pose a stage
+    accepted before is refused now; the poses the stages compute (PnP, the bilateral filter,
+    the placement, poses read back from float32) are orthonormal to ~1e-7, far inside it. At
+    the limit a length changes by at most ~1.5e-4: < 50 um for a point 0.3 m from the
+    bracelet's origin, well under a pixel (the last row matters only to code that multiplies
+    by the whole matrix; the stages read R and t). The rasteriser keeps its own, tighter
     viewmat check. ``where`` and ``error`` as in :func:`check_K`.
     """
-    try:
-        T = np.asarray(pose, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise error(f"{where}: expected a 4x4 matrix of numbers") from None
-    if T.shape != (4, 4):
-        raise error(f"{where}: expected a 4x4 object-to-camera matrix, got shape {T.shape}")
-    if not np.all(np.isfinite(T)):
-        raise error(f"{where}: contains non-finite values")
+    T = _finite_matrix(pose, 4, where, error)
     R = T[:3, :3]
     if (np.abs(R.T @ R - np.eye(3)).max() > RIGID_TOL or np.linalg.det(R) <= 0
             or np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max() > RIGID_TOL):

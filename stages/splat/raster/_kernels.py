@@ -156,8 +156,6 @@ def _k_project(means, log_scales, quats, opac_logit, sh, cam, mean2d, conic, dep
             color[i, ch] = max(val + 0.5, 0.0)
 
 
-
-
 def _k_bin(bbox, x0, y0, x1, y1, tile, ntx, nty):
     """Tile lists for the box: start i64[ntiles+1], list i64[M] (Gaussian index order within a
     tile; _tile_walk sorts each list by depth). Sequential in the Gaussians (cache friendly)."""
@@ -187,8 +185,6 @@ def _k_bin(bbox, x0, y0, x1, y1, tile, ntx, nty):
                 lst[pos[t]] = g
                 pos[t] += 1
     return start, lst
-
-
 
 
 def _tile_walk(ti, start, lst, mean2d, conic, opacity, depth, bbox, x0, y0, x1, y1, tile, ntx,

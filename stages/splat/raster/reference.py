@@ -1,9 +1,10 @@
 """Dense reference 3DGS renderer, for tests only: every Gaussian against every pixel, float64
 torch, autograd-differentiable, the compositing rules applied literally one Gaussian at a time.
 
-It shares no code with ``_raster.py`` (nor with ``_gaussians.sh_basis``): its own camera maths,
-quaternion formula, SH basis (constants derived from their closed forms) and compositing loop.
-Conventions are the ones written in ``_raster.py``'s docstring (OpenCV camera, integer pixel
+It shares no code with the renderer (this package's ``__init__``, ``_validate``, ``_kernels``,
+``_torch``) nor with ``gaussians.sh_basis``: its own camera maths, quaternion formula, SH basis
+(constants derived from their closed forms) and compositing loop.
+Conventions are the ones written in ``__init__.py``'s docstring (OpenCV camera, integer pixel
 centres, INRIA EWA with the principal-point-aware frustum clamp and 0.3 px dilation,
 front-to-back in a stable depth order, alpha clamp 0.99, skip below 1/255, stop below T=1e-4,
 outputs premultiplied). There is no extent culling at all: the 1/255 test alone decides.
