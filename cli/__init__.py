@@ -5,7 +5,7 @@ Every option can also come from the environment with the FLOW_ prefix (FLOW_STOR
 The group and the engine verbs are in `_app`; each other verb sits in the module it drives.
 """
 
-from cli._app import main
 from cli import gui, report, show, train  # noqa: F401,E402 - each registers its verb on `main`
+from cli._app import main
 
 __all__ = ["main"]

@@ -14,7 +14,6 @@ from pathlib import Path
 import click
 
 import dag
-
 import executor
 
 CONFIG_ARG = click.argument("config", required=False, type=click.Path(dir_okay=False))

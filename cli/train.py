@@ -123,7 +123,12 @@ def train(net: str, conds: np.ndarray, targets: np.ndarray, out: Path, o: TrainO
     import torch
     from tqdm import tqdm
 
-    from stages.enhance._diffusion_net import EnhanceNet, load_checkpoint, save_checkpoint, tiny_configs
+    from stages.enhance._diffusion_net import (
+        EnhanceNet,
+        load_checkpoint,
+        save_checkpoint,
+        tiny_configs,
+    )
 
     if net not in NETS:
         raise ValueError(f"train: unknown network {net!r}; one of {', '.join(NETS)}")

@@ -18,8 +18,9 @@ import pytest
 import yaml
 
 from stages.common.camera import CameraError, k_from_fov, scale_intrinsics
+from stages.common.proxy import DepthError, cylinder_depth, cylinder_hits
+from stages.geometry._depth import DepthFile, TransformersDepth
 from stages.io._calibration import read_camera_file, read_opencv_dat, undistorter
-from stages.geometry._depth import DepthError, DepthFile, TransformersDepth, cylinder_depth, cylinder_hits
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 R_ = 0.04

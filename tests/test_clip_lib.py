@@ -13,7 +13,13 @@ import numpy as np
 import pytest
 
 from stages.evaluate import clip as _clip
-from stages.evaluate.clip import ClipModelError, clip_metrics, clip_score, load_clip, temporal_consistency
+from stages.evaluate.clip import (
+    ClipModelError,
+    clip_metrics,
+    clip_score,
+    load_clip,
+    temporal_consistency,
+)
 
 tr = pytest.importorskip("transformers")
 torch = pytest.importorskip("torch")
@@ -337,7 +343,6 @@ def test_metrics_stage_reports_clip_with_a_local_model(clip_dir, tmp_path):
     import json
 
     import dag
-
     import executor
 
     out = tmp_path / "m.json"

@@ -10,8 +10,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stages.common.camera import (RIGID_TOL, CameraError, check_K, check_pose, k_from_fov,
-                                  pixel_rays, unproject)
+from stages.common.camera import (
+    RIGID_TOL,
+    CameraError,
+    check_K,
+    check_pose,
+    k_from_fov,
+    pixel_rays,
+    unproject,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -15,7 +15,18 @@ import pytest
 torch = pytest.importorskip("torch")
 diffusers = pytest.importorskip("diffusers")
 
-from stages.enhance._diffusion_net import CONFIG_FILE, WEIGHTS_FILE, ConditionEncoder, EnhancedDecoder, EnhanceNet, NetError, load_checkpoint, save_checkpoint, tiny_configs, widen_conv_in
+from stages.enhance._diffusion_net import (
+    CONFIG_FILE,
+    WEIGHTS_FILE,
+    ConditionEncoder,
+    EnhancedDecoder,
+    EnhanceNet,
+    NetError,
+    load_checkpoint,
+    save_checkpoint,
+    tiny_configs,
+    widen_conv_in,
+)
 
 S = 32          # image side; the tiny VAE's latent is 16x16
 

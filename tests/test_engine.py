@@ -19,7 +19,6 @@ import numpy as np
 import pytest
 
 import dag
-
 import executor
 import store as st
 

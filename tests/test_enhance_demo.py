@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 import dag
-
 import executor
 from stages.evaluate._scores import region_scores
 
@@ -78,6 +77,7 @@ def test_shadow_lies_on_the_side_away_from_the_light(run):
 @pytest.mark.slow
 def test_flow_show_draws_the_intrinsic_maps(run, tmp_path):
     cfg = tmp_path / "c.yaml"
+    import cv2
     import yaml
 
     cfg.write_text(yaml.safe_dump({**run.config.values, "store": str(run.store.root)}))
@@ -87,6 +87,9 @@ def test_flow_show_draws_the_intrinsic_maps(run, tmp_path):
         r = subprocess.run([sys.executable, "-m", "cli", "show", str(cfg), what, "--frame", "3",
                             "-o", str(out)], capture_output=True, text=True, timeout=120)
         assert r.returncode == 0 and out.stat().st_size > 1000, r.stderr
+        img = cv2.imread(str(out))                          # a picture of the map, not a blank
+        print(f"flow show {what}: {img.shape}, std {img.std():.1f}")
+        assert img.shape[0] >= 240 and img.std() > 5, what
 
 
 @pytest.mark.slow

@@ -15,8 +15,34 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from stages.splat._bracelets import BRACELET_KINDS, GOLD, LIGHT_DIR, BAND_THICKNESS, bracelet_axis, convert_mesh, linear_to_srgb, load_mesh, load_parts, lobe, mesh_to_gaussians, procedural_bracelet, specular_sh, srgb_to_linear
-from stages.splat.gaussians import SH_C0, Gaussians, SplatError, content_fingerprint, eval_sh_rgb, ply_property_names, read_ply, sh_basis, sh_dc_to_rgb, write_ply
+from stages.splat._bracelets import (
+    BAND_THICKNESS,
+    BRACELET_KINDS,
+    GOLD,
+    LIGHT_DIR,
+    bracelet_axis,
+    convert_mesh,
+    linear_to_srgb,
+    load_mesh,
+    load_parts,
+    lobe,
+    mesh_to_gaussians,
+    procedural_bracelet,
+    specular_sh,
+    srgb_to_linear,
+)
+from stages.splat.gaussians import (
+    SH_C0,
+    Gaussians,
+    SplatError,
+    content_fingerprint,
+    eval_sh_rgb,
+    ply_property_names,
+    read_ply,
+    sh_basis,
+    sh_dc_to_rgb,
+    write_ply,
+)
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 DONUT = DATA / "splats" / "gshairlod_donut_fused_sh0.ply"

@@ -14,7 +14,6 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import dag
-
 import executor
 
 FRAMES = 96

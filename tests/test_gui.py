@@ -17,7 +17,6 @@ import pytest
 import yaml
 
 import dag
-
 import executor
 from cli import gui as _gui
 

@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 
 import dag
-
 import executor
 from stages.geometry import _hand, _place
 

@@ -8,10 +8,9 @@ import numpy as np
 import pytest
 
 import dag
-
 import executor
-from stages.splat import gaussians as _gaussians
 from stages.io import _video
+from stages.splat import gaussians as _gaussians
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 needs_data = pytest.mark.skipif(not DATA.exists(), reason=f"sample data not found at {DATA}")

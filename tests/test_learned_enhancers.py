@@ -14,7 +14,6 @@ import numpy as np
 import pytest
 
 import dag
-
 import executor
 
 pytest.importorskip("diffusers", reason="the diffusion extra is not installed")

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from stages.demo import _oracle as O
-from stages.splat import raster as _raster
 from stages.demo import _scene as S
+from stages.splat import raster as _raster
 from stages.splat._bracelets import BAND_THICKNESS, BAND_WIDTH, procedural_bracelet
 
 MID = S.SceneParams(frames=8, width=320, height=240, seed=1)

@@ -11,7 +11,6 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as hs
 
 import dag
-
 import executor
 import store as st
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from stages.common.proxy import cylinder_hits
 from stages.geometry._bundle import refine_depths
-from stages.geometry._depth import cylinder_hits
 from stages.geometry._pose import lift, project, solve_poses
 from stages.geometry._refine import CropTexture, measure, refine_tracks
 from stages.geometry._track import shading_invariant

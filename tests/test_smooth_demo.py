@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 import dag
-
 import executor
 from stages.evaluate._scores import warping_error
 

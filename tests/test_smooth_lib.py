@@ -8,8 +8,13 @@ from scipy.spatial.transform import Rotation
 from stages.splat._bracelets import procedural_bracelet
 from stages.splat.gaussians import eval_sh_rgb, sh_basis
 from stages.splat.raster import render
-from stages.temporal._smooth import interpolate_ratio, keyframes, optimise_sh, window_weights
 from stages.splat.raster.weights import composite, weights
+from stages.temporal._smooth import (
+    interpolate_ratio,
+    keyframes,
+    optimise_sh,
+    window_weights,
+)
 
 K = np.array([[554.3, 0, 319.5], [0, 554.3, 239.5], [0, 0, 1.0]])
 

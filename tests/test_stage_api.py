@@ -4,7 +4,6 @@ print nothing)."""
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys

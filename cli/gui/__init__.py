@@ -161,7 +161,6 @@ class Session:
         """From the config's manual keys; else from what its `place` stage finds (the demo's
         true pose, the hand detector); else the frame's centre, forearm left to right."""
         import dag
-
         from stages.geometry import _place
 
         c = self.place_cfg
@@ -224,11 +223,11 @@ class Session:
         """(u8[H,W,3] frame t with the bracelet, info): at the placement frame the bracelet
         sits at the placement's pose; elsewhere at the tracked pose when this placement was
         tracked, else at the placement's pose (info["posed_by"] says which)."""
-        from stages.geometry import _place
-        from stages.geometry._depth import cylinder_depth
         from stages.common.frames import blend_u8
-        from stages.splat.raster import render
+        from stages.common.proxy import cylinder_depth
+        from stages.geometry import _place
         from stages.geometry.place import _Common
+        from stages.splat.raster import render
 
         if not 0 <= t < self.T:
             raise GuiError(f"preview: frame {t} is outside the clip's {self.T} frames")
@@ -306,7 +305,6 @@ class Session:
         """The config with `place: manual` at this placement (the place section's other keys
         that manual knows are kept), then the command line's overrides."""
         import dag
-
         from stages.geometry.place import ManualCfg
 
         values = json.loads(json.dumps(self._values))

@@ -11,7 +11,6 @@ import math
 
 import numpy as np
 
-
 DIST_LENGTHS = (4, 5, 8, 12, 14)        # coefficient counts OpenCV accepts
 
 

@@ -39,3 +39,20 @@ def _f16(a):
 
     a = np.nan_to_num(np.asarray(a, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
     return _cast(a, np.float16)
+
+
+class FrameCache:
+    """frames[t] over a chunked zarr array, reading each chunk once."""
+
+    def __init__(self, arr):
+        self.arr, self.c = arr, arr.chunks[0]
+        self._k, self._buf = None, None
+
+    def __len__(self):
+        return self.arr.shape[0]
+
+    def __getitem__(self, t):
+        k = t // self.c
+        if k != self._k:
+            self._k, self._buf = k, self.arr[k * self.c:(k + 1) * self.c]
+        return self._buf[t - k * self.c]

@@ -28,9 +28,9 @@ import math
 
 import numpy as np
 
+from stages.common.colour import LUMA64, srgb_to_linear
 from stages.demo import _scene as S
 from stages.splat._bracelets import BAND_THICKNESS, BAND_WIDTH, GOLD
-from stages.common.colour import LUMA64, srgb_to_linear
 
 _GOLD_F0 = np.array([1.0, 0.766, 0.336])          # linear F0 of gold (as _bracelets.GOLD)
 _GOLD_ALB = srgb_to_linear(np.array(GOLD.base))    # linear diffuse albedo = lin(GOLD.base)

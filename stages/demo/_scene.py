@@ -36,16 +36,53 @@ import threading
 
 import numpy as np
 
-from stages.demo._scene_geometry import (_AMB_GROUND, _AMB_SKY, _BRACELET_Z,  # noqa: F401
-                                         _L_ANG, _L_COLOR, _L_DIR_W, _L_INT, _LUM, _PALM, _WRAP,
-                                         SceneParams, _arm_world, _camera_poses, _dot, _hit,
-                                         _norm3, _normal, _prims, _pw, _sdist, _smooth,
-                                         _srgb_to_lin, _table_ao, _vis, _xf, arm_poses,
-                                         arm_radius_at, bracelet_offset, bracelet_poses,
-                                         intrinsics, light, wrist_radius)
-from stages.demo._scene_textures import (_HD_N, _HD_TX, _SK_TX, _SK_Z0, _TB_ANG,
-                                         _forearm_texture, _hand_texture, _sample, _table_bounds,
-                                         _table_texture, _table_uv)
+from stages.demo._scene_geometry import (  # noqa: F401
+    _AMB_GROUND,
+    _AMB_SKY,
+    _BRACELET_Z,
+    _L_ANG,
+    _L_COLOR,
+    _L_DIR_W,
+    _L_INT,
+    _LUM,
+    _PALM,
+    _WRAP,
+    SceneParams,
+    _arm_world,
+    _camera_poses,
+    _dot,
+    _hit,
+    _norm3,
+    _normal,
+    _prims,
+    _pw,
+    _sdist,
+    _smooth,
+    _srgb_to_lin,
+    _table_ao,
+    _vis,
+    _xf,
+    arm_poses,
+    arm_radius_at,
+    bracelet_offset,
+    bracelet_poses,
+    intrinsics,
+    light,
+    wrist_radius,
+)
+from stages.demo._scene_textures import (
+    _HD_N,
+    _HD_TX,
+    _SK_TX,
+    _SK_Z0,
+    _TB_ANG,
+    _forearm_texture,
+    _hand_texture,
+    _sample,
+    _table_bounds,
+    _table_texture,
+    _table_uv,
+)
 
 _NOISE_DN = 0.9                                # sensor noise std in 8-bit sRGB units
 _WALL_Y = 1.5                                  # far wall y = 1.5 m (if a ray misses the table)

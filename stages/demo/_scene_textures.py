@@ -16,7 +16,12 @@ import math
 
 import numpy as np
 
-from stages.demo._scene_geometry import _nominal_camera, _smooth, _srgb_to_lin, intrinsics
+from stages.demo._scene_geometry import (
+    _nominal_camera,
+    _smooth,
+    _srgb_to_lin,
+    intrinsics,
+)
 
 _SKIN_SRGB = ((236, 192, 165), (226, 174, 142), (204, 146, 110),
               (176, 118, 84), (132, 88, 62), (96, 64, 46))

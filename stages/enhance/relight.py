@@ -171,7 +171,7 @@ def relight_frames(S, Ns, Nb, M, K, poses, proxy: dict, cfg: RelightCfg):
     to the shadow stage)."""
     import numpy as np
 
-    from stages.geometry._depth import cylinder_depth
+    from stages.common.proxy import cylinder_depth
     pass
 
     H, W = M.shape[1:]

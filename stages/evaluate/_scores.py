@@ -20,8 +20,8 @@ def warping_errors(videos: dict, source, region=None, *, occ_px: float = 1.0,
     px (the flow outside it never enters the score)."""
     import cv2
 
+    from stages.common.flow import warp
     from stages.common.frames import mask_box
-    from stages.temporal._smooth import warp
 
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
     H, W = np.asarray(source[0]).shape[:2]

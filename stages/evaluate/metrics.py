@@ -119,8 +119,8 @@ def _clip(cfg: MetricsCfg, vids, regions, render, place, progress) -> dict:
     render of the bracelet at the placement frame over white (a gallery picture)."""
     import numpy as np
 
-    from stages.evaluate.clip import clip_metrics
     from stages.common.frames import mask_box
+    from stages.evaluate.clip import clip_metrics
 
     if cfg.clip_reference is not None:
         import cv2

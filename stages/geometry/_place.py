@@ -159,7 +159,7 @@ def anchor_mask(K, P, H: int, W: int, radius: float, z_range, hz: float, band: d
     the inner radius of the proxy's surface count (the arm, not the background behind it)."""
     import cv2
 
-    from stages.geometry._depth import cylinder_depth
+    from stages.common.proxy import cylinder_depth
 
     if depth is None:
         Dm = cylinder_depth(K, P, radius, z_range, H, W, far=np.inf)

@@ -25,7 +25,7 @@ import numpy as np
 def _cast(K, P, radius, z_range, xs, ys):
     """Object-frame hit points f64[M,3] (NaN where missed) of pixel rays (xs, ys) on the proxy."""
     from stages.common.camera import unproject
-    from stages.geometry._depth import cylinder_hits
+    from stages.common.proxy import cylinder_hits
 
     pts = np.stack([xs, ys], axis=1).astype(np.float64)
     z = cylinder_hits(K, P, radius, z_range, pts)

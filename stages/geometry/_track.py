@@ -173,24 +173,6 @@ def detect_anchors(gray, mask=None, *, max_points: int = 150, quality: float = 0
     return np.where(ok[:, None], c1, c0).astype(np.float32)
 
 
-class FrameCache:
-    """frames[t] over a chunked zarr array, reading each chunk once."""
-
-    def __init__(self, arr):
-        self.arr, self.c = arr, arr.chunks[0]
-        self._k, self._buf = None, None
-
-    def __len__(self):
-        return self.arr.shape[0]
-
-    def __getitem__(self, t):
-        k = t // self.c
-        if k != self._k:
-            self._k, self._buf = k, self.arr[k * self.c:(k + 1) * self.c]
-        return self._buf[t - k * self.c]
-
-
-
 # ----------------------------------------------------------------------------- KLT
 def klt_track(frames, start: int, points, *, win: int = 21, levels: int = 3,
               fb_thresh: float = 1.0, min_eig: float = 1e-4, min_ncc: float | None = 0.8,

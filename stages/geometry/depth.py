@@ -10,13 +10,11 @@ rescales it per frame by s_t). `scene`: the demo's true depth.
 from __future__ import annotations
 
 import threading
-
 from typing import Literal
 
 from pydantic import Field
 
 from dag import StageConfig, stage
-
 
 DEPTH = {"depth": "f32[T,H,W] m z-depth (NaN = unknown)"}
 
@@ -32,7 +30,7 @@ def depth_proxy(camera, pose, place, *, cfg: ProxyCfg, t: slice) -> dict:
     """Forearm proxy: a cylinder of the bracelet's inner radius along its axis, per frame."""
     import numpy as np
 
-    from stages.geometry._depth import cylinder_depth
+    from stages.common.proxy import cylinder_depth
 
     _, H, W, _ = camera["frames"].shape
     K = np.asarray(camera["K"][:], dtype=np.float64)

@@ -96,12 +96,12 @@ def _finish(cfg, P1, camera, splat, depth) -> dict:
     """Anchors, their lift, and the outputs shared by both implementations."""
     import numpy as np
 
+    from stages.common.proxy import cylinder_hits
     from stages.geometry import _place
-    from stages.geometry._depth import cylinder_hits
-    from stages.splat.gaussians import from_view
     from stages.geometry._pose import lift, sample_depth
-    from stages.splat.raster import render
     from stages.geometry._track import detect_anchors
+    from stages.splat.gaussians import from_view
+    from stages.splat.raster import render
 
     frame = _frame_of(cfg, camera)
     H, W = frame.shape[:2]

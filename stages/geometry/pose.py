@@ -96,10 +96,10 @@ def pose_pnp(track, place, camera, *, cfg: PnpCfg, log, progress) -> dict:
 
 def _refined(cfg: PnpCfg, camera, place, K, X, P1, f0, guesses, progress):
     """Anchor tracks re-measured against the placement frame (stages/geometry/_refine.py)."""
-    from stages.geometry._depth import cylinder_hits
+    from stages.common.frames import FrameCache
+    from stages.common.proxy import cylinder_hits
     from stages.geometry._pose import lift
     from stages.geometry._refine import refine_tracks
-    from stages.geometry._track import FrameCache
 
     px = place.attrs["proxy"]
     r, zr = float(px["radius"]), tuple(px["z_range"])

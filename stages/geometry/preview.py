@@ -3,7 +3,6 @@ writes it), with M occlude's soft bracelet weight; the composite before any enha
 
 from __future__ import annotations
 
-
 from dag import StageConfig, stage
 
 

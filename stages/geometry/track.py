@@ -38,7 +38,8 @@ def _result(tracks, visible) -> dict:
        inputs={"camera": "camera", "place": "place"}, default=True, version=1)
 def track_klt(camera, place, *, cfg: KltCfg, progress) -> dict:
     """Pyramidal Lucas-Kanade with a forward-backward check."""
-    from stages.geometry._track import FrameCache, klt_track
+    from stages.common.frames import FrameCache
+    from stages.geometry._track import klt_track
 
     frames = camera["frames"]
     tracks, vis = klt_track(FrameCache(frames), int(place.attrs["frame"]),

@@ -23,7 +23,13 @@ from typing import Callable
 
 import numpy as np
 
-from stages.common.camera import DIST_LENGTHS, CameraError, _check_size, check_dist, check_K
+from stages.common.camera import (
+    DIST_LENGTHS,
+    CameraError,
+    _check_size,
+    check_dist,
+    check_K,
+)
 
 CAMERA_KEYS = ("fx", "fy", "cx", "cy", "K", "dist", "distortion", "width", "height")
 

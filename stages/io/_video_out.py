@@ -16,9 +16,18 @@ import uuid
 from fractions import Fraction
 from pathlib import Path
 from typing import Iterable, Sequence
+
 import numpy as np
 
-from stages.io._video import MP4_COPY_AUDIO, _END, _err, _ffmpeg, _input_section, _run_ffmpeg, _streams
+from stages.io._video import (
+    _END,
+    MP4_COPY_AUDIO,
+    _err,
+    _ffmpeg,
+    _input_section,
+    _run_ffmpeg,
+    _streams,
+)
 
 SHEET_GAP = 4              # contact sheet: pixels between tiles and around the border
 SHEET_LABEL_H = 18         # contact sheet: height of the label strip under each tile

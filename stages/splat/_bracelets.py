@@ -32,8 +32,14 @@ from pathlib import Path
 import numpy as np
 
 from stages.common.colour import linear_to_srgb, srgb_to_linear
-
-from stages.splat.gaussians import Gaussians, SplatError, UNIT_TO_METRES, logit, rgb_to_sh_dc, sh_basis
+from stages.splat.gaussians import (
+    UNIT_TO_METRES,
+    Gaussians,
+    SplatError,
+    logit,
+    rgb_to_sh_dc,
+    sh_basis,
+)
 
 MESH_EXTENSIONS = (".obj", ".glb", ".gltf", ".ply", ".stl")
 NEUTRAL_GREY = (0.6, 0.6, 0.6)  # sRGB, for meshes without any colour information

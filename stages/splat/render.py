@@ -15,7 +15,6 @@ from pydantic import Field
 
 from dag import StageConfig, stage
 
-
 RENDER = {"rgb": "f16[T,H,W,3] sRGB 0..1, not premultiplied",
           "alpha": "f16[T,H,W] 0..1",
           "depth": "f32[T,H,W] m z-depth of the bracelet (0 = none)",

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from stages.common.flow import flow, warp
+
 
 def window_weights(W: int, sigma: float | None = None) -> np.ndarray:
     """f64[W] normalised Gaussian weights over offsets -(W//2)..W//2 (sigma default W/4)."""
@@ -137,25 +139,6 @@ def optimise_sh(sh0: np.ndarray, frames: list, window: int = 5, *, steps: int = 
         if progress is not None:
             progress(1)
     return out
-
-
-def flow(src_gray: np.ndarray, dst_gray: np.ndarray, dis=None) -> np.ndarray:
-    """f32[H,W,2] DIS optical flow from src to dst: pixel x of src is at x + flow(x) in dst."""
-    import cv2
-
-    dis = dis or cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-    return dis.calc(src_gray, dst_gray, None)
-
-
-def warp(img: np.ndarray, fl: np.ndarray) -> np.ndarray:
-    """img sampled at x + fl(x) (bilinear, border replicated): `img` of frame k seen in frame t
-    when fl is the flow from t to k."""
-    import cv2
-
-    H, W = fl.shape[:2]
-    xs, ys = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
-    return cv2.remap(img, xs + fl[..., 0], ys + fl[..., 1], cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_REPLICATE)
 
 
 def keyframes(T: int, every: int) -> list[int]:

@@ -4,7 +4,6 @@ I_interp smooth-shadow's frames; pixels where M = 0 keep smooth-shadow's bytes."
 
 from __future__ import annotations
 
-
 from dag import StageConfig, stage
 
 

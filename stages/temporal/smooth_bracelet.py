@@ -39,7 +39,7 @@ def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindow
     """Per frame, the bracelet's SH colours fitted (Adam) to the refined frames of a window."""
     import numpy as np
 
-    from stages.geometry._track import FrameCache
+    from stages.common.frames import FrameCache
     from stages.splat.gaussians import from_view, sh_basis
     from stages.splat.raster.weights import composite, weights
     from stages.temporal._smooth import optimise_sh

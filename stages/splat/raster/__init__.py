@@ -119,14 +119,31 @@ class Frame:
 # --------------------------------------------------------------------------- the parts
 # The submodules import the constants, RenderError and Frame above from this package, so they
 # are imported only after those definitions; the private names are re-exported for callers.
-from stages.splat.raster._validate import (_as_f64, _box_from_bbox, _camera,  # noqa: E402,F401
-                                           _Camera, _check_arrays, _explicit_box, _positive_int)
-from stages.splat.raster._kernels import (_empty_frame_np, _project_numba,  # noqa: E402,F401
-                                          _render_numba, _run_parallel, numba_status)
-from stages.splat.raster._torch import (_composite_torch, _depth_order,  # noqa: E402,F401
-                                        _project_torch, _render_torch, _sh_basis_torch,
-                                        _tiles_forward, render_torch)
-
+from stages.splat.raster._kernels import (  # noqa: E402,F401
+    _empty_frame_np,
+    _project_numba,
+    _render_numba,
+    _run_parallel,
+    numba_status,
+)
+from stages.splat.raster._torch import (  # noqa: E402,F401
+    _composite_torch,
+    _depth_order,
+    _project_torch,
+    _render_torch,
+    _sh_basis_torch,
+    _tiles_forward,
+    render_torch,
+)
+from stages.splat.raster._validate import (  # noqa: E402,F401
+    _as_f64,
+    _box_from_bbox,
+    _Camera,
+    _camera,
+    _check_arrays,
+    _explicit_box,
+    _positive_int,
+)
 
 # --------------------------------------------------------------------------- public API
 

@@ -29,9 +29,30 @@ from types import SimpleNamespace
 import numpy as np
 
 # numba freezes these module globals as compile-time constants
-from stages.splat.raster import (_C0, _C1, _C20, _C21, _C22, _C23, _C24, _C30, _C31, _C32, _C33,
-                                 _C34, _C35, _C36, _INV_ALPHA_MIN, ALPHA_MAX, ALPHA_MIN, DILATION,
-                                 EXTENT_MARGIN, FOV_SLACK, T_MIN, Frame)
+from stages.splat.raster import (
+    _C0,
+    _C1,
+    _C20,
+    _C21,
+    _C22,
+    _C23,
+    _C24,
+    _C30,
+    _C31,
+    _C32,
+    _C33,
+    _C34,
+    _C35,
+    _C36,
+    _INV_ALPHA_MIN,
+    ALPHA_MAX,
+    ALPHA_MIN,
+    DILATION,
+    EXTENT_MARGIN,
+    FOV_SLACK,
+    T_MIN,
+    Frame,
+)
 from stages.splat.raster._validate import _box_from_bbox, _Camera
 
 prange = range  # replaced by numba.prange just before the kernels are compiled

@@ -19,11 +19,38 @@ import math
 
 import numpy as np
 
-from stages.splat.raster import (_C0, _C1, _C20, _C21, _C22, _C23, _C24, _C30, _C31, _C32, _C33,
-                                 _C34, _C35, _C36, _INV_ALPHA_MIN, ALPHA_MAX, ALPHA_MIN, DILATION,
-                                 EXTENT_MARGIN, T_MIN, Frame, RenderError)
-from stages.splat.raster._validate import (_box_from_bbox, _camera, _Camera, _check_arrays,
-                                           _explicit_box, _positive_int)
+from stages.splat.raster import (
+    _C0,
+    _C1,
+    _C20,
+    _C21,
+    _C22,
+    _C23,
+    _C24,
+    _C30,
+    _C31,
+    _C32,
+    _C33,
+    _C34,
+    _C35,
+    _C36,
+    _INV_ALPHA_MIN,
+    ALPHA_MAX,
+    ALPHA_MIN,
+    DILATION,
+    EXTENT_MARGIN,
+    T_MIN,
+    Frame,
+    RenderError,
+)
+from stages.splat.raster._validate import (
+    _box_from_bbox,
+    _Camera,
+    _camera,
+    _check_arrays,
+    _explicit_box,
+    _positive_int,
+)
 
 
 def _sh_basis_torch(d, degree: int):
