@@ -20,7 +20,7 @@ def _run(tmp_path, until, **sections):
     values = {"store": str(tmp_path / "flowstore"), "chunk": 8}
     values.update(sections)
     p = dag.plan(dag.load_config(values=values), until=until)
-    return executor.run(p, quiet=True)  # workers: $FLOW_WORKERS or the CPU count, p
+    return executor.run(p, quiet=True), p  # workers: $FLOW_WORKERS or the CPU count
 
 
 def _arr(p, stage, out):

@@ -31,13 +31,26 @@ def test_final_flickers_less_than_the_enhanced_frames(tmp_path):
     e_prev = np.nanmean(warping_error(prev, src, M))     # the plain render: no enhancement
     d = fin[M].astype(np.float64) - enh[M].astype(np.float64)
     psnr = 10 * np.log10(255.0 ** 2 / np.mean(d ** 2))
-    print(f"warping error in M: preview {e_prev:.5f}, enhanced {e_enh:.5f}, final {e_fin:.5f} "
-          f"(ratio {e_fin / e_enh:.2f}); final vs enhanced in M: PSNR {psnr:.1f} dB")
-    # the issue's goal: final <= 0.5 x enhanced while staying faithful. Measured with the
-    # default 2 Adam steps per frame: preview 0.00071, enhanced 0.00167, final 0.00080 (0.48 x)
-    # at 26.2 dB to the enhanced frames in M; 3 steps gave 0.56 x at 27.9 dB, 1 step 0.39 x
-    # at 24.1 dB. (Whole 96-frame clip: 0.68 x, below the preview's own 0.74 x: the source
-    # video's flow misses the bracelet's edges, a floor no smoothing removes.)
+    print(f"warping error in M: preview {e_prev:.6f}, enhanced {e_enh:.6f}, final {e_fin:.6f} "
+          f"(ratio {e_fin / e_enh:.3f}); final vs enhanced in M: PSNR {psnr:.2f} dB")
+    # The issue's goal: final <= 0.5 x enhanced while staying faithful (> 25 dB to the enhanced
+    # frames in M). Measured with the defaults (2 Adam steps per frame, lr_dc 1e-2): preview
+    # 0.000705, enhanced 0.001666, final 0.000800 = 0.480 x at 26.22 dB. THE MARGIN IS THIN:
+    # 0.020 (4%) on the ratio, 1.2 dB on PSNR. Float differences: the same run with numpy,
+    # torch, OpenCV and numba on their generic (non-AVX) code paths gave 0.485 x at 26.22 dB
+    # (thread counts and Adam's fused vs foreach kernel: no change in 6 digits): the margin is
+    # ~4x the shift that emulated machine made; a library version that changes the DIS flow
+    # or the pose could move it further. Resampling the 23 frame pairs puts the ratio's 90%
+    # interval at 0.458-0.503. The ratio is bounded below by the preview's own 0.423 x (the
+    # plain render, no enhancement to flicker) and every setting that moves toward it costs
+    # fidelity (steps x lr_dc -> ratio, PSNR): 2 x 1e-2 0.480 x 26.22 dB (default);
+    # 4 x 4e-3 0.473 x 26.23; 2 x 8.5e-3 0.455 x 25.75; 4 x 3.5e-3 0.457 x 25.90;
+    # 2 x 8e-3 0.447 x 25.58; 4 x 3e-3 0.441 x 25.54; 2 x 7e-3 0.429 x 25.23; 2 x 5e-3
+    # 0.398 x 24.48; 3 x 1e-2 0.563 x 27.9. window 7 or 9, sigma 2: within 0.01 x of the
+    # default; smooth-shadow.every 4: 0.497 x, 16: 0.480 x. A longer clip is no remedy: the
+    # whole 96-frame clip gives 0.640 x at 29.1 dB (4 x 3e-3: 0.595 x), its preview 0.735 x:
+    # the source video's flow misses the bracelet's edges, a floor no smoothing removes.
+    # Thresholds and defaults are left as they are (the defaults' owner decides).
     assert e_fin <= 0.5 * e_enh
     assert psnr > 25.0
     bg = a("regions", "background").astype(bool)

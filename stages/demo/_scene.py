@@ -36,6 +36,7 @@ import threading
 
 import numpy as np
 
+from stages.common.colour import linear_to_srgb
 from stages.demo._scene_geometry import (  # noqa: F401
     _AMB_GROUND,
     _AMB_SKY,
@@ -111,8 +112,7 @@ class _Clip:
                                or a.finger >= 0 and a.finger == b.finger for j, b in enumerate(P)]
                               for i, a in enumerate(P)])
         x = np.arange(65536) / 65535.0
-        self.lut = (255.0 * np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
-                    + 0.5).astype(np.float32)              # +0.5: rounds on the final truncation
+        self.lut = (255.0 * linear_to_srgb(x) + 0.5).astype(np.float32)  # +0.5: rounds on the final truncation
         n = p.width * p.height * 3                # noise bank; frame t reads a seeded window
         rng = np.random.default_rng([p.seed, 505])
         self.noise = (_NOISE_DN * rng.standard_normal(2 * n)).astype(np.float32)

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.common.colour import srgb_to_linear
+from stages.common.colour import LUMA64, srgb_to_linear
 
 
 @dataclass(frozen=True)
@@ -51,7 +51,7 @@ _L_ANG = math.radians(2.5)                     # angular radius of the light (so
 _AMB_SKY = np.array([0.19, 0.19, 0.205])       # ambient received by an up-facing normal
 _AMB_GROUND = np.array([0.12, 0.09, 0.065])    # ... by a down-facing normal (table bounce)
 _WRAP = np.array([0.45, 0.28, 0.22])           # per-channel wrap lighting (subsurface-like)
-_LUM = np.array([0.2126, 0.7152, 0.0722])      # Rec.709 luminance weights
+_LUM = LUMA64                                  # Rec.709 luminance weights (f64)
 
 _TARGET = np.array([0.035, 0.0, 0.045])        # camera look-at point (world, m)
 _CAM_DIST, _CAM_EL, _CAM_AZ = 0.48, math.radians(52.0), math.radians(8.0)

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from stages.common.camera import check_K, check_pose
 from stages.splat.raster import FOV_SLACK, RenderError
 
 
@@ -65,29 +66,13 @@ def _positive_int(v, name: str) -> int:
 
 def _camera(viewmat, K, width, height, scale=1.0, near=0.01, far=100.0) -> _Camera:
     W, H = _positive_int(width, "width"), _positive_int(height, "height")
-    k = _as_f64(K, "K")
-    if k.shape != (3, 3):
-        raise RenderError(f"K must be a 3x3 matrix, got shape {k.shape}")
-    if not np.isfinite(k).all():
-        raise RenderError("K has non-finite entries (NaN/inf)")
+    k = check_K(K, "K", RenderError)
     fx, fy = k[0, 0], k[1, 1]
-    if not (fx > 0 and fy > 0):
-        raise RenderError(f"K must have positive focal lengths, got fx={fx}, fy={fy}")
-    bottom_ok = np.allclose(k[2], [0, 0, 1], atol=1e-9)
-    if abs(k[0, 1]) > 1e-9 * fx or abs(k[1, 0]) > 1e-9 * fy or not bottom_ok:
-        raise RenderError(f"K must be [[fx,0,cx],[0,fy,cy],[0,0,1]] (zero skew), got "
+    if abs(k[0, 1]) > 1e-9 * fx:  # the projection kernels have no skew term
+        raise RenderError(f"K must have zero skew ([[fx,0,cx],[0,fy,cy],[0,0,1]]), got "
                           f"{k.tolist()}")
-    v = _as_f64(viewmat, "viewmat")
-    if v.shape != (4, 4):
-        raise RenderError(f"viewmat must be a 4x4 matrix, got shape {v.shape}")
-    if not np.isfinite(v).all():
-        raise RenderError("viewmat has non-finite entries (NaN/inf)")
+    v = check_pose(viewmat, "viewmat", RenderError)
     R = v[:3, :3]
-    err = float(np.abs(R.T @ R - np.eye(3)).max())
-    if err > 1e-5 or np.linalg.det(R) <= 0 or not np.allclose(v[3], [0, 0, 0, 1], atol=1e-9):
-        raise RenderError(f"viewmat is not a rigid object-to-camera transform "
-                          f"(|R^T R - I| = {err:.2e}, det R = {np.linalg.det(R):.4f}, "
-                          f"last row {v[3].tolist()})")
     scale, near, far = float(scale), float(near), float(far)
     if not (math.isfinite(scale) and scale > 0):
         raise RenderError(f"scale must be a finite positive number, got {scale}")
