@@ -77,9 +77,10 @@ KINDS = ("per_frame", "whole", "streaming")
 
 class StageConfig(BaseModel):
     """Base of every stage implementation's config: unknown keys are errors, types are strict
-    (no "3" for 3). Subclasses add fields and validators (pydantic v2)."""
+    (no "3" for 3). Subclasses add fields and validators (pydantic v2). Schemas are built on
+    first use (defer_build): a run validates only the implementations its config picks."""
 
-    model_config = ConfigDict(extra="forbid", strict=True)
+    model_config = ConfigDict(extra="forbid", strict=True, defer_build=True)
 
 
 class StageError(FlowError):

@@ -2,7 +2,8 @@
 
 Logs and progress go to stderr, results to stdout. A user error exits 2 with one line.
 Every option can also come from the environment with the FLOW_ prefix (FLOW_STORE, ...).
-The group and the engine verbs are in `_app`; each other verb sits in the module it drives.
+The group and the engine verbs are in `_app`; each other verb sits in the module it drives
+and is imported only when a command line names it.
 """
 
 from cli import gui, report, show, train  # noqa: F401,E402 - each registers its verb on `main`

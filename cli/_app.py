@@ -48,8 +48,25 @@ def _table(rows: list[list[str]], header: list[str]) -> str:
     return "\n".join([line(header), line(["-" * w for w in widths])] + [line(r) for r in rows])
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"],
-                               "auto_envvar_prefix": "FLOW"})
+class _LazyGroup(click.Group):
+    """The verbs that live in their own modules (show, report, gui, train) are imported when a
+    command line names them (or `--help` lists them), so `flow run` does not pay for them."""
+
+    LAZY = {"show": "cli.show", "report": "cli.report", "gui": "cli.gui", "train": "cli.train"}
+
+    def list_commands(self, ctx):
+        return sorted(set(super().list_commands(ctx)) | set(self.LAZY))
+
+    def get_command(self, ctx, name):
+        if name in self.LAZY and name not in self.commands:
+            import importlib
+
+            importlib.import_module(self.LAZY[name])  # the module registers its verb on main
+        return super().get_command(ctx, name)
+
+
+@click.group(cls=_LazyGroup, context_settings={"help_option_names": ["-h", "--help"],
+                                               "auto_envvar_prefix": "FLOW"})
 @click.version_option(package_name="wristflow")
 def main():
     """wristflow: insert a virtual 3D bracelet onto a wrist in a video.

@@ -633,12 +633,97 @@ def _closure(modname: str, entry: str | None, packages, path) -> tuple[list[str]
         return r.closure(start)
 
 
+# ---------------------------------------------------------------------------------------------
+# finished digests, persisted: a no-op `flow run` in a fresh process stats the files instead of
+# resolving again
+# ---------------------------------------------------------------------------------------------
+_INDEX: dict[str, dict] = {}
+_INDEX_LOCK = threading.Lock()
+
+
+def _index_file(packages, path) -> Path | None:
+    cdir = _cache_dir()
+    if cdir is None:
+        return None
+    roots = sorted(set(packages))
+    where = [str(p) for p in path] if path is not None else list(sys.path)
+    key = tokenize({"roots": roots, "path": where, "cwd": os.getcwd() if "" in where else ""})
+    return cdir / "index" / f"{key[:32]}.json"
+
+
+def _stamps_hold(idx: dict) -> bool:
+    """True while every file the digests were computed from, and every folder listed to find
+    them, still has the size / mtime it had then."""
+    try:
+        for f, (size, mt) in idx["files"].items():
+            st = os.stat(f)
+            if st.st_size != size or st.st_mtime_ns != mt:
+                return False
+        for d, mt in idx["dirs"].items():
+            if os.stat(d).st_mtime_ns != mt:
+                return False
+    except (OSError, KeyError, TypeError, ValueError):
+        return False
+    return True
+
+
+def _load_index(f: Path) -> dict:
+    with _INDEX_LOCK:
+        idx = _INDEX.get(str(f))
+        if idx is None:
+            try:
+                idx = json.loads(f.read_text())
+            except (OSError, ValueError):
+                idx = {}
+            _INDEX[str(f)] = idx
+        return idx
+
+
+def _save_index(f: Path, r: "_Resolver", digests: dict[str, str]) -> None:
+    idx = {"files": {k: list(v) for k, v in r.files.items()},
+           "dirs": {k: v[0] for k, v in r.dirs.items()}, "digests": digests}
+    with _INDEX_LOCK:
+        _INDEX[str(f)] = idx
+    try:
+        f.parent.mkdir(parents=True, exist_ok=True)
+        tmp = f.with_name(f".{f.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+        tmp.write_text(json.dumps(idx, separators=(",", ":")))
+        os.replace(tmp, f)
+    except OSError:
+        pass
+
+
 def fingerprint(modname: str, entry: str | None = None, *, packages=PROJECT_PACKAGES,
                 path=None) -> str:
     """sha256 of the normalised code function `entry` of module `modname` reaches (all of the
     module when entry is None or not a top-level name of it). path: directories to look for
-    the project packages in instead of the import system (for tests)."""
-    return tokenize(_closure(modname, entry, packages, path)[0])
+    the project packages in instead of the import system (for tests).
+
+    Finished digests are kept on disk with the size / mtime of every file read and folder
+    listed to compute them; while those all hold, a new process reuses the digest (a few
+    hundred stat calls instead of resolving the project again)."""
+    packages = tuple(sorted(set(packages) | {modname.split(".")[0]}))
+    f = _index_file(packages, path)
+    name = f"{modname}:{entry or ''}"
+    if f is not None:
+        idx = _load_index(f)
+        hit = idx.get("digests", {}).get(name)
+        if hit is not None and _stamps_hold(idx):
+            return hit
+    digest = tokenize(_closure(modname, entry, packages, path)[0])
+    if f is not None:
+        roots = tuple(sorted(set(packages)))
+        key = (roots, tuple(str(p) for p in path) if path is not None else None,
+               tuple(sys.path) if path is None else None)
+        with _WORLD_LOCK:
+            r = _WORLDS.get(key)
+        if r is not None and r.valid():
+            idx = _load_index(f)
+            digests = dict(idx.get("digests", {})) if _stamps_hold(idx) and \
+                set(idx.get("files", {})) <= set(r.files) else {}
+            digests[name] = digest
+            _save_index(f, r, digests)
+    return digest
 
 
 def dependencies(modname: str, entry: str | None = None, *, packages=PROJECT_PACKAGES,
