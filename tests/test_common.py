@@ -108,13 +108,14 @@ def test_check_K_raises_the_callers_error(K, match):
 
 
 def test_pose_and_depth_libraries_use_the_shared_checks():
+    from stages.common import proxy
     from stages.geometry import _depth, _pose
 
     K = k_from_fov(32, 24)
     with pytest.raises(_pose.PoseError, match="fx and fy"):
         _pose.project(np.zeros((1, 3)), np.diag([-1.0, 1, 1]), np.eye(4))
     with pytest.raises(_depth.DepthError, match="pose: not a rigid"):
-        _depth.cylinder_depth(K, np.eye(4) * 2, 0.03, (0.0, 0.1), 24, 32)
+        proxy.cylinder_depth(K, np.eye(4) * 2, 0.03, (0.0, 0.1), 24, 32)
     with pytest.raises(_pose.PoseError, match="ref_pose: expected a 4x4"):
         _pose.solve_poses(np.zeros((8, 3)), np.zeros((2, 8, 2)), np.ones((2, 8), bool), K,
                           ref_frame=0, ref_pose=np.eye(3))
