@@ -14,7 +14,6 @@ no-op `flow run` reads done-markers and nothing else. Execution and sweeps live 
 from __future__ import annotations
 
 import importlib
-import importlib.util
 import json
 import os
 import re
@@ -30,7 +29,6 @@ from store import FileHashCache, Store, tokenize
 from store.hashing import UnhashableError
 
 ENGINE_VERSION = 1
-PROJECT_PACKAGES = ("stages", "store")
 HERE = Path(__file__).resolve().parent
 
 

@@ -104,9 +104,8 @@ class StageLog:
     """What the engine hands a stage as `log`: one line per call, prefixed with the stage's
     name, on stderr unless the run is quiet, and kept (attrs["log"] of the artifact)."""
 
-    def __init__(self, stage_name: str, quiet: bool, emit=None):
-        self.stage, self.quiet, self.lines = stage_name, quiet, []
-        self._emit = emit
+    def __init__(self, stage_name: str, emit):
+        self.stage, self.lines, self._emit = stage_name, [], emit  # emit: None when quiet
         self._lock = threading.Lock()
 
     def __call__(self, msg: str) -> None:
@@ -115,8 +114,6 @@ class StageLog:
             self.lines.append(line)
         if self._emit is not None:
             self._emit(f"{self.stage}: {line}")
-        elif not self.quiet:
-            print(f"{self.stage}: {line}", file=sys.stderr)
 
 
 class StageProgress:
@@ -151,10 +148,12 @@ def _run_chunk(payload: dict) -> int:
     views = _open_inputs(store, payload["inputs"])
     t0, t1, idx = payload["t0"], payload["t1"], payload["index"]
     start = time.perf_counter()
-    extra = {}
-    if "log" in _wants(si.fn):
-        extra["log"] = StageLog(payload["stage"], payload.get("quiet", False))
-    if "progress" in _wants(si.fn):  # per-frame progress is the engine's bar of chunks
+    extra, wants = {}, _wants(si.fn)
+    if "log" in wants:
+        quiet = payload.get("quiet", False)
+        extra["log"] = StageLog(payload["stage"],
+                                None if quiet else (lambda line: print(line, file=sys.stderr)))
+    if "progress" in wants:  # per-frame progress is the engine's bar of chunks
         extra["progress"] = lambda total, what="": (lambda n=1: None)
     out = si.fn(cfg=cfg, t=slice(t0, t1), **views, **extra)
     wanted = [k for k, o in si.outputs.items() if o.per_t or idx == 0]
@@ -200,7 +199,7 @@ class _Run:
         wants = _wants(node.impl.fn)
         out = {}
         if "log" in wants:
-            log = StageLog(node.name, self.quiet, emit=None if self.quiet else self.log)
+            log = StageLog(node.name, self.log)  # _Run.log prints nothing when quiet
             attrs["log"] = log.lines  # the same list: filled while the stage runs
             out["log"] = log
         if "progress" in wants:

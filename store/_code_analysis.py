@@ -250,14 +250,20 @@ def _records(path: Path) -> list[list]:
             pass
     records = _analyse(data, str(path))
     if cfile is not None:
-        try:
-            cfile.parent.mkdir(parents=True, exist_ok=True)
-            tmp = cfile.with_name(f".{key}.{os.getpid()}.{threading.get_ident()}.tmp")
-            tmp.write_text(json.dumps(records, separators=(",", ":")))
-            os.replace(tmp, cfile)
-        except OSError:
-            pass
+        _write_json_atomic(cfile, records)
     return records
+
+
+def _write_json_atomic(f: Path, obj) -> None:
+    """Write a cache file whole or not at all (a temp file renamed into place); a cache that
+    cannot be written is skipped, never an error."""
+    try:
+        f.parent.mkdir(parents=True, exist_ok=True)
+        tmp = f.with_name(f".{f.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+        tmp.write_text(json.dumps(obj, separators=(",", ":")))
+        os.replace(tmp, f)
+    except OSError:
+        pass
 
 
 def _parse(path: str, st: os.stat_result) -> _Module:

@@ -52,6 +52,7 @@ from store._code_analysis import (  # noqa: F401 - _MEMO and the rest are used b
     _cache_dir,
     _Module,
     _parse,
+    _write_json_atomic,
 )
 
 from .hashing import tokenize
@@ -364,10 +365,15 @@ _WORLDS: dict[tuple, _Resolver] = {}
 _WORLD_LOCK = threading.RLock()
 
 
-def _closure(modname: str, entry: str | None, packages, path) -> tuple[list[str], set[tuple]]:
+def _world_key(modname: str, packages, path) -> tuple:
+    """(roots, path, key of _WORLDS) of the resolver that serves `modname`."""
     roots = tuple(sorted(set(packages) | {modname.split(".")[0]}))
     path = tuple(str(p) for p in path) if path is not None else None
-    key = (roots, path, tuple(sys.path) if path is None else None)
+    return roots, path, (roots, path, tuple(sys.path) if path is None else None)
+
+
+def _closure(modname: str, entry: str | None, packages, path) -> tuple[list[str], set[tuple]]:
+    roots, path, key = _world_key(modname, packages, path)
     with _WORLD_LOCK:
         r = _WORLDS.get(key)
         if r is None or not r.valid():
@@ -433,13 +439,7 @@ def _save_index(f: Path, r: "_Resolver", digests: dict[str, str]) -> None:
            "dirs": {k: v[0] for k, v in r.dirs.items()}, "digests": digests}
     with _INDEX_LOCK:
         _INDEX[str(f)] = idx
-    try:
-        f.parent.mkdir(parents=True, exist_ok=True)
-        tmp = f.with_name(f".{f.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-        tmp.write_text(json.dumps(idx, separators=(",", ":")))
-        os.replace(tmp, f)
-    except OSError:
-        pass
+    _write_json_atomic(f, idx)
 
 
 def fingerprint(modname: str, entry: str | None = None, *, packages=PROJECT_PACKAGES,
@@ -461,11 +461,8 @@ def fingerprint(modname: str, entry: str | None = None, *, packages=PROJECT_PACK
             return hit
     digest = tokenize(_closure(modname, entry, packages, path)[0])
     if f is not None:
-        roots = tuple(sorted(set(packages)))
-        key = (roots, tuple(str(p) for p in path) if path is not None else None,
-               tuple(sys.path) if path is None else None)
         with _WORLD_LOCK:
-            r = _WORLDS.get(key)
+            r = _WORLDS.get(_world_key(modname, packages, path)[2])
         if r is not None and r.valid():
             idx = _load_index(f)
             digests = dict(idx.get("digests", {})) if _stamps_hold(idx) and \
