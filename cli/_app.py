@@ -102,10 +102,27 @@ def run(config, until, force, overrides, store, workers, scheduler, quiet):
     res = executor.run(p, force=force, workers=workers, scheduler=scheduler, quiet=quiet,
                   argv=sys.argv[1:])
     m = res.manifest
+    hidden = _hidden_summary(p)
+    if hidden and not quiet:
+        click.echo(hidden, err=True)
     if not quiet:
         click.echo(f"ran {len(res.ran)} stage(s) ({', '.join(res.ran) or 'none'}), "
                    f"{len(res.cached)} cached, in {m['seconds']:.2f} s; manifest "
                    f"{res.manifest_path}", err=True)
+
+
+def _hidden_summary(p: dag.Plan) -> str:
+    """The pose stage's one line on the frames where the bracelet is hidden ('' if none)."""
+    node = p.nodes.get("pose")
+    if node is None:
+        return ""
+    art = p.store.artifact("pose", node.key)
+    if not art.is_done():
+        return ""
+    from stages.geometry._safe import summary
+
+    text = summary(list(art.group("r").attrs.get("hidden") or []))
+    return f"pose: {text} (decoded frame numbers; see pose.shown)" if text else ""
 
 
 def _status_rows(p: dag.Plan) -> list[list[str]]:

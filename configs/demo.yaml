@@ -21,6 +21,9 @@ splat:
   impl: builtin
   kind: gold_bangle
 
+landmarks:
+  impl: none            # MediaPipe sees no real arm in the synthetic scene
+
 place:
   impl: scene           # the scene's true bracelet pose on frame 0 (a real video: impl manual)
   frame: 0

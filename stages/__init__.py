@@ -11,6 +11,7 @@ BUILTIN = (
     "stages.io.decode",
     "stages.splat.splat",
     "stages.io.camera",
+    "stages.geometry.landmarks",
     "stages.geometry.depth",
     "stages.geometry.place",
     "stages.geometry.track",

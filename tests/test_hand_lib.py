@@ -140,8 +140,8 @@ def test_missing_mediapipe_is_one_line_with_the_install_command(monkeypatch):
 def test_hand_is_registered_beside_manual():
     dag.load_modules()
     impls = dag.REGISTRY["place"].impls
-    assert {"manual", "hand", "scene"} <= set(impls)
-    assert dag.REGISTRY["place"].default == "manual"
+    assert {"auto", "manual", "hand", "scene"} <= set(impls)
+    assert dag.REGISTRY["place"].default == "auto"      # a real video needs only decode.path
     assert impls["hand"].available() == _hand.missing()
 
 

@@ -387,7 +387,7 @@ class Session:
             sec = doc.get("place")
             if sec is None:
                 doc["place"] = sec = {}
-            if sec.get("impl", "manual") != "manual":
+            if sec.get("impl", "auto") != "manual":
                 from stages.geometry.place import ManualCfg
 
                 for k in list(sec):                   # keys the manual impl does not know

@@ -41,6 +41,30 @@ def _f16(a):
     return _cast(a, np.float16)
 
 
+class Resized:
+    """frames[t] of a sequence downscaled (INTER_AREA) by `s` < 1, for work at a lower
+    resolution; points map as x_small = (x + 0.5) s - 0.5 (`to_small`, `to_full`)."""
+
+    def __init__(self, frames, s: float):
+        self.frames, self.s = frames, float(s)
+        h, w = np.asarray(frames[0]).shape[:2]
+        self.size = (max(1, int(round(w * s))), max(1, int(round(h * s))))
+
+    def __len__(self):
+        return len(self.frames)
+
+    def __getitem__(self, t):
+        import cv2
+
+        return cv2.resize(np.asarray(self.frames[t]), self.size, interpolation=cv2.INTER_AREA)
+
+    def to_small(self, pts):
+        return (np.asarray(pts, np.float32) + 0.5) * self.s - 0.5
+
+    def to_full(self, pts):
+        return (np.asarray(pts, np.float32) + 0.5) / self.s - 0.5
+
+
 class FrameCache:
     """frames[t] over a chunked zarr array, reading each chunk once."""
 

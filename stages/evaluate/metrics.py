@@ -21,6 +21,9 @@ class MetricsCfg(StageConfig):
                                                          "the CLIP score (default: its plain "
                                                          "render at the placement frame)")
     clip_device: str = Field("cpu", description="torch device of the CLIP model")
+    annotations: str | None = Field(None, description="hand-made annotations of a real clip "
+                                    "(tests/data/annotations/*.json): score the bracelet's "
+                                    "centre, axis, recall and stability against them")
     output: str | None = Field("out/metrics.json", description="where metrics.json is copied")
 
 
@@ -32,14 +35,16 @@ def _inputs(c: MetricsCfg) -> dict:
                   "splat": "splat"})
     if c.oracle:
         d["oracle"] = "oracle"
+    if c.annotations is not None:
+        d.update({"pose": "pose", "decode": "decode", "landmarks": "landmarks"})
     if c.clip is not None and c.clip_reference is None:
         d.update({"render": "render", "place": "place"})
     return d
 
 
 def _external(c: MetricsCfg) -> dict:
-    return {k: v for k, v in (("clip", c.clip), ("clip_reference", c.clip_reference))
-            if v is not None}
+    return {k: v for k, v in (("clip", c.clip), ("clip_reference", c.clip_reference),
+                              ("annotations", c.annotations)) if v is not None}
 
 
 def _mean(x):
@@ -56,7 +61,8 @@ def _mean(x):
        files=("metrics.json",), nokey=("output", "clip_device"), external=_external,
        exports=lambda c: {"metrics.json": c.output}, default=True, version=1)
 def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode=None,
-            occlude=None, splat=None, oracle=None, render=None, place=None, *, cfg: MetricsCfg,
+            occlude=None, splat=None, oracle=None, render=None, place=None, landmarks=None, *,
+            cfg: MetricsCfg,
             out_dir, progress) -> dict:
     """Warping error, consistency and fidelity of the videos; truth-based scores on the demo."""
     import json
@@ -100,6 +106,10 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
                           "max_rotation_deg": float(np.max(rot)),
                           "max_translation_mm": float(1000 * np.max(trans))}
         report["occlusion_iou"] = _occlusion_iou(occlude, splat, scene, truth, idx)
+    if cfg.annotations is not None:
+        from stages.evaluate.real import score_run
+
+        report["annotations"] = score_run(cfg.annotations, pose, decode, camera, landmarks)
     if oracle is not None:
         orc = oracle["frames"][:]
         region = ~np.asarray(regions["background"][:], bool)

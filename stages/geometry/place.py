@@ -1,7 +1,11 @@
 """Initial bracelet pose P1 on one frame, and the skin anchors that tracking follows.
 
-`manual` (default) takes the placement a person gives (or the GUI writes): wrist centre, two
-points along the forearm, depth, roll, pitch, scale. `hand` derives that placement from
+`auto` (default) needs nothing but the video: it picks the frame where the landmark stage sees
+the wrist and forearm best, puts the centre a configurable distance up the forearm from the
+wrist crease (default one wrist width, where a bracelet is worn), aligns the axis with the
+forearm (not the hand), takes the width from the arm mask, and loosens the anchor detection
+until there are enough anchors. `manual` takes the placement a person gives (or the GUI
+writes): wrist centre, two points along the forearm, depth, roll, pitch, scale. `hand` derives that placement from
 MediaPipe's hand landmarks on the placement frame, then goes on as `manual`. `scene` takes the
 demo scene's true pose. All then pick the anchors (good features on the skin in a band around
 the bracelet, or the config's own list) and lift them to 3-D in the bracelet frame (supplement
@@ -70,6 +74,25 @@ class HandCfg(_Pose, _Common):
 
 class ScenePlaceCfg(_Common):
     pass
+
+
+class AutoCfg(_Common):
+    frame: int | None = Field(None, ge=0, description="placement frame (default: where the "
+                                                       "wrist and forearm are seen best)")
+    offset_widths: float = Field(0.5, ge=-0.5, le=4, description="bracelet centre, wrist "
+                                 "widths up the forearm from the wrist crease (the real "
+                                 "bracelets in the pillow and backpack clips sit at 0.46 and "
+                                 "0.49, annotated)")
+    width_factor: float = Field(1.0, gt=0.3, le=3, description="bracelet inner diameter / "
+                                "measured wrist width")
+    roll_deg: float = 0.0
+    want_anchors: int = Field(24, ge=4, description="loosen the detection until this many")
+    min_anchors: int = Field(4, ge=4, description="fewer usable anchors is an error")
+
+
+def _inputs_auto(c) -> dict:
+    return {"camera": "camera", "splat": "splat", "landmarks": "landmarks",
+            **({"depth": "depth"} if c.lift == "depth" else {})}
 
 
 def _needs_depth(c) -> bool:
@@ -149,6 +172,8 @@ def _finish(cfg, P1, camera, splat, depth) -> dict:
             "attrs": {"frame": cfg.frame, "scale": cfg.scale, "inner_radius": r_in,
                       "half_width": hz, "lift": cfg.lift, "box": list(fr.box),
                       "proxy": {"radius": r_px, "z_range": list(z_range)},
+                      "band": {"gap": cfg.band_gap, "elbow": cfg.band_elbow,
+                               "hand": cfg.band_hand, "min_facing": cfg.min_facing},
                       "dropped_anchors": int((~good).sum())}}
 
 
@@ -181,7 +206,7 @@ def _manual(cfg: ManualCfg, camera, splat, depth) -> dict:
 
 
 @stage("place", impl="manual", config=ManualCfg, outputs=PLACE, inputs=_inputs_manual,
-       default=True, version=1)
+       version=1)
 def place_manual(camera, splat, depth=None, *, cfg: ManualCfg) -> dict:
     """Initial pose from the wrist centre, two forearm points, depth, roll, pitch and scale."""
     return _manual(cfg, camera, splat, depth)
@@ -233,3 +258,95 @@ def place_scene(camera, splat, scene, decode, depth=None, *, cfg: ScenePlaceCfg)
     src = decode.attrs.get("indices") or list(range(camera["frames"].shape[0]))
     P1 = np.asarray(scene["bracelet_pose"][int(src[cfg.frame])], dtype=np.float64)
     return _finish(cfg, P1, camera, splat, depth)
+
+
+def best_frame(landmarks, W: int, H: int) -> int | None:
+    """The frame where the followed wrist and forearm are seen best (wrist, axis and width
+    confidence), with the wrist at least 5 % of the frame inside; ties go to the middle."""
+    import numpy as np
+
+    c = (np.asarray(landmarks["conf"][:], np.float64)
+         * np.asarray(landmarks["axis_conf"][:], np.float64)
+         * np.sqrt(np.asarray(landmarks["width_conf"][:], np.float64)))
+    w = np.asarray(landmarks["wrist"][:], np.float64)
+    m = 0.05 * min(W, H)
+    with np.errstate(invalid="ignore"):
+        ok = (np.isfinite(w).all(1) & (w[:, 0] >= m) & (w[:, 0] <= W - 1 - m)
+              & (w[:, 1] >= m) & (w[:, 1] <= H - 1 - m)
+              & np.isfinite(np.asarray(landmarks["width_px"][:], np.float64)))
+    c = np.where(ok, np.nan_to_num(c), 0.0)
+    if not (c > 0.05).any():
+        return None
+    T = len(c)
+    mid = np.abs(np.arange(T) - (T - 1) / 2) / max(T, 1)
+    return int(np.argmax(c - 0.02 * mid))
+
+
+def placement_from_landmarks(landmarks, f: int, W: int, H: int, offset_widths: float,
+                             width_factor: float = 1.0) -> dict:
+    """`manual`'s keys at frame f: the centre offset_widths wrist widths from the crease up
+    the forearm axis (kept inside the frame), forearm points one width either side, width_px."""
+    import numpy as np
+
+    w = np.asarray(landmarks["wrist"][f], np.float64)
+    a = np.asarray(landmarks["axis"][f], np.float64)
+    wpx = float(landmarks["width_px"][f])
+    a = a / np.linalg.norm(a)
+    c = w + offset_widths * wpx * a
+    c = np.clip(c, [1, 1], [W - 2, H - 2])
+    arm = max(wpx, 4.0)
+    e = np.clip(c + arm * a, [0, 0], [W - 1, H - 1])
+    h = np.clip(c - arm * a, [0, 0], [W - 1, H - 1])
+    return {"center": c.tolist(), "elbow": e.tolist(), "hand": h.tolist(),
+            "width_px": wpx * width_factor}
+
+
+@stage("place", impl="auto", config=AutoCfg, outputs=PLACE, inputs=_inputs_auto,
+       default=True, version=1)
+def place_auto(camera, splat, landmarks, depth=None, *, cfg: AutoCfg, log) -> dict:
+    """The placement from the landmark stage on the frame that shows the arm best."""
+    import numpy as np
+
+    T, H, W, _ = camera["frames"].shape
+    f = cfg.frame if cfg.frame is not None else best_frame(landmarks, W, H)
+    if f is None:
+        raise ValueError("place: the landmark stage sees no wrist and forearm on any frame "
+                         "(landmarks.impl: mediapipe); place the bracelet by hand "
+                         "(place.impl: manual, or flow gui)")
+    if f >= T:
+        raise ValueError(f"place: frame {f} is past the clip's {T} frames")
+    if not (np.isfinite(np.asarray(landmarks["wrist"][f])).all()
+            and np.isfinite(np.asarray(landmarks["axis"][f])).all()
+            and np.isfinite(float(landmarks["width_px"][f]))):
+        raise ValueError(f"place: the landmark stage does not see the wrist, forearm axis and "
+                         f"width on frame {f}; choose another place.frame or leave it unset")
+    pl = placement_from_landmarks(landmarks, f, W, H, cfg.offset_widths, cfg.width_factor)
+    base = cfg.model_dump(include=set(_Common.model_fields))
+    base["frame"] = f
+    tries = [(cfg.quality, cfg.min_distance, cfg.band_elbow),
+             (cfg.quality / 3, max(3, cfg.min_distance - 2), cfg.band_elbow * 1.5),
+             (cfg.quality / 10, 3, cfg.band_elbow * 2)]
+    best, err = None, None
+    for q, md, be in tries:
+        man = ManualCfg(**{**base, **pl, "quality": q, "min_distance": md, "band_elbow": be,
+                           "roll_deg": cfg.roll_deg})
+        try:
+            out = _manual(man, camera, splat, depth)
+        except ValueError as e:
+            err = e
+            continue
+        if best is None or len(out["anchors"]) > len(best[0]["anchors"]):
+            best = (out, (q, md, be))
+        if len(out["anchors"]) >= cfg.want_anchors:
+            break
+    if best is None:
+        raise err
+    out, used = best
+    if used != tries[0]:
+        log(f"anchor detection loosened to quality {used[0]:.4g}, min_distance {used[1]}, "
+            f"band_elbow {used[2]:.3g} m: {len(out['anchors'])} anchors")
+    lm = {k: float(np.asarray(landmarks[k][f])) for k in ("conf", "axis_conf", "width_conf")}
+    out["attrs"]["placement"] = {**pl, "frame": f, **lm,
+                                 "anchor_settings": {"quality": used[0], "min_distance": used[1],
+                                                     "band_elbow": used[2]}}
+    return out

@@ -1,8 +1,20 @@
-"""Per-frame bracelet pose from the tracked anchors (supplement Sec. A): PnP with RANSAC
-(OpenCV SQPnP) refined by Levenberg-Marquardt on the inliers, failed frames interpolated and
-flagged, then the bilateral filter on translation and sign-aligned quaternions."""
+"""The bracelet pose in every frame, and whether it is shown.
+
+`joint` (default): the whole clip at once (stages/geometry/_joint.py): robust least squares on
+SE(3) over all frames with the anchors' reprojection, the landmark stage's wrist centre,
+forearm axis, arm width and hand-plane roll, and a constant-velocity prior; started from the
+per-frame PnP below. `pnp` (supplement Sec. A): PnP with RANSAC (OpenCV SQPnP) refined by
+Levenberg-Marquardt on the inliers, failed frames interpolated and flagged, then the bilateral
+filter on translation and sign-aligned quaternions.
+
+Safe failure (both): each frame gets a confidence from what supports it; where it is too low the
+bracelet fades out over a few frames and is hidden (`shown` 0), never held at a stale screen
+position (`on_lost: hide`, the default; `hold` keeps the old behaviour; `error` stops the run).
+"""
 
 from __future__ import annotations
+
+from typing import Literal
 
 from pydantic import Field
 
@@ -16,10 +28,20 @@ POSES = {"tracks": "f32[T,P,2] px anchors measured against the placement frame (
          "inliers": "i32[T] PnP inlier count",
          "inlier_mask": "u8[T,P] 1 = inlier",
          "reproj_px": "f32[T] median inlier reprojection error, px (NaN = not solved)",
-         "flag": "u8[T] 0 solved, 1 interpolated, 2 held from the nearest solved frame"}
+         "flag": "u8[T] 0 solved, 1 interpolated, 2 held from the nearest solved frame",
+         "confidence": "f32[T] 0..1 what supports the frame's pose",
+         "shown": "f32[T] 0..1 the bracelet's opacity (0 = hidden)"}
 
 
-class PnpCfg(StageConfig):
+class _Safe(StageConfig):
+    on_lost: Literal["hide", "hold", "error"] = Field(
+        "hide", description="a frame without enough support: fade out and hide the bracelet, "
+                            "hold it at the estimate, or stop with an error")
+    min_confidence: float = Field(0.5, ge=0, le=1, description="least support of a shown frame")
+    fade: int = Field(3, ge=0, le=30, description="frames to fade in/out next to hidden ones")
+
+
+class PnpCfg(_Safe):
     ransac_px: float = Field(2.0, gt=0, description="RANSAC inlier threshold, px")
     min_inliers: int = Field(6, ge=4)
     confidence: float = Field(0.999, gt=0, lt=1)
@@ -38,13 +60,12 @@ class PnpCfg(StageConfig):
     bundle_sigma: float = Field(0.003, gt=0, description="prior std-dev of the lifted depths, m")
 
 
-@stage("pose", impl="pnp", config=PnpCfg, outputs=POSES,
-       inputs={"track": "track", "place": "place", "camera": "camera"}, default=True, version=1)
-def pose_pnp(track, place, camera, *, cfg: PnpCfg, log, progress) -> dict:
-    """PnP + RANSAC per frame, interpolation of failed frames, bilateral smoothing."""
+def _pnp(cfg: PnpCfg, track, place, camera, log, progress) -> dict:
+    """Per-frame PnP on the (refined) anchor tracks, with the anchors' depths bundle-adjusted:
+    {"tracks", "visible", "X", "res"} (res: solve_poses's dict)."""
     import numpy as np
 
-    from stages.geometry._pose import PoseError, bilateral_filter, solve_poses
+    from stages.geometry._pose import PoseError, solve_poses
 
     K = np.asarray(camera["K"][:], dtype=np.float64)
     X, P1, f0 = place["anchors_obj"][:], place["pose"][:], int(place.attrs["frame"])
@@ -72,7 +93,38 @@ def pose_pnp(track, place, camera, *, cfg: PnpCfg, log, progress) -> dict:
                                  res["poses"], f0, sigma_d=cfg.bundle_sigma, log=log)
             X = lift(a, d, K, P1)
             res = solve(tracks, visible, X)
-    raw, flag = res["poses"], res["flag"]
+    return {"tracks": tracks, "visible": visible, "X": X, "res": res}
+
+
+def _outputs(p: dict, poses, confidence, shown, attrs: dict) -> dict:
+    import numpy as np
+
+    res = p["res"]
+    rp = res["reproj_px"]
+    return {"tracks": p["tracks"].astype(np.float32), "visible": p["visible"].astype(np.uint8),
+            "anchors_obj": p["X"], "poses": poses, "raw_poses": res["poses"],
+            "inliers": res["inliers"].astype(np.int32),
+            "inlier_mask": res["inlier_mask"].astype(np.uint8),
+            "reproj_px": rp.astype(np.float32), "flag": res["flag"].astype(np.uint8),
+            "confidence": np.asarray(confidence, np.float32),
+            "shown": np.asarray(shown, np.float32),
+            "attrs": {"flagged": int(np.sum(res["flag"] != 0)),
+                      "median_reproj_px": float(np.nanmedian(rp)) if np.isfinite(rp).any()
+                      else None,
+                      "median_inliers": float(np.median(res["inliers"])), **attrs}}
+
+
+@stage("pose", impl="pnp", config=PnpCfg, outputs=POSES,
+       inputs={"track": "track", "place": "place", "camera": "camera"}, version=2)
+def pose_pnp(track, place, camera, *, cfg: PnpCfg, log, progress) -> dict:
+    """PnP + RANSAC per frame, interpolation of failed frames, bilateral smoothing."""
+    import numpy as np
+
+    from stages.geometry._pose import bilateral_filter
+    from stages.geometry._safe import pnp_confidence, shown_weights
+
+    p = _pnp(cfg, track, place, camera, log, progress)
+    raw, flag = p["res"]["poses"], p["res"]["flag"]
     poses = raw
     if cfg.smooth:
         w = np.where(flag == 0, 1.0, cfg.flagged_weight)
@@ -82,16 +134,50 @@ def pose_pnp(track, place, camera, *, cfg: PnpCfg, log, progress) -> dict:
     if n_bad:
         log(f"{n_bad} of {len(flag)} frames had too few PnP inliers and were interpolated or "
             f"held (see pose.flag)")
-    rp = res["reproj_px"]
-    return {"tracks": tracks.astype(np.float32), "visible": visible.astype(np.uint8),
-            "anchors_obj": X,
-            "poses": poses, "raw_poses": raw, "inliers": res["inliers"].astype(np.int32),
-            "inlier_mask": res["inlier_mask"].astype(np.uint8), "reproj_px": rp.astype(np.float32),
-            "flag": flag.astype(np.uint8),
-            "attrs": {"flagged": n_bad,
-                      "median_reproj_px": float(np.nanmedian(rp)) if np.isfinite(rp).any()
-                      else None,
-                      "median_inliers": float(np.median(res["inliers"]))}}
+    conf, why = pnp_confidence(flag)
+    shown, hidden = shown_weights(conf, why, cfg.on_lost, cfg.min_confidence, cfg.fade, log)
+    return _outputs(p, poses, conf, shown, {"hidden": hidden})
+
+
+class JointCfg(PnpCfg):
+    landmarks: bool = Field(True, description="use the landmark stage's wrist, forearm axis, "
+                                              "width and hand plane")
+    sigma_px: float = Field(2.0, gt=0, description="anchor reprojection noise, px")
+    sigma_wrist_px: float = Field(0.25, gt=0, description="wrist-centre noise, wrist widths")
+    sigma_axis_deg: float = Field(8.0, gt=0, description="forearm-axis noise, degrees")
+    sigma_width: float = Field(0.08, gt=0, description="arm-width noise (log ratio)")
+    sigma_roll_deg: float = Field(20.0, gt=0, description="hand-plane roll noise, degrees")
+    sigma_acc_m: float = Field(0.001, gt=0, description="constant-velocity prior, m/frame^2")
+    sigma_acc_deg: float = Field(1.0, gt=0, description="constant-velocity prior, "
+                                                        "degrees/frame^2")
+    max_center_widths: float = Field(1.0, gt=0, description="a frame whose wrist-centre "
+                                     "disagrees with the landmarks by more wrist widths is "
+                                     "not supported")
+    max_axis_deg: float = Field(25.0, gt=0, description="... or whose axis disagrees by more")
+    redetect: bool = Field(True, description="find anchors again where the tracked set thins "
+                                             "and solve once more with them")
+    redetect_below: int = Field(12, ge=0, description="... fewer supporting anchors than this")
+    redetect_every: int = Field(8, ge=1, description="frames between re-detections")
+    redetect_span: int = Field(16, ge=1, description="frames a new anchor is tracked each way")
+
+
+def _inputs_joint(c) -> dict:
+    base = {"track": "track", "place": "place", "camera": "camera"}
+    return {**base, "landmarks": "landmarks"} if c.landmarks else base
+
+
+@stage("pose", impl="joint", config=JointCfg, outputs=POSES, inputs=_inputs_joint,
+       default=True, version=1)
+def pose_joint(track, place, camera, landmarks=None, *, cfg: JointCfg, log, progress) -> dict:
+    """Whole-clip robust least squares on SE(3): anchors, landmarks, constant velocity."""
+    from stages.geometry._safe import joint_pose
+
+    p = _pnp(cfg, track, place, camera, log, progress)
+    poses, conf, why, attrs = joint_pose(cfg, p, place, camera, landmarks, log)
+    from stages.geometry._safe import shown_weights
+
+    shown, hidden = shown_weights(conf, why, cfg.on_lost, cfg.min_confidence, cfg.fade, log)
+    return _outputs(p, poses, conf, shown, {"hidden": hidden, **attrs})
 
 
 def _refined(cfg: PnpCfg, camera, place, K, X, P1, f0, guesses, progress):

@@ -22,6 +22,8 @@ class KltCfg(StageConfig):
     min_ncc: float | None = Field(0.8, ge=-1, le=1, description="patch correlation check")
     highpass: float | None = Field(3.0, ge=0, description="track on the shading-free texture "
                                                           "(high-pass sigma, px; 0 = raw grey)")
+    work_side: int | None = Field(640, ge=64, description="track on frames downscaled to this "
+                                  "long side when larger (window sizes are in its pixels)")
 
 
 def _result(tracks, visible) -> dict:
@@ -38,15 +40,22 @@ def _result(tracks, visible) -> dict:
        inputs={"camera": "camera", "place": "place"}, default=True, version=1)
 def track_klt(camera, place, *, cfg: KltCfg, progress) -> dict:
     """Pyramidal Lucas-Kanade with a forward-backward check."""
-    from stages.common.frames import FrameCache
+    from stages.common.frames import FrameCache, Resized
     from stages.geometry._track import klt_track
 
     frames = camera["frames"]
-    tracks, vis = klt_track(FrameCache(frames), int(place.attrs["frame"]),
-                            place["anchors"][:], win=cfg.win | 1, levels=cfg.levels,
-                            fb_thresh=cfg.fb_thresh, min_ncc=cfg.min_ncc,
+    seq, pts = FrameCache(frames), place["anchors"][:]
+    side = max(frames.shape[1:3])
+    small = None
+    if cfg.work_side is not None and side > cfg.work_side:
+        small = Resized(seq, cfg.work_side / side)
+        seq, pts = small, small.to_small(pts)
+    tracks, vis = klt_track(seq, int(place.attrs["frame"]), pts, win=cfg.win | 1,
+                            levels=cfg.levels, fb_thresh=cfg.fb_thresh, min_ncc=cfg.min_ncc,
                             highpass=cfg.highpass or None,
                             progress=progress(frames.shape[0], "klt"))
+    if small is not None:
+        tracks = small.to_full(tracks)
     return _result(tracks, vis)
 
 

@@ -4,7 +4,8 @@
 compiled numba kernel when numba is importable (`backend: auto`), else on the pure-torch tile
 path, which is also the differentiable one (used to optimise SH colours). Only the bracelet's
 screen-space box is rasterised. `gsplat`: gsplat's CUDA rasteriser, where CUDA and gsplat are
-available. Colour is the Gaussians' own display (sRGB-valued) colour, not premultiplied.
+available. Colour is the Gaussians' own display (sRGB-valued) colour, not premultiplied. Frames the pose
+stage hides (`pose.shown` 0) render nothing; its fade values scale the alpha.
 """
 
 from __future__ import annotations
@@ -36,17 +37,21 @@ def _frames(splat, pose, place, camera, t: slice, draw) -> dict:
     scale = float(place.attrs.get("scale", 1.0))
     poses = pose["poses"][t]
     n = len(poses)
+    # the pose stage's opacity: 0 hides the bracelet (too little support), between fades it
+    shown = np.asarray(pose["shown"][t], np.float32) if "shown" in pose else np.ones(n)
     out = {"rgb": np.zeros((n, H, W, 3), np.float16), "alpha": np.zeros((n, H, W), np.float16),
            "depth": np.zeros((n, H, W), np.float32), "normals": np.zeros((n, H, W, 3), np.float16),
            "box": np.full((n, 4), -1, np.int32)}
     for i, P in enumerate(poses):
+        if not shown[i] > 0:
+            continue
         fr = draw(g, P, K, W, H, scale)
         if fr.box is None:
             continue
         x0, y0, x1, y1 = fr.box
         d = fr.finished()
         out["rgb"][i, y0:y1, x0:x1] = np.clip(d["color"], 0.0, 1.0)
-        out["alpha"][i, y0:y1, x0:x1] = np.clip(d["alpha"], 0.0, 1.0)
+        out["alpha"][i, y0:y1, x0:x1] = np.clip(d["alpha"] * min(float(shown[i]), 1.0), 0.0, 1.0)
         out["depth"][i, y0:y1, x0:x1] = d["depth"]
         out["normals"][i, y0:y1, x0:x1] = d["normal"]
         out["box"][i] = fr.box
@@ -62,7 +67,7 @@ class TorchCfg(StageConfig):
 
 @stage("render", impl="torch", config=TorchCfg, outputs=RENDER, kind="per_frame", inputs=INPUTS,
        dims_from="camera", nokey=("backend",),
-       default=True, version=1)
+       default=True, version=2)
 def render_torch(splat, pose, place, camera, *, cfg: TorchCfg, t: slice) -> dict:
     """EWA 3DGS rasteriser (numba forward kernel or pure torch), bracelet box only."""
     from stages.splat.raster import render

@@ -50,10 +50,14 @@ def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindow
     T, H, W, _ = camera["frames"].shape
     scale = float(place.attrs.get("scale", 1.0))
     poses = pose["poses"][:]
+    shown = np.asarray(pose["shown"][:]) if "shown" in pose else np.ones(T)
     frames = []
     tick = progress(T, "raster")
     for t in range(T):
         tick()
+        if not shown[t] > 0:                    # hidden by the pose stage: nothing to fit
+            frames.append(None)
+            continue
         wt = weights(g, viewmat=poses[t], K=K, width=W, height=H, scale=scale)
         if wt is None:
             frames.append(None)

@@ -1,0 +1,18 @@
+# A real clip given only by its path: camera from the default field of view, the bracelet
+# placed automatically (place: auto). Run from the repository root:
+#   flow run configs/clips/cotracker_pillow.yaml
+name: cotracker_pillow
+store: .flow
+chunk: 8
+
+decode:
+  impl: file
+  path: ../shared/data/videos/cotracker_pillow.mp4
+
+metrics:
+  annotations: tests/data/annotations/cotracker_pillow.json
+  output: out/clips/cotracker_pillow_metrics.json
+
+encode:
+  output: out/clips/cotracker_pillow.mp4
+  contact_sheet: out/clips/cotracker_pillow_contact.png

@@ -1,0 +1,18 @@
+# A real clip given only by its path: camera from the default field of view, the bracelet
+# placed automatically (place: auto). Run from the repository root:
+#   flow run configs/clips/cotracker_teddy.yaml
+name: cotracker_teddy
+store: .flow
+chunk: 8
+
+decode:
+  impl: file
+  path: ../shared/data/videos/cotracker_teddy.mp4
+
+metrics:
+  annotations: tests/data/annotations/cotracker_teddy.json
+  output: out/clips/cotracker_teddy_metrics.json
+
+encode:
+  output: out/clips/cotracker_teddy.mp4
+  contact_sheet: out/clips/cotracker_teddy_contact.png

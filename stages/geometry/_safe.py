@@ -1,0 +1,325 @@
+"""What supports each frame's bracelet pose, and the fade-out / hide that follows from it.
+
+A pose stage ends with a confidence per frame (0..1) and a reason for every unsupported frame;
+`shown_weights` turns them into the bracelet's opacity: frames below the threshold are hidden,
+and the bracelet fades in and out over `fade` frames next to them, so it is never left behind
+at a stale screen position. `joint_pose` runs the whole-clip estimator (stages/geometry/_joint)
+with the landmark stage's observations, calibrated against the placement, and scores each frame.
+
+Conventions: poses f64[T,4,4] bracelet-to-camera (m), the bracelet's +z along the forearm toward
+the hand; pixels (x, y) with integer pixel centres; T frames.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+
+import numpy as np
+
+LOST = "tracking lost"
+OUT = "wrist out of view"
+OFF = "drawn off the arm"
+DISAGREE = "pose disagrees with the landmarks"
+SEEN = 0.3          # a landmark confidence above this counts as an observation
+
+
+def pnp_confidence(flag) -> tuple[np.ndarray, list]:
+    """Per-frame PnP support: solved 1, interpolated between solved frames 0.6 for gaps of up to
+    two frames (else 0), held past the ends 0. Returns (f32[T], reasons list[str | None])."""
+    flag = np.asarray(flag)
+    conf = np.where(flag == 0, 1.0, 0.0)
+    t = 0
+    while t < len(flag):
+        if flag[t] == 1:
+            e = t
+            while e < len(flag) and flag[e] == 1:
+                e += 1
+            if e - t <= 2:
+                conf[t:e] = 0.6
+            t = e
+        else:
+            t += 1
+    why = [None if c > 0 else LOST for c in conf]
+    return conf.astype(np.float32), why
+
+
+def ranges(idx) -> list[tuple[int, int]]:
+    """[(first, last), ...] runs of consecutive ints in sorted idx."""
+    out: list[tuple[int, int]] = []
+    for i in idx:
+        i = int(i)
+        if out and i == out[-1][1] + 1:
+            out[-1] = (out[-1][0], i)
+        else:
+            out.append((i, i))
+    return out
+
+
+def summary(hidden: list[dict]) -> str:
+    """'hidden in frames 34-40: wrist out of view; 50: tracking lost' (or '')."""
+    if not hidden:
+        return ""
+    parts = []
+    for h in hidden:
+        a, b = h["frames"]
+        parts.append(f"{a}" + (f"-{b}" if b != a else "") + f": {h['why']}")
+    n = sum(h["frames"][1] - h["frames"][0] + 1 for h in hidden)
+    return f"bracelet hidden in {n} frame(s), " + "; ".join(parts)
+
+
+def shown_weights(conf, why, on_lost: str, min_conf: float, fade: int, log=None):
+    """(shown f32[T] opacity 0..1, hidden [{"frames": [a, b], "why": str}]) from the per-frame
+    confidence f[T] and reasons. on_lost: "hide" (below min_conf: 0, fading in over `fade`
+    frames either side), "hold" (always 1; the low frames are only reported), "error" (raise)."""
+    conf = np.asarray(conf, np.float64)
+    T = len(conf)
+    low = np.flatnonzero(~(conf >= min_conf))
+    hidden = []
+    for a, b in ranges(low):
+        reasons = Counter(why[i] or LOST for i in range(a, b + 1))
+        hidden.append({"frames": [a, b], "why": reasons.most_common(1)[0][0]})
+    text = summary(hidden)
+    if on_lost == "error" and hidden:
+        raise ValueError(f"pose: too little support: {text.split(', ', 1)[1]} (pose.on_lost: "
+                         f"error; `hide` hides those frames instead)")
+    if on_lost == "hold":
+        if hidden and log is not None:
+            log(f"low support, held anyway (pose.on_lost: hold): {text.split(', ', 1)[1]}")
+        return np.ones(T, np.float32), []
+    shown = np.ones(T, np.float64)
+    if len(low):
+        d = np.abs(np.arange(T)[:, None] - low[None, :]).min(axis=1)
+        shown = np.clip(d / (fade + 1.0), 0.0, 1.0)
+    if text and log is not None:
+        log(text)
+    return shown.astype(np.float32), hidden
+
+
+# ----------------------------------------------------------------------------- joint
+def _proj(K, X):
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (X[..., :2] / X[..., 2:3]) * np.array([K[0, 0], K[1, 1]]) + K[:2, 2]
+
+
+def image_axis(K, poses, length: float = 0.05):
+    """(centre f64[T,2] px, unit f64[T,2] image direction of the bracelet's -z (to the elbow),
+    camera z f64[T] of the centre)."""
+    c = poses[:, :3, 3]
+    e = c - length * poses[:, :3, 2]
+    pc, pe = _proj(K, c), _proj(K, e)
+    d = pe - pc
+    n = np.linalg.norm(d, axis=1, keepdims=True)
+    return pc, d / np.where(n > 1e-9, n, np.nan), c[:, 2]
+
+
+def _angle(a, b):
+    """Directed angle (degrees, 0..180) between 2-D directions a, b f[T,2]."""
+    dot = np.sum(a * b, axis=1)
+    cr = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return np.degrees(np.abs(np.arctan2(cr, dot)))
+
+
+def calibrate(K, poses, ok, lm: dict) -> dict | None:
+    """How the landmark observations relate to this placement, from the frames `ok` bool[T]
+    whose pose is trusted (solved by PnP): the object z of the wrist crease (median of the
+    crease's position along the projected axis), the effective arm radius seen by the width
+    term, the hand-plane normal in the object frame, and the wrist width in px. None when the
+    landmarks do not follow the placed arm (their wrist lies off the bracelet's axis by more
+    than 1.5 widths, or more than 4 widths along it, on the trusted frames)."""
+    pc, ax, z = image_axis(K, poses)
+    wconf, width = lm["wrist_conf"], lm["width_px"]
+    use = ok & (wconf > SEEN) & np.isfinite(lm["wrist"]).all(1)
+    if not use.any():
+        return None
+    rel = lm["wrist"][use] - pc[use]
+    along = -np.sum(rel * ax[use], axis=1)          # px toward the hand (+z)
+    perp = np.abs(rel[:, 0] * ax[use, 1] - rel[:, 1] * ax[use, 0])
+    wpx = np.where(np.isfinite(width[use]), width[use], np.nan)
+    fx = K[0, 0]
+    # px per metre along the axis at the centre (foreshortening included)
+    c = poses[use, :3, 3]
+    e = c + 0.05 * poses[use, :3, 2]
+    ppm = np.linalg.norm(_proj(K, e) - _proj(K, c), axis=1) / 0.05
+    wmed = float(np.nanmedian(wpx)) if np.isfinite(wpx).any() else float(
+        np.median(2 * 0.03 * fx / z[use]))
+    if np.median(perp) > 1.5 * wmed or not -1.0 * wmed < np.median(along) < 4.0 * wmed:
+        return None
+    z_w = float(np.median(along / np.maximum(ppm, 1e-9)))
+    good_w = np.isfinite(wpx) & (lm["width_conf"][use] > SEEN)
+    radius = float(np.median(wpx[good_w] * z[use][good_w] / (2 * fx))) if good_w.any() else None
+    n = lm["palm_normal"][use]
+    hs = lm["hand_score"][use] > 0.5
+    fin = np.isfinite(n).all(1) & hs
+    normal_obj = None
+    if fin.sum() >= 1:
+        R = poses[use][fin, :3, :3]
+        no = np.einsum("tji,tj->ti", R, n[fin])       # R^T n
+        m = no.mean(0)
+        if np.linalg.norm(m) > 0.5:
+            normal_obj = m / np.linalg.norm(m)
+    return {"wrist_z": z_w, "radius": radius, "palm_normal_obj": normal_obj,
+            "width_px": wmed, "frames": int(use.sum())}
+
+
+def joint_pose(cfg, p: dict, place, camera, landmarks, log):
+    """The whole-clip estimate and its per-frame support: (poses f64[T,4,4], confidence f64[T],
+    reasons list, attrs)."""
+    from stages.geometry._joint import estimate_poses
+
+    K = np.asarray(camera["K"][:], np.float64)
+    _, H, W, _ = camera["frames"].shape
+    res = p["res"]
+    init, flag = res["poses"], res["flag"]
+    T = len(init)
+    f0 = int(place.attrs["frame"])
+    P1 = np.asarray(place["pose"][:], np.float64)
+    lm = None
+    cal = None
+    if landmarks is not None:
+        lm = {k: np.asarray(landmarks[k][:], np.float64) for k in
+              ("wrist", "wrist_conf", "axis", "axis_conf", "width_px", "width_conf",
+               "palm_normal", "hand_score", "conf")}
+        if not (lm["conf"] > SEEN).any():
+            lm = None
+        else:
+            cal = calibrate(K, init, flag == 0, lm)
+            if cal is None:
+                log("the landmarks follow another arm than the placed one (or never see its "
+                    "wrist on a tracked frame): their terms are not used")
+                lm = None
+    kw = {}
+    if lm is not None:
+        wpx = cal["width_px"]
+        kw.update(wrist_px=lm["wrist"], wrist_conf=lm["wrist_conf"],
+                  wrist_obj=(0.0, 0.0, cal["wrist_z"]), axis_px=lm["axis"],
+                  axis_conf=lm["axis_conf"], sigma_wrist_px=cfg.sigma_wrist_px * wpx,
+                  sigma_axis_deg=cfg.sigma_axis_deg)
+        if cal["radius"] is not None:
+            kw.update(width_px=lm["width_px"], width_conf=lm["width_conf"],
+                      radius=cal["radius"], sigma_width=cfg.sigma_width)
+        if cal["palm_normal_obj"] is not None:
+            kw.update(palm_normal=lm["palm_normal"], palm_conf=lm["hand_score"],
+                      palm_normal_obj=cal["palm_normal_obj"], sigma_roll_deg=cfg.sigma_roll_deg)
+    def solve(init):
+        vis = p["visible"] & np.isfinite(p["tracks"]).all(2)
+        return estimate_poses(K, init, ref_frame=f0, ref_pose=P1, anchors_obj=p["X"],
+                              tracks=p["tracks"], visible=vis, sigma_px=cfg.sigma_px,
+                              sigma_acc_m=cfg.sigma_acc_m, sigma_acc_deg=cfg.sigma_acc_deg,
+                              **kw)
+
+    out = solve(init)
+    added = 0
+    if getattr(cfg, "redetect", False):
+        conf1, _ = _score(cfg, out, lm, cal, K, W, H, None)
+        added = _add_anchors(cfg, p, out, conf1, place, camera, landmarks, K)
+        if added:
+            log(f"{added} anchors found again where the tracked set thinned")
+            out = solve(out["poses"])
+    poses = out["poses"]
+    conf, why = _score(cfg, out, lm, cal, K, W, H, landmarks)
+    off = np.array([w == OFF for w in why])
+    attrs = {"landmarks_used": lm is not None, "off_arm": int(off.sum()),
+             "redetected_anchors": added,
+             "calibration": None if cal is None else {
+                 k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in cal.items()},
+             "joint": {"cost": float(out.get("cost", np.nan)), "nfev": int(out.get("nfev", 0)),
+                       "message": str(out.get("message", ""))}}
+    return poses, conf, why, attrs
+
+
+def _score(cfg, out, lm, cal, K, W, H, landmarks):
+    """(confidence f64[T], reasons) of a joint estimate; landmarks (for the arm mask) None:
+    the off-arm check is skipped."""
+    poses = out["poses"]
+    T = len(poses)
+    pf = out["per_frame"]
+    inl = np.nan_to_num(np.asarray(pf["anchor_inliers"], np.float64))
+    m = cfg.min_inliers
+    c_a = np.clip((inl - m / 2.0) / m, 0.0, 1.0)
+    why: list = [None] * T
+    conf = c_a.copy()
+    pc, ax, z = image_axis(K, poses)
+    if lm is not None:
+        wpx = np.where(np.isfinite(lm["width_px"]), lm["width_px"], cal["width_px"])
+        seen = (lm["wrist_conf"] > SEEN) & (lm["axis_conf"] > SEEN)
+        e_w = np.asarray(pf.get("wrist_err_px", np.full(T, np.nan)), np.float64) / wpx
+        e_ax = np.asarray(pf.get("axis_err_deg", np.full(T, np.nan)), np.float64)
+        agree = (e_w <= cfg.max_center_widths) & (e_ax <= cfg.max_axis_deg)
+        # an observation that agrees with the estimate supports it (0.65..1 by its confidence)
+        c_l = np.where(seen & agree, 0.5 + 0.5 * np.minimum(lm["wrist_conf"], lm["axis_conf"]),
+                       0.0)
+        conf = np.maximum(c_a, c_l)
+        bad = seen & ~agree & np.isfinite(e_w)
+        conf = np.where(bad, np.minimum(conf, 0.25), conf)
+        for t in np.flatnonzero(bad):
+            why[t] = DISAGREE
+    inside = np.isfinite(pc).all(1) & (pc[:, 0] >= 0) & (pc[:, 0] <= W - 1) & (
+        pc[:, 1] >= 0) & (pc[:, 1] <= H - 1) & (z > 0)
+    for t in np.flatnonzero(~inside):
+        conf[t], why[t] = 0.0, OUT
+    off = np.zeros(T, bool)
+    if landmarks is not None and lm is not None:
+        off = off_arm(landmarks["mask"], pc, inside, cal["width_px"] * 0.5)
+        for t in np.flatnonzero(off):
+            conf[t], why[t] = 0.0, OFF
+    for t in range(T):
+        if conf[t] < cfg.min_confidence and why[t] is None:
+            why[t] = OUT if lm is not None and lm["conf"][t] <= SEEN and c_a[t] == 0 else LOST
+    return conf, why
+
+
+def _add_anchors(cfg, p, out, conf, place, camera, landmarks, K) -> int:
+    """Re-detect anchors where the set thins (stages/geometry/_redetect.py) and append them to
+    p's tracks, visible, X and inlier mask; returns how many."""
+    from stages.common.frames import FrameCache
+    from stages.geometry._redetect import keyframes, redetect
+
+    inl = np.nan_to_num(np.asarray(out["per_frame"]["anchor_inliers"], np.float64))
+    keys = keyframes(conf, inl, min_conf=cfg.min_confidence, thin=cfg.redetect_below,
+                     every=cfg.redetect_every)
+    if not keys:
+        return 0
+    a = place.attrs
+    band = {"gap": a.get("band", {}).get("gap", 0.004), "elbow": a.get("band", {}).get(
+        "elbow", 0.06), "hand": a.get("band", {}).get("hand", 0.0),
+        "min_facing": a.get("band", {}).get("min_facing", 0.5)}
+    px = a["proxy"]
+    tr, vis, X = redetect(FrameCache(camera["frames"]), K, out["poses"], keys,
+                          proxy=(float(px["radius"]), tuple(px["z_range"])),
+                          hz=float(a["half_width"]), band=band,
+                          arm_mask=None if landmarks is None else landmarks["mask"],
+                          span=cfg.redetect_span)
+    if len(X) == 0:
+        return 0
+    p["tracks"] = np.concatenate([p["tracks"], tr], 1)
+    p["visible"] = np.concatenate([p["visible"], vis], 1)
+    p["X"] = np.concatenate([p["X"], X], 0)
+    res = p["res"]
+    res["inlier_mask"] = np.concatenate([res["inlier_mask"], vis], 1)
+    return int(len(X))
+
+
+def off_arm(mask, pc, inside, tol_px: float) -> np.ndarray:
+    """bool[T]: frames whose projected bracelet centre pc f[T,2] lies farther than tol_px from
+    the arm mask u8[T,H,W] (frames with an empty mask are not judged)."""
+    import cv2
+
+    T = len(pc)
+    out = np.zeros(T, bool)
+    for t in np.flatnonzero(inside):
+        m = np.asarray(mask[t])
+        if not m.any():
+            continue
+        x, y = int(round(pc[t, 0])), int(round(pc[t, 1]))
+        if m[y, x]:
+            continue
+        r = int(max(2, math.ceil(tol_px)))
+        y0, y1, x0, x1 = max(0, y - r), y + r + 1, max(0, x - r), x + r + 1
+        win = m[y0:y1, x0:x1]
+        if not win.any():
+            out[t] = True
+            continue
+        d = cv2.distanceTransform((win == 0).astype(np.uint8), cv2.DIST_L2, 3)
+        out[t] = d[y - y0, x - x0] > tol_px
+    return out
