@@ -120,6 +120,49 @@ def _sheet(name, v, ann_path, bracelet_image, every: int = 5, cols: int = 8):
     cv2.imwrite(str(out), cv2.cvtColor(np.concatenate(rows, 0), cv2.COLOR_RGB2BGR))
 
 
+def two_view(sets: list[str]) -> dict | None:
+    """The handpose3d cam0 and cam1 poses of the same frames, mapped through the calibration
+    (R_01 = R_1 R_0^T from rot_trans_c0/c1.dat): the angle between the bracelet axes, and the
+    whole rotation once the constant roll offset about the axis (each view places its own
+    roll) is removed; frames shown in both views."""
+    cal = ROOT.parent / "shared" / "data" / "calibration"
+
+    def rt(path):
+        rows = [ln.split() for ln in path.read_text().splitlines()]
+        nums = [[float(x) for x in r] for r in rows if r and not r[0].endswith(":")
+                and not r[0].startswith("#")]
+        return np.array(nums[:3])
+
+    if not (cal / "rot_trans_c1.dat").exists():
+        return None
+    R01 = rt(cal / "rot_trans_c1.dat") @ rt(cal / "rot_trans_c0.dat").T
+    poses, shown = [], []
+    for cam in ("cam0", "cam1"):
+        cfg = dag.load_config(str(ROOT / "configs" / "clips" / f"handpose3d_{cam}.yaml"), sets)
+        p = dag.plan(cfg, until="pose")
+        v = executor.Inputs(p.store, "pose", p.nodes["pose"].key)
+        if not p.store.artifact("pose", p.nodes["pose"].key).is_done():
+            return None
+        poses.append(np.asarray(v["poses"][:]))
+        shown.append(np.asarray(v["shown"][:]) > 0)
+    n = min(len(poses[0]), len(poses[1]))
+    both = shown[0][:n] & shown[1][:n]
+    if not both.any():
+        return {"frames": 0}
+    A = np.einsum("ij,tjk->tik", R01, poses[0][:n, :3, :3])[both]
+    B = poses[1][:n, :3, :3][both]
+    ax = np.degrees(np.arccos(np.clip(np.sum(A[:, :, 2] * B[:, :, 2], 1), -1, 1)))
+    D = np.einsum("tji,tjk->tik", A, B)                 # A^T B: a roll about z if they agree
+    phi = float(np.median(np.arctan2(D[:, 1, 0], D[:, 0, 0])))
+    c, s_ = np.cos(phi), np.sin(phi)
+    Rz = np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]])
+    E = np.einsum("ji,tjk->tik", Rz, D)
+    full = np.degrees(np.arccos(np.clip((np.trace(E, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    return {"frames": int(both.sum()), "axis_median_deg": float(np.median(ax)),
+            "axis_p95_deg": float(np.percentile(ax, 95)), "rotation_median_deg":
+            float(np.median(full)), "roll_offset_deg": float(np.degrees(phi))}
+
+
 def _f(x, fmt="{:.2f}"):
     return "-" if x is None or (isinstance(x, float) and not np.isfinite(x)) else fmt.format(x)
 
@@ -146,6 +189,12 @@ def main():
                 str(s.get("off_arm", "-")), _f(ch.get("tilt_p95"), "{:.1f}"),
                 _f(ch.get("scale_p95"), "{:.3f}"), _f(r["ms_per_frame"], "{:.0f}")]
         print(" | ".join(f"{v:>10s}" for v in vals))
+    if not args.clips or {"handpose3d_cam0", "handpose3d_cam1"} <= set(args.clips):
+        tv = two_view(args.sets)
+        if tv:
+            print("two-view (handpose3d cam0 vs cam1 through rot_trans_c1.dat): "
+                  + ", ".join(f"{k} {_f(v) if isinstance(v, float) else v}"
+                              for k, v in tv.items()))
 
 
 if __name__ == "__main__":

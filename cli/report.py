@@ -46,6 +46,22 @@ def _plots(arrays: dict) -> list[tuple[str, str]]:
         ax.legend(fontsize=8)
         fig.tight_layout()
         out.append(("Tracking: PnP inliers per frame", _fig_uri(fig)))
+    if "shown" in arrays:
+        from stages.geometry._safe import summary
+
+        fig, ax = plt.subplots(figsize=(7, 2.6))
+        ax.plot(arrays["confidence"], label="support (confidence)")
+        ax.plot(arrays["shown"], label="bracelet opacity (shown)")
+        for h in arrays["hidden"]:
+            a, b = h["frames"]
+            ax.axvspan(a - 0.5, b + 0.5, color="red", alpha=0.15, lw=0)
+        ax.set_ylim(-0.05, 1.05)
+        ax.set_xlabel("frame")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        title = "Where the bracelet is shown (red: hidden"
+        text = summary(arrays["hidden"])
+        out.append((title + (f"; {text}" if text else ", none") + ")", _fig_uri(fig)))
     if "pose_err" in arrays:
         fig, ax = plt.subplots(figsize=(7, 2.6))
         ax.plot(arrays["pose_err"][0], label="rotation error (deg)")
@@ -103,6 +119,10 @@ def build(plan, out_path: Path, *, frames: int = 3) -> Path:
         if name == "pose":
             arrays["inliers"] = np.asarray(g["inliers"][...])
             arrays["flag"] = np.asarray(g["flag"][...])
+            if "shown" in g:
+                arrays["shown"] = np.asarray(g["shown"][...])
+                arrays["confidence"] = np.asarray(g["confidence"][...])
+                arrays["hidden"] = list(g.attrs.get("hidden") or [])
         if name == "metrics":
             for k in ("warp_preview", "warp_enhanced", "warp_final"):
                 arrays[k] = np.asarray(g[k][...])

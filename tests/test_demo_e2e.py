@@ -61,7 +61,8 @@ def test_rerun_computes_nothing_and_status_says_done(demo):
     runs = sorted((tmp / "flowstore" / "runs").glob("*.json"))
     m = json.loads(runs[-1].read_text())
     assert all(s["status"] == "cached" for s in m["stages"].values())
-    every = {"scene", "decode", "camera", "splat", "place", "track", "pose", "depth", "render",
+    every = {"scene", "decode", "camera", "splat", "landmarks", "place", "track", "pose", "depth",
+             "render",
              "occlude", "preview", "decompose", "normals", "regions", "relight", "shadow", "srgb",
              "smooth-bracelet", "smooth-shadow", "blend", "metrics", "encode"}
     assert set(m["stages"]) == every

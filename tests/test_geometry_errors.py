@@ -13,6 +13,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _run(tmp: Path, place: str, *extra: str):
+    if place.startswith("{") and "impl" not in place:
+        place = "{impl: manual, " + place[1:]
     cfg = tmp / "c.yaml"
     cfg.write_text(textwrap.dedent(f"""
         name: bad
@@ -22,6 +24,7 @@ def _run(tmp: Path, place: str, *extra: str):
         decode: {{impl: scene}}
         camera: {{impl: scene}}
         splat: {{impl: builtin, n: 2000}}
+        landmarks: {{impl: none}}
         place: {place}
     """))
     return subprocess.run([sys.executable, "-m", "cli", "run", str(cfg), "--until", "pose", "-q",

@@ -144,6 +144,7 @@ def test_edits_rerun_exactly_the_stages_keyed_on_them(tmp_path):
         splat: {{impl: builtin, n: 200}}
         place: {{impl: manual, center: [80, 60], elbow: [20, 60], hand: [140, 60], depth: 0.25,
                  min_distance: 3, band_hand: 0.03}}
+        pose: {{impl: pnp}}
     """))
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(proj), os.environ.get("PYTHONPATH", "")]))
 

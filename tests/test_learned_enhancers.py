@@ -19,7 +19,9 @@ import executor
 pytest.importorskip("diffusers", reason="the diffusion extra is not installed")
 
 ROOT = Path(__file__).resolve().parents[1]
-DEMO = ["scene.frames=8", "splat.n=2000"]
+# so short a demo moves too far between frames for the anchors to be tracked: the pose
+# stage would (rightly) hide the bracelet; these tests are about the enhancers, so hold it
+DEMO = ["scene.frames=8", "splat.n=2000", "pose.on_lost=hold"]
 
 
 def _sweep(tmp_path, shards):
@@ -209,7 +211,7 @@ def test_flow_run_with_a_diffusion_enhancer_in_a_fresh_process(tmp_path):
     autoencoders": diffusers' lazy imports are not thread safe), and whose relight shading is
     the network's, not the physical relight's."""
     ck = _tiny_checkpoints(tmp_path)["f_br"]
-    base = ["chunk=2", "scene.frames=4", "splat.n=2000"]
+    base = ["chunk=2", "scene.frames=4", "splat.n=2000", "pose.on_lost=hold"]
     learned = base + ["relight.impl=diffusion", f"relight.checkpoint={ck}"]
     store = tmp_path / "st"
     r = subprocess.run([sys.executable, "-m", "cli", "run", "--until", "relight", "--workers",

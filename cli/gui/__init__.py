@@ -235,9 +235,17 @@ class Session:
         P = self.pose_of(pl)
         posed_by = "placement"
         tr = self._tracked_for(pl)
+        op = 1.0
         if t != pl.frame and tr is not None:
             P, posed_by = tr["poses"][t], "tracking"
+            op = float(tr["shown"][t]) if "shown" in tr else 1.0
         frame = np.array(self.frames[t])
+        if op <= 0:                        # the pose stage hides the bracelet on this frame
+            info = {"posed_by": "hidden (too little support)", "box": None, "ms": 0.0}
+            if tr is not None:
+                info["tracks"] = tr["tracks"][t].tolist()
+                info["visible"] = tr["visible"][t].astype(bool).tolist()
+            return frame, info
         r_px, z_range = _place.forearm_proxy(self.place_cfg or _Common(),
                                              _place.inner_radius(self.gauss.means, pl.scale))
         fr = render(self.gauss, viewmat=P, K=self.K, width=self.W, height=self.H, scale=pl.scale)
@@ -246,7 +254,7 @@ class Session:
             c = (slice(y0, y1), slice(x0, x1))
             full = fr.full(self.H, self.W)
             D = cylinder_depth(self.K, P, r_px, z_range, self.H, self.W, far=np.inf)
-            m = full["alpha"][c] * ~(full["depth"][c] > D[c] + 1e-4)   # behind the forearm
+            m = full["alpha"][c] * ~(full["depth"][c] > D[c] + 1e-4) * op   # behind the forearm
             blend_u8(frame[None, y0:y1, x0:x1], m[None], np.clip(full["color"][c], 0, 1)[None])
         info = {"posed_by": posed_by, "box": list(fr.box) if fr.box else None,
                 "ms": round(1000 * (time.perf_counter() - t0), 1)}
@@ -344,13 +352,21 @@ class Session:
               "poses": np.asarray(g["poses"][:], np.float64),
               "tracks": np.asarray(g["tracks"][:], np.float32),
               "visible": np.asarray(g["visible"][:]).astype(bool)}
+        if "shown" in g:
+            tr["shown"] = np.asarray(g["shown"][:], np.float64)
         flag = np.asarray(g["flag"][:])
         with self.lock:
             self.tracked = tr
             self.placement = pl
+        shown = np.asarray(g["shown"][:], np.float64) if "shown" in g else np.ones(self.T)
+        from stages.geometry._safe import summary
+
         return {"frames": self.T, "flagged": int((flag != 0).sum()),
                 "median_reproj_px": g.attrs.get("median_reproj_px"),
-                "seconds": round(time.perf_counter() - t0, 2)}
+                "seconds": round(time.perf_counter() - t0, 2),
+                "shown": [round(float(v), 3) for v in shown],
+                "hidden": list(g.attrs.get("hidden") or []),
+                "hidden_summary": summary(list(g.attrs.get("hidden") or []))}
 
     # -- save -------------------------------------------------------------------------------
     def save(self, pl: Placement) -> dict:

@@ -9,6 +9,10 @@ decode:
   impl: file
   path: ../shared/data/videos/cotracker_pillow.mp4
 
+landmarks:
+  seed: [310, 198]     # which arm: a click near the annotated wrist (both arms are in view)
+  seed_frame: 0
+
 metrics:
   annotations: tests/data/annotations/cotracker_pillow.json
   output: out/clips/cotracker_pillow_metrics.json

@@ -9,6 +9,10 @@ decode:
   impl: file
   path: ../shared/data/videos/cotracker_teddy.mp4
 
+landmarks:
+  seed: [150, 322]     # which arm: a click near the annotated wrist (both arms are in view)
+  seed_frame: 50
+
 metrics:
   annotations: tests/data/annotations/cotracker_teddy.json
   output: out/clips/cotracker_teddy_metrics.json

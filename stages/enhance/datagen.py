@@ -51,7 +51,8 @@ def _crop_box(M, expand, H, W):
     """(y0, x0, side) of a square around the mask's box, inside the frame."""
     import numpy as np
 
-    ys, xs = np.nonzero(M > 0.5)
+    # a bracelet the pose stage fades out has M < 0.5 everywhere: its own support then
+    ys, xs = np.nonzero(M > 0.5) if (M > 0.5).any() else np.nonzero(M > 0)
     cy, cx = (ys.min() + ys.max()) / 2, (xs.min() + xs.max()) / 2
     side = int(min(max(np.ptp(ys) + 1, np.ptp(xs) + 1) * expand, H, W))
     y0 = int(np.clip(round(cy - side / 2), 0, H - side))

@@ -261,6 +261,38 @@ def forearm_width(mask, wrist, axis, back: float, *,
     return med, float(len(out) / 3.0 * max(0.0, 1.0 - 2.0 * spread))
 
 
+def forearm_centre_offset(mask, wrist, axis, back: float, *,
+                          max_width: float | None = None) -> float:
+    """How far the forearm's centre line lies from `wrist`, across `axis` (px along the normal
+    n = (-axis_y, axis_x); NaN if no station measured): at back * (0.8, 1.0, 1.2) along the
+    axis the perpendicular is walked both ways to the mask's edge (as `forearm_width`), and the
+    median midpoint offset is returned. MediaPipe's wrist landmark 0 sits on the palm side of
+    the wrist, which in a side view is an edge of the arm, not its middle."""
+    m = np.asarray(mask)
+    w = np.asarray(wrist, dtype=np.float64).reshape(2)
+    u = np.asarray(axis, dtype=np.float64).reshape(2)
+    if not (np.all(np.isfinite(w)) and np.all(np.isfinite(u)) and np.isfinite(back)
+            and back > 0.5):
+        return float("nan")
+    u = u / np.linalg.norm(u)
+    n = np.array([-u[1], u[0]])
+    lim = 4.0 * back if max_width is None else float(max_width)
+    t = np.arange(0.0, lim + 0.5, 0.5)
+    mids = []
+    for f in (0.8, 1.0, 1.2):
+        c = w + f * back * u
+        sides = []
+        for sgn in (1.0, -1.0):
+            val, inside = _lookup(m, c + sgn * t[:, None] * n)
+            off = np.flatnonzero(~val)
+            if len(off) == 0 or off[0] == 0 or not inside[off[0]]:
+                break
+            sides.append(t[off[0]] - 0.25)
+        if len(sides) == 2:
+            mids.append(0.5 * (sides[0] - sides[1]))
+    return float(np.median(mids)) if mids else float("nan")
+
+
 def _elbow_plausible(elbow, wrist, palm, hand_dir, mask) -> bool:
     """Whether a (confident) pose elbow can give the axis: far enough up the arm, on the far
     side of the wrist from the hand (a wrist bends < 90 degrees), the forearm on the mask."""
@@ -637,6 +669,13 @@ def _follow(pose_xy, pose_vis, hands_out, mask, size, side, f0, p0) -> dict:
                         wc *= float(np.clip(min(ratio / 0.6, 1.6 / ratio), 0.0, 1.0))
                     if np.isfinite(wpx):
                         o["width_px"][i], o["width_conf"][i] = wpx, wc
+                        # the crease's centre: the wrist moved across onto the forearm's
+                        # centre line (landmark 0 lies on the palm side)
+                        off = forearm_centre_offset(mask[i], wrist, axis, back,
+                                                    max_width=MAX_WIDTH * palm)
+                        if wc >= 0.5 and np.isfinite(off) and abs(off) < 0.5 * wpx:
+                            nrm = np.array([-axis[1], axis[0]])
+                            o["wrist"][i] = np.asarray(wrist, np.float64) + off * nrm
                         if wc >= 0.5:
                             state["width"] = (wpx if not state["width"]
                                               else 0.7 * state["width"] + 0.3 * wpx)

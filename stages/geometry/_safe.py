@@ -162,6 +162,44 @@ def calibrate(K, poses, ok, lm: dict) -> dict | None:
             "width_px": wmed, "frames": int(use.sum())}
 
 
+def landmark_init(K, init, flag, lm: dict, cal: dict) -> np.ndarray:
+    """Start poses for the frames PnP could not solve (flag != 0) where the landmarks see the
+    wrist and forearm: the centre `wrist_z` up the observed axis from the crease, at the depth
+    the observed width gives (else the start pose's), the axis in the image's direction at
+    the start pose's pitch, the roll kept from the start pose (minimal rotation of its axis)."""
+    from stages.common.camera import pixel_rays
+
+    out = np.array(init, np.float64)
+    fx = K[0, 0]
+    seen = (lm["wrist_conf"] > SEEN) & (lm["axis_conf"] > SEEN) & np.isfinite(
+        lm["wrist"]).all(1) & np.isfinite(lm["axis"]).all(1)
+    for t in np.flatnonzero((np.asarray(flag) != 0) & seen):
+        P = out[t]
+        z = P[2, 3]
+        w = lm["width_px"][t]
+        if cal.get("radius") and np.isfinite(w) and lm["width_conf"][t] > SEEN and w > 1:
+            z = 2.0 * fx * cal["radius"] / w
+        a = lm["axis"][t] / np.linalg.norm(lm["axis"][t])        # toward the elbow
+        c_px = lm["wrist"][t] + a * (cal["wrist_z"] * fx / z)
+        C = z * pixel_rays(K, c_px)
+        d_old = P[:3, 2]
+        d = np.array([-a[0], -a[1], 0.0])
+        pitch = float(np.clip(d_old[2], -0.9, 0.9))              # keep the old out-of-plane part
+        d = d * np.sqrt(1.0 - pitch * pitch) + np.array([0.0, 0.0, pitch])
+        d /= np.linalg.norm(d)
+        v = np.cross(d_old, d)
+        sn, cs = np.linalg.norm(v), float(np.dot(d_old, d))
+        if sn > 1e-9:
+            k = v / sn
+            Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+            Rm = np.eye(3) + sn * Kx + (1 - cs) * Kx @ Kx
+        else:
+            Rm = np.eye(3)                       # (opposite axes: left to the solver)
+        out[t, :3, :3] = Rm @ P[:3, :3]
+        out[t, :3, 3] = C
+    return out
+
+
 def joint_pose(cfg, p: dict, place, camera, landmarks, log):
     """The whole-clip estimate and its per-frame support: (poses f64[T,4,4], confidence f64[T],
     reasons list, attrs)."""
@@ -201,6 +239,9 @@ def joint_pose(cfg, p: dict, place, camera, landmarks, log):
         if cal["palm_normal_obj"] is not None:
             kw.update(palm_normal=lm["palm_normal"], palm_conf=lm["hand_score"],
                       palm_normal_obj=cal["palm_normal_obj"], sigma_roll_deg=cfg.sigma_roll_deg)
+    if lm is not None:
+        init = landmark_init(K, init, flag, lm, cal)
+
     def solve(init):
         vis = p["visible"] & np.isfinite(p["tracks"]).all(2)
         return estimate_poses(K, init, ref_frame=f0, ref_pose=P1, anchors_obj=p["X"],
@@ -212,7 +253,8 @@ def joint_pose(cfg, p: dict, place, camera, landmarks, log):
     added = 0
     if getattr(cfg, "redetect", False):
         conf1, _ = _score(cfg, out, lm, cal, K, W, H, None)
-        added = _add_anchors(cfg, p, out, conf1, place, camera, landmarks, K)
+        added = _add_anchors(cfg, p, out, conf1, place, camera, landmarks, K,
+                             None if cal is None else cal["width_px"])
         if added:
             log(f"{added} anchors found again where the tracked set thinned")
             out = solve(out["poses"])
@@ -269,7 +311,7 @@ def _score(cfg, out, lm, cal, K, W, H, landmarks):
     return conf, why
 
 
-def _add_anchors(cfg, p, out, conf, place, camera, landmarks, K) -> int:
+def _add_anchors(cfg, p, out, conf, place, camera, landmarks, K, width_px=None) -> int:
     """Re-detect anchors where the set thins (stages/geometry/_redetect.py) and append them to
     p's tracks, visible, X and inlier mask; returns how many."""
     from stages.common.frames import FrameCache
@@ -289,7 +331,10 @@ def _add_anchors(cfg, p, out, conf, place, camera, landmarks, K) -> int:
                           proxy=(float(px["radius"]), tuple(px["z_range"])),
                           hz=float(a["half_width"]), band=band,
                           arm_mask=None if landmarks is None else landmarks["mask"],
-                          span=cfg.redetect_span)
+                          span=cfg.redetect_span, klt={"guide": "dis", "highpass": 3.0},
+                          # a new anchor must follow the first estimate within a fifth of a
+                          # wrist width (at least 4 px): that estimate rests on the landmarks
+                          verify_px=max(4.0, 0.2 * width_px) if width_px else 4.0)
     if len(X) == 0:
         return 0
     p["tracks"] = np.concatenate([p["tracks"], tr], 1)

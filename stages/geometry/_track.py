@@ -176,7 +176,7 @@ def detect_anchors(gray, mask=None, *, max_points: int = 150, quality: float = 0
 # ----------------------------------------------------------------------------- KLT
 def klt_track(frames, start: int, points, *, win: int = 21, levels: int = 3,
               fb_thresh: float = 1.0, min_eig: float = 1e-4, min_ncc: float | None = 0.8,
-              highpass: float | None = None,
+              highpass: float | None = None, guide: str | None = None,
               progress: Callable[[int], Any] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Pyramidal Lucas-Kanade tracking frame to frame, forward and backward from ``start``.
 
@@ -189,7 +189,10 @@ def klt_track(frames, start: int, points, *, win: int = 21, levels: int = 3,
     at the new position (None: off). The forward-backward check alone passes some points that
     jump into unrelated texture (LK converges to the same wrong minimum both ways); NCC of
     unrelated texture is ~0, of a correct match ~1. highpass: track on
-    ``shading_invariant(gray, highpass)`` (sigma in px; None/0: raw grey).
+    ``shading_invariant(gray, highpass)`` (sigma in px; None/0: raw grey). guide: "dis" starts
+    LK (both ways) from OpenCV's DIS dense optical flow sampled at each point (its fast preset,
+    on the raw grey frames), which follows motions larger than the pyramid reaches; None: LK
+    starts at the old position.
 
     Each step t -> t+1 (and t -> t-1) tracks the alive points, tracks the result back, and drops a
     point whose round trip misses by more than ``fb_thresh`` px, whose LK status is 0 in either
@@ -228,26 +231,58 @@ def klt_track(frames, start: int, points, *, win: int = 21, levels: int = 3,
     winsz = (int(win), int(win))
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, LK_ITERS, LK_EPS)
 
-    def lk(a, b, pa):
-        pb, st, _ = cv2.calcOpticalFlowPyrLK(
-            a, b, np.ascontiguousarray(pa, np.float32).reshape(-1, 1, 2), None, winSize=winsz,
-            maxLevel=int(levels) - 1, criteria=crit, minEigThreshold=float(min_eig))
+    if guide not in (None, "dis"):
+        raise TrackError(f"klt_track: guide must be None or 'dis', got {guide!r}")
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST) if guide else None
+
+    def lk(a, b, pa, pb0=None):
+        pa = np.ascontiguousarray(pa, np.float32).reshape(-1, 1, 2)
+        if pb0 is None:
+            pb, st, _ = cv2.calcOpticalFlowPyrLK(
+                a, b, pa, None, winSize=winsz, maxLevel=int(levels) - 1, criteria=crit,
+                minEigThreshold=float(min_eig))
+        else:
+            pb, st, _ = cv2.calcOpticalFlowPyrLK(
+                a, b, pa, np.ascontiguousarray(pb0, np.float32).reshape(-1, 1, 2).copy(),
+                winSize=winsz, maxLevel=int(levels) - 1, criteria=crit,
+                minEigThreshold=float(min_eig), flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         return pb.reshape(-1, 2), st.reshape(-1).astype(bool)
+
+    def guess(raw_a, raw_b, pa):
+        """pa moved by the DIS flow raw_a -> raw_b (bilinear at the points)."""
+        flow = dis.calc(raw_a, raw_b, None)
+        fx = cv2.remap(flow[..., 0], pa[:, 0:1].astype(np.float32),
+                       pa[:, 1:2].astype(np.float32), cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_REPLICATE).reshape(-1)
+        fy = cv2.remap(flow[..., 1], pa[:, 0:1].astype(np.float32),
+                       pa[:, 1:2].astype(np.float32), cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_REPLICATE).reshape(-1)
+        return pa + np.stack([fx, fy], 1)
 
     if progress is not None:
         progress(1)                                         # the start frame
+    raw0 = _frame_gray(frames, start, None) if guide else None
     for step in (1, -1):
-        prev = g0
+        prev, prev_raw = g0, raw0
         alive = ok0.copy()
         cur = pts0.copy()
         t = start + step
         while 0 <= t < n:
-            cur_g = _frame_gray(frames, t, (h, w), highpass)
+            cur_raw = _frame_gray(frames, t, (h, w)) if guide else None
+            cur_g = (shading_invariant(cur_raw, highpass) if highpass else cur_raw) if guide \
+                else _frame_gray(frames, t, (h, w), highpass)
             idx = np.flatnonzero(alive)
             if len(idx):
                 pa = np.ascontiguousarray(cur[idx], np.float32)
-                pb, st1 = lk(prev, cur_g, pa)
-                pr, st2 = lk(cur_g, prev, pb)   # back from pb, unbiased
+                if guide:
+                    g = guess(prev_raw, cur_raw, pa)
+                    pb, st1 = lk(prev, cur_g, pa, g)
+                    # back, started by the same flow reversed (not at pa: that would pass
+                    # the round-trip check by construction)
+                    pr, st2 = lk(cur_g, prev, pb, pb - (g - pa))
+                else:
+                    pb, st1 = lk(prev, cur_g, pa)
+                    pr, st2 = lk(cur_g, prev, pb)   # back from pb, unbiased
                 with np.errstate(invalid="ignore"):
                     good = (st1 & st2 & _inside(pb, h, w)
                             & (np.linalg.norm(pr - pa, axis=1) <= fb_thresh))
@@ -260,7 +295,7 @@ def klt_track(frames, start: int, points, *, win: int = 21, levels: int = 3,
                 cur[keep] = pb[good]
                 tracks[t, keep] = pb[good]
                 visible[t, keep] = True
-            prev = cur_g
+            prev, prev_raw = cur_g, cur_raw
             t += step
             if progress is not None:
                 progress(1)

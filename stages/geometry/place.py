@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from dag import StageConfig, stage
 
@@ -77,6 +77,18 @@ class ScenePlaceCfg(_Common):
 
 
 class AutoCfg(_Common):
+    @model_validator(mode="before")
+    @classmethod
+    def _manual_keys(cls, v):
+        if isinstance(v, dict):
+            given = [k for k in ("center", "elbow", "hand", "depth", "width_px", "pitch_deg")
+                     if k in v]
+            if given:
+                raise ValueError(f"{', '.join(given)}: keys of a placement by hand; add "
+                                 f"`impl: manual` to the place section (the default, `auto`, "
+                                 f"places the bracelet from the landmark stage)")
+        return v
+
     frame: int | None = Field(None, ge=0, description="placement frame (default: where the "
                                                        "wrist and forearm are seen best)")
     offset_widths: float = Field(0.5, ge=-0.5, le=4, description="bracelet centre, wrist "
@@ -115,7 +127,7 @@ def _frame_of(cfg, camera):
     return camera["frames"][cfg.frame]
 
 
-def _finish(cfg, P1, camera, splat, depth) -> dict:
+def _finish(cfg, P1, camera, splat, depth, min_ok: int | None = None) -> dict:
     """Anchors, their lift, and the outputs shared by both implementations."""
     import numpy as np
 
@@ -162,7 +174,7 @@ def _finish(cfg, P1, camera, splat, depth) -> dict:
         z = sample_depth(D, pts)
     X = lift(pts, z, K, P1)
     good = np.all(np.isfinite(X), axis=1)
-    if good.sum() < cfg.min_anchors:
+    if good.sum() < (cfg.min_anchors if min_ok is None else min_ok):
         src = "given" if cfg.anchors is not None else "found on the skin around the bracelet"
         raise ValueError(f"place: only {int(good.sum())} usable anchors {src} (need "
                          f"{cfg.min_anchors}); check the placement, widen band_elbow/band_hand "
@@ -177,7 +189,7 @@ def _finish(cfg, P1, camera, splat, depth) -> dict:
                       "dropped_anchors": int((~good).sum())}}
 
 
-def _manual(cfg: ManualCfg, camera, splat, depth) -> dict:
+def _manual(cfg: ManualCfg, camera, splat, depth, min_ok: int | None = None) -> dict:
     import numpy as np
 
     from stages.geometry import _place
@@ -202,7 +214,7 @@ def _manual(cfg: ManualCfg, camera, splat, depth) -> dict:
                                         roll_deg=cfg.roll_deg, pitch_deg=cfg.pitch_deg)
     except _place.PlaceError as e:
         raise ValueError(str(e)) from None
-    return _finish(cfg, P1, camera, splat, depth)
+    return _finish(cfg, P1, camera, splat, depth, min_ok)
 
 
 @stage("place", impl="manual", config=ManualCfg, outputs=PLACE, inputs=_inputs_manual,
@@ -325,13 +337,16 @@ def place_auto(camera, splat, landmarks, depth=None, *, cfg: AutoCfg, log) -> di
     base["frame"] = f
     tries = [(cfg.quality, cfg.min_distance, cfg.band_elbow),
              (cfg.quality / 3, max(3, cfg.min_distance - 2), cfg.band_elbow * 1.5),
-             (cfg.quality / 10, 3, cfg.band_elbow * 2)]
+             (cfg.quality / 10, 3, cfg.band_elbow * 2),
+             (cfg.quality / 30, 2, cfg.band_elbow * 3)]
     best, err = None, None
-    for q, md, be in tries:
+    for i, (q, md, be) in enumerate(tries):
         man = ManualCfg(**{**base, **pl, "quality": q, "min_distance": md, "band_elbow": be,
                            "roll_deg": cfg.roll_deg})
         try:
-            out = _manual(man, camera, splat, depth)
+            # the last try takes any anchor at all: the pose stage's landmark terms carry the
+            # frames the anchors cannot
+            out = _manual(man, camera, splat, depth, min_ok=1 if i == len(tries) - 1 else None)
         except ValueError as e:
             err = e
             continue
@@ -342,6 +357,9 @@ def place_auto(camera, splat, landmarks, depth=None, *, cfg: AutoCfg, log) -> di
     if best is None:
         raise err
     out, used = best
+    if len(out["anchors"]) < cfg.min_anchors:
+        log(f"only {len(out['anchors'])} anchors on the skin around the bracelet: the pose "
+            f"rests on the landmarks")
     if used != tries[0]:
         log(f"anchor detection loosened to quality {used[0]:.4g}, min_distance {used[1]}, "
             f"band_elbow {used[2]:.3g} m: {len(out['anchors'])} anchors")

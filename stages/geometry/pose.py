@@ -60,15 +60,36 @@ class PnpCfg(_Safe):
     bundle_sigma: float = Field(0.003, gt=0, description="prior std-dev of the lifted depths, m")
 
 
-def _pnp(cfg: PnpCfg, track, place, camera, log, progress) -> dict:
+def _held(X, tracks, visible, P1, f0) -> dict:
+    """solve_poses's result when no frame can be solved: P1 held everywhere (flag 2)."""
+    import numpy as np
+
+    T, P = visible.shape
+    flag = np.full(T, 2, np.uint8)
+    flag[f0] = 0
+    return {"tracks": tracks, "visible": visible, "X": X,
+            "res": {"poses": np.tile(P1, (T, 1, 1)), "inliers": np.zeros(T, np.int32),
+                    "inlier_mask": np.zeros((T, P), bool), "flag": flag,
+                    "reproj_px": np.full(T, np.nan, np.float32)}}
+
+
+def _pnp(cfg: PnpCfg, track, place, camera, log, progress, lenient: bool = False) -> dict:
     """Per-frame PnP on the (refined) anchor tracks, with the anchors' depths bundle-adjusted:
-    {"tracks", "visible", "X", "res"} (res: solve_poses's dict)."""
+    {"tracks", "visible", "X", "res"} (res: solve_poses's dict). lenient: with fewer usable
+    anchors at the placement frame than PnP needs, P1 is held everywhere (flag 2) instead of
+    an error (the joint estimate's landmark terms then carry the clip)."""
     import numpy as np
 
     from stages.geometry._pose import PoseError, solve_poses
 
     K = np.asarray(camera["K"][:], dtype=np.float64)
     X, P1, f0 = place["anchors_obj"][:], place["pose"][:], int(place.attrs["frame"])
+    if lenient:
+        tr, vis = track["tracks"][:], track["visible"][:].astype(bool)
+        if int(vis[f0].sum()) < cfg.min_inliers:
+            log(f"{int(vis[f0].sum())} anchors at the placement frame: too few for PnP, the "
+                f"pose rests on the landmarks")
+            return _held(X, tr, vis, P1, f0)
 
     def solve(tracks, visible, X):
         try:
@@ -148,7 +169,7 @@ class JointCfg(PnpCfg):
     sigma_width: float = Field(0.08, gt=0, description="arm-width noise (log ratio)")
     sigma_roll_deg: float = Field(20.0, gt=0, description="hand-plane roll noise, degrees")
     sigma_acc_m: float = Field(0.001, gt=0, description="constant-velocity prior, m/frame^2")
-    sigma_acc_deg: float = Field(1.0, gt=0, description="constant-velocity prior, "
+    sigma_acc_deg: float = Field(0.3, gt=0, description="constant-velocity prior, "
                                                         "degrees/frame^2")
     max_center_widths: float = Field(1.0, gt=0, description="a frame whose wrist-centre "
                                      "disagrees with the landmarks by more wrist widths is "
@@ -157,8 +178,8 @@ class JointCfg(PnpCfg):
     redetect: bool = Field(True, description="find anchors again where the tracked set thins "
                                              "and solve once more with them")
     redetect_below: int = Field(12, ge=0, description="... fewer supporting anchors than this")
-    redetect_every: int = Field(8, ge=1, description="frames between re-detections")
-    redetect_span: int = Field(16, ge=1, description="frames a new anchor is tracked each way")
+    redetect_every: int = Field(10, ge=1, description="frames between re-detections")
+    redetect_span: int = Field(12, ge=1, description="frames a new anchor is tracked each way")
 
 
 def _inputs_joint(c) -> dict:
@@ -172,7 +193,7 @@ def pose_joint(track, place, camera, landmarks=None, *, cfg: JointCfg, log, prog
     """Whole-clip robust least squares on SE(3): anchors, landmarks, constant velocity."""
     from stages.geometry._safe import joint_pose
 
-    p = _pnp(cfg, track, place, camera, log, progress)
+    p = _pnp(cfg, track, place, camera, log, progress, lenient=True)
     poses, conf, why, attrs = joint_pose(cfg, p, place, camera, landmarks, log)
     from stages.geometry._safe import shown_weights
 

@@ -7,6 +7,8 @@ that is lost stays lost (visible = 0, NaN coordinates), it is never silently re-
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import Field
 
 from dag import StageConfig, stage
@@ -22,6 +24,8 @@ class KltCfg(StageConfig):
     min_ncc: float | None = Field(0.8, ge=-1, le=1, description="patch correlation check")
     highpass: float | None = Field(3.0, ge=0, description="track on the shading-free texture "
                                                           "(high-pass sigma, px; 0 = raw grey)")
+    guide: Literal["dis", "none"] = Field("dis", description="start LK from DIS dense flow "
+                                          "(large, fast motion) or at the old position")
     work_side: int | None = Field(640, ge=64, description="track on frames downscaled to this "
                                   "long side when larger (window sizes are in its pixels)")
 
@@ -53,6 +57,7 @@ def track_klt(camera, place, *, cfg: KltCfg, progress) -> dict:
     tracks, vis = klt_track(seq, int(place.attrs["frame"]), pts, win=cfg.win | 1,
                             levels=cfg.levels, fb_thresh=cfg.fb_thresh, min_ncc=cfg.min_ncc,
                             highpass=cfg.highpass or None,
+                            guide=None if cfg.guide == "none" else cfg.guide,
                             progress=progress(frames.shape[0], "klt"))
     if small is not None:
         tracks = small.to_full(tracks)
