@@ -20,6 +20,7 @@ import numpy as np
 LOST = "tracking lost"
 OUT = "wrist out of view"
 OFF = "drawn off the arm"
+COVERED = "wrist covered (no skin where the bracelet would sit)"
 DISAGREE = "pose disagrees with the landmarks"
 SEEN = 0.3          # a landmark confidence above this counts as an observation
 
@@ -209,7 +210,6 @@ def joint_pose(cfg, p: dict, place, camera, landmarks, log):
     _, H, W, _ = camera["frames"].shape
     res = p["res"]
     init, flag = res["poses"], res["flag"]
-    T = len(init)
     f0 = int(place.attrs["frame"])
     P1 = np.asarray(place["pose"][:], np.float64)
     lm = None
@@ -259,7 +259,9 @@ def joint_pose(cfg, p: dict, place, camera, landmarks, log):
             log(f"{added} anchors found again where the tracked set thinned")
             out = solve(out["poses"])
     poses = out["poses"]
-    conf, why = _score(cfg, out, lm, cal, K, W, H, landmarks)
+    from stages.common.frames import FrameCache
+
+    conf, why = _score(cfg, out, lm, cal, K, W, H, landmarks, FrameCache(camera["frames"]))
     off = np.array([w == OFF for w in why])
     attrs = {"landmarks_used": lm is not None, "off_arm": int(off.sum()),
              "redetected_anchors": added,
@@ -270,7 +272,7 @@ def joint_pose(cfg, p: dict, place, camera, landmarks, log):
     return poses, conf, why, attrs
 
 
-def _score(cfg, out, lm, cal, K, W, H, landmarks):
+def _score(cfg, out, lm, cal, K, W, H, landmarks, frames=None):
     """(confidence f64[T], reasons) of a joint estimate; landmarks (for the arm mask) None:
     the off-arm check is skipped."""
     poses = out["poses"]
@@ -305,6 +307,12 @@ def _score(cfg, out, lm, cal, K, W, H, landmarks):
         off = off_arm(landmarks["mask"], pc, inside, cal["width_px"] * 0.5)
         for t in np.flatnonzero(off):
             conf[t], why[t] = 0.0, OFF
+    if landmarks is not None and lm is not None and frames is not None and cfg.min_skin > 0:
+        model = skin_model(frames, landmarks["hand"], lm["hand_score"])
+        wpx = np.where(np.isfinite(lm["width_px"]), lm["width_px"], cal["width_px"])
+        sk = skin_fraction(frames, model, pc, ax, wpx, conf >= cfg.min_confidence)
+        for t in np.flatnonzero(sk < cfg.min_skin):
+            conf[t], why[t] = 0.0, COVERED
     for t in range(T):
         if conf[t] < cfg.min_confidence and why[t] is None:
             why[t] = OUT if lm is not None and lm["conf"][t] <= SEEN and c_a[t] == 0 else LOST
@@ -343,6 +351,72 @@ def _add_anchors(cfg, p, out, conf, place, camera, landmarks, K, width_px=None) 
     res = p["res"]
     res["inlier_mask"] = np.concatenate([res["inlier_mask"], vis], 1)
     return int(len(X))
+
+
+def skin_model(frames, hands, hand_score, max_frames: int = 40):
+    """(mean f64[2], inverse covariance f64[2,2]) of the skin's (Cr, Cb) in the palm polygons
+    (hand landmarks 0, 1, 5, 9, 13, 17) of up to max_frames frames with a confident hand, or
+    None when no hand is seen."""
+    import cv2
+
+    idx = np.flatnonzero(np.asarray(hand_score) > 0.5)
+    if len(idx) == 0:
+        return None
+    idx = idx[np.linspace(0, len(idx) - 1, min(max_frames, len(idx))).astype(int)]
+    samples = []
+    for t in idx:
+        L = np.asarray(hands[t], np.float64)
+        poly = L[[0, 1, 5, 9, 13, 17]]
+        if not np.isfinite(poly).all():
+            continue
+        img = np.asarray(frames[t])
+        m = np.zeros(img.shape[:2], np.uint8)
+        cv2.fillConvexPoly(m, np.round(poly).astype(np.int32), 1)
+        ycc = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2YCrCb)
+        px = ycc[m > 0][:, 1:].astype(np.float64)
+        if len(px) > 2000:
+            px = px[:: len(px) // 2000]
+        samples.append(px)
+    if not samples:
+        return None
+    x = np.concatenate(samples)
+    mu = x.mean(0)
+    cov = np.cov(x.T) + np.eye(2) * 4.0          # at least 2 code values of spread
+    return mu, np.linalg.inv(cov)
+
+
+def skin_fraction(frames, model, pc, ax, width_px, shown) -> np.ndarray:
+    """f64[T]: the share of skin-coloured samples (Mahalanobis distance < 3 to `model`) on a
+    7x7 grid over where the bracelet sits (0.6 widths along the axis by 0.7 across, around
+    the projected centre pc f[T,2], axis ax f[T,2]); NaN where not judged (hidden frames, no
+    model, or the grid is off the image)."""
+    import cv2
+
+    T = len(pc)
+    out = np.full(T, np.nan)
+    if model is None:
+        return out
+    mu, icov = model
+    g = np.linspace(-0.5, 0.5, 7)
+    for t in np.flatnonzero(np.asarray(shown)):
+        w = width_px[t] if np.isfinite(width_px[t]) else np.nan
+        if not (np.isfinite(pc[t]).all() and np.isfinite(ax[t]).all() and np.isfinite(w)):
+            continue
+        u = ax[t] / np.linalg.norm(ax[t])
+        n = np.array([-u[1], u[0]])
+        pts = (pc[t][None, None] + 0.6 * w * g[:, None, None] * u
+               + 0.7 * w * g[None, :, None] * n).reshape(-1, 2)
+        img = np.asarray(frames[t])
+        H, W = img.shape[:2]
+        ok = (pts[:, 0] >= 0) & (pts[:, 0] <= W - 1) & (pts[:, 1] >= 0) & (pts[:, 1] <= H - 1)
+        if ok.mean() < 0.5:
+            continue
+        q = np.round(pts[ok]).astype(int)
+        ycc = cv2.cvtColor(img[q[:, 1], q[:, 0]][None].astype(np.uint8),
+                           cv2.COLOR_RGB2YCrCb)[0, :, 1:].astype(np.float64)
+        d = ycc - mu
+        out[t] = float(np.mean(np.einsum("ni,ij,nj->n", d, icov, d) < 9.0))
+    return out
 
 
 def off_arm(mask, pc, inside, tol_px: float) -> np.ndarray:

@@ -5,8 +5,9 @@ the wrist and forearm best, puts the centre a configurable distance up the forea
 wrist crease (default one wrist width, where a bracelet is worn), aligns the axis with the
 forearm (not the hand), takes the width from the arm mask, and loosens the anchor detection
 until there are enough anchors. `manual` takes the placement a person gives (or the GUI
-writes): wrist centre, two points along the forearm, depth, roll, pitch, scale. `hand` derives that placement from
-MediaPipe's hand landmarks on the placement frame, then goes on as `manual`. `scene` takes the
+writes): wrist centre, two points along the forearm, depth, roll, pitch, scale. `hand`
+derives that placement from MediaPipe's hand landmarks on the placement frame, then goes on
+as `manual`. `scene` takes the
 demo scene's true pose. All then pick the anchors (good features on the skin in a band around
 the bracelet, or the config's own list) and lift them to 3-D in the bracelet frame (supplement
 Sec. A) with either the forearm proxy (a cylinder coaxial with the bracelet) or the depth stage.
