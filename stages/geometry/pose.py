@@ -56,6 +56,8 @@ class PnpCfg(_Safe):
     refine_iters: int = Field(2, ge=1, le=5)
     highpass: float = Field(2.0, gt=0, description="shading-invariant texture sigma, px")
     win: int = Field(15, ge=5, le=101, description="LK window of the refinement, px")
+    work_side: int | None = Field(640, ge=64, description="refine on frames downscaled to this "
+                                  "long side when larger (win and highpass are its pixels)")
     bundle: bool = Field(True, description="refine the anchors' depths jointly with the poses")
     bundle_sigma: float = Field(0.003, gt=0, description="prior std-dev of the lifted depths, m")
 
@@ -216,7 +218,20 @@ def _refined(cfg: PnpCfg, camera, place, K, X, P1, f0, guesses, progress):
     a = place["anchors"][:]
     Y = lift(a, cylinder_hits(K, P1, r, zr, a), K, P1)
     frames = camera["frames"]
-    return refine_tracks(FrameCache(frames), f0, K, P1, X, Y, r, zr, fallback=guesses,
-                         highpass=cfg.highpass, win=cfg.win | 1, iters=cfg.refine_iters,
-                         ransac_px=cfg.ransac_px, min_inliers=cfg.min_inliers,
-                         progress=progress(frames.shape[0], "refine"))
+    seq, Kw = FrameCache(frames), K
+    H, W = frames.shape[1:3]
+    small = None
+    if cfg.work_side is not None and max(H, W) > cfg.work_side:
+        # at the tracker's working resolution: window and high-pass sizes are its pixels
+        from stages.common.camera import scale_intrinsics
+        from stages.common.frames import Resized
+
+        small = Resized(seq, cfg.work_side / max(H, W))
+        seq, Kw = small, scale_intrinsics(K, (W, H), small.size)
+    tr, vis = refine_tracks(seq, f0, Kw, P1, X, Y, r, zr, fallback=guesses,
+                            highpass=cfg.highpass, win=cfg.win | 1, iters=cfg.refine_iters,
+                            ransac_px=cfg.ransac_px, min_inliers=cfg.min_inliers,
+                            progress=progress(frames.shape[0], "refine"))
+    if small is not None:
+        tr = small.to_full(tr)
+    return tr, vis
