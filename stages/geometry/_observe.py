@@ -218,26 +218,19 @@ def forearm_axis_from_mask(mask, wrist, radius: float, *, hand_dir=None,
     return u / np.linalg.norm(u), float(np.clip(conf, 0.0, 1.0))
 
 
-def forearm_width(mask, wrist, axis, back: float, *,
-                  max_width: float | None = None) -> tuple[float, float]:
-    """The forearm's apparent width across `axis`, `back` px proximal of the wrist.
-
-    mask: u8/bool[H,W]; wrist: (x, y) px; axis: unit (dx, dy) toward the elbow; back: px (about
-    one wrist width). At back * (0.8, 1.0, 1.2) along the axis the perpendicular is walked both
-    ways in 0.5 px steps to the first pixel off the mask (the edge is put half a step before it).
-    max_width: walks longer than this (merged with the body) count as failed (default 4 * back).
-
-    Returns (median width px, conf 0..1: the share of stations that measured, shrunk by their
-    spread); (NaN, 0.0) if none did. A walk that leaves the image fails.
-    """
+def _sections(mask, wrist, axis, back: float, max_width: float | None):
+    """The forearm's cross-sections near the wrist: at back * (0.8, 1.0, 1.2) along `axis`
+    (unit toward the elbow after normalising) the perpendicular n = (-axis_y, axis_x) is walked
+    both ways in 0.5 px steps to the first pixel off the mask (the edge put half a step before
+    it). Returns [(reach along +n, reach along -n) px] of the stations where both walks ended
+    on the mask's edge inside the image ([] for bad input); walks longer than max_width
+    (default 4 * back) fail."""
     m = np.asarray(mask)
-    if m.ndim != 2:
-        raise ValueError(f"forearm_width: expected a 2-D mask, got {list(m.shape)}")
     w = np.asarray(wrist, dtype=np.float64).reshape(2)
     u = np.asarray(axis, dtype=np.float64).reshape(2)
     if not (np.all(np.isfinite(w)) and np.all(np.isfinite(u)) and np.isfinite(back)
             and back > 0.5):
-        return float("nan"), 0.0
+        return []
     u = u / np.linalg.norm(u)
     n = np.array([-u[1], u[0]])
     lim = 4.0 * back if max_width is None else float(max_width)
@@ -253,44 +246,40 @@ def forearm_width(mask, wrist, axis, back: float, *,
                 break
             sides.append(t[off[0]] - 0.25)
         if len(sides) == 2:
-            out.append(sides[0] + sides[1])
-    if not out:
+            out.append((sides[0], sides[1]))
+    return out
+
+
+def _width_of(sections) -> tuple[float, float]:
+    """(median width px, conf) of `_sections`' stations; (NaN, 0.0) if none measured."""
+    if not sections:
         return float("nan"), 0.0
-    med = float(np.median(out))
-    spread = float(np.max(np.abs(np.array(out) - med))) / max(med, 1.0)
-    return med, float(len(out) / 3.0 * max(0.0, 1.0 - 2.0 * spread))
+    widths = np.array([a + b for a, b in sections])
+    med = float(np.median(widths))
+    spread = float(np.max(np.abs(widths - med))) / max(med, 1.0)
+    return med, float(len(widths) / 3.0 * max(0.0, 1.0 - 2.0 * spread))
 
 
-def forearm_centre_offset(mask, wrist, axis, back: float, *,
-                          max_width: float | None = None) -> float:
-    """How far the forearm's centre line lies from `wrist`, across `axis` (px along the normal
-    n = (-axis_y, axis_x); NaN if no station measured): at back * (0.8, 1.0, 1.2) along the
-    axis the perpendicular is walked both ways to the mask's edge (as `forearm_width`), and the
-    median midpoint offset is returned. MediaPipe's wrist landmark 0 sits on the palm side of
-    the wrist, which in a side view is an edge of the arm, not its middle."""
-    m = np.asarray(mask)
-    w = np.asarray(wrist, dtype=np.float64).reshape(2)
-    u = np.asarray(axis, dtype=np.float64).reshape(2)
-    if not (np.all(np.isfinite(w)) and np.all(np.isfinite(u)) and np.isfinite(back)
-            and back > 0.5):
-        return float("nan")
-    u = u / np.linalg.norm(u)
-    n = np.array([-u[1], u[0]])
-    lim = 4.0 * back if max_width is None else float(max_width)
-    t = np.arange(0.0, lim + 0.5, 0.5)
-    mids = []
-    for f in (0.8, 1.0, 1.2):
-        c = w + f * back * u
-        sides = []
-        for sgn in (1.0, -1.0):
-            val, inside = _lookup(m, c + sgn * t[:, None] * n)
-            off = np.flatnonzero(~val)
-            if len(off) == 0 or off[0] == 0 or not inside[off[0]]:
-                break
-            sides.append(t[off[0]] - 0.25)
-        if len(sides) == 2:
-            mids.append(0.5 * (sides[0] - sides[1]))
-    return float(np.median(mids)) if mids else float("nan")
+def _offset_of(sections) -> float:
+    """Median midpoint offset px along +n of `_sections`' stations; NaN if none measured."""
+    return float(np.median([0.5 * (a - b) for a, b in sections])) if sections else float("nan")
+
+
+def forearm_width(mask, wrist, axis, back: float, *,
+                  max_width: float | None = None) -> tuple[float, float]:
+    """The forearm's apparent width across `axis`, `back` px proximal of the wrist.
+
+    mask: u8/bool[H,W]; wrist: (x, y) px; axis: unit (dx, dy) toward the elbow; back: px (about
+    one wrist width). At back * (0.8, 1.0, 1.2) along the axis the perpendicular is walked both
+    ways in 0.5 px steps to the first pixel off the mask (the edge is put half a step before it).
+    max_width: walks longer than this (merged with the body) count as failed (default 4 * back).
+
+    Returns (median width px, conf 0..1: the share of stations that measured, shrunk by their
+    spread); (NaN, 0.0) if none did. A walk that leaves the image fails.
+    """
+    if np.asarray(mask).ndim != 2:
+        raise ValueError(f"forearm_width: expected a 2-D mask, got {list(np.shape(mask))}")
+    return _width_of(_sections(mask, wrist, axis, back, max_width))
 
 
 def _elbow_plausible(elbow, wrist, palm, hand_dir, mask) -> bool:
@@ -659,8 +648,9 @@ def _follow(pose_xy, pose_vis, hands_out, mask, size, side, f0, p0) -> dict:
                 o["axis"][i], o["axis_conf"][i] = axis, aconf * min(1.0, wconf / 0.5)
                 if mask is not None:
                     back = state["width"] if state["width"] else WIDTH_GUESS * palm
-                    wpx, wc = forearm_width(mask[i], wrist, axis, back,
-                                            max_width=MAX_WIDTH * palm)
+                    # one walk across the forearm gives its width and its centre line
+                    sec = _sections(mask[i], wrist, axis, back, MAX_WIDTH * palm)
+                    wpx, wc = _width_of(sec)
                     if np.isfinite(wpx) and hand is not None:
                         # against _hand's palm-based guess: a walk into the body runs long
                         exp = max(WIDTH_FACTOR * float(np.linalg.norm(L[INDEX_MCP] - L[PINKY_MCP])),
@@ -671,8 +661,7 @@ def _follow(pose_xy, pose_vis, hands_out, mask, size, side, f0, p0) -> dict:
                         o["width_px"][i], o["width_conf"][i] = wpx, wc
                         # the crease's centre: the wrist moved across onto the forearm's
                         # centre line (landmark 0 lies on the palm side)
-                        off = forearm_centre_offset(mask[i], wrist, axis, back,
-                                                    max_width=MAX_WIDTH * palm)
+                        off = _offset_of(sec)
                         if wc >= 0.5 and np.isfinite(off) and abs(off) < 0.5 * wpx:
                             nrm = np.array([-axis[1], axis[0]])
                             o["wrist"][i] = np.asarray(wrist, np.float64) + off * nrm
