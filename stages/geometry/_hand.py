@@ -72,14 +72,18 @@ def missing() -> str | None:
     return None
 
 
-def _mediapipe_hands():
+def solutions(*names: str, who: str = "hand detection") -> tuple:
+    """MediaPipe's legacy solution modules `names` (e.g. "hands", "pose"), or one ValueError
+    naming `who` needs them and how to install MediaPipe."""
+    import importlib
+
     try:
-        from mediapipe.python.solutions import hands
+        importlib.import_module("mediapipe.python.solutions")   # as `from ... import` does
+        return tuple(importlib.import_module(f"mediapipe.python.solutions.{n}") for n in names)
     except Exception as e:  # ImportError, or the bindings' "initialization failed"
         msg = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
-        raise ValueError(f"hand detection needs MediaPipe, which does not import ({msg}); "
+        raise ValueError(f"{who} needs MediaPipe, which does not import ({msg}); "
                          f"install it with: {INSTALL}") from None
-    return hands
 
 
 def detect_hands(rgb_u8, *, max_hands: int = 2, min_score: float = 0.5,
@@ -99,7 +103,7 @@ def detect_hands(rgb_u8, *, max_hands: int = 2, min_score: float = 0.5,
                          f"{list(img.shape)}")
     if not 0.0 <= min_score <= 1.0:
         raise ValueError(f"detect_hands: min_score must be in [0, 1], got {min_score}")
-    hands = _mediapipe_hands()
+    (hands,) = solutions("hands")
     H, W = img.shape[:2]
     with hands.Hands(static_image_mode=True, max_num_hands=int(max_hands),
                      model_complexity=int(model_complexity),

@@ -49,6 +49,7 @@ from stages.geometry._hand import (
     WRIST,
 )
 from stages.geometry._hand import missing as _hand_missing
+from stages.geometry._hand import solutions
 
 ARMS = ("left", "right")
 # Pose landmark indices (person's own side): shoulder, elbow, wrist, pinky, index, thumb
@@ -91,13 +92,7 @@ def missing() -> str | None:
 
 
 def _solutions():
-    try:
-        from mediapipe.python.solutions import hands, pose, selfie_segmentation
-    except Exception as e:  # ImportError, or the bindings' "initialization failed"
-        msg = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
-        raise ValueError(f"observe needs MediaPipe, which does not import ({msg}); "
-                         f"install it with: {INSTALL}") from None
-    return pose, hands, selfie_segmentation
+    return solutions("pose", "hands", "selfie_segmentation", who="observe")
 
 
 # ----------------------------------------------------------------------------- mask geometry
