@@ -168,6 +168,8 @@ def landmark_init(K, init, flag, lm: dict, cal: dict) -> np.ndarray:
     wrist and forearm: the centre `wrist_z` up the observed axis from the crease, at the depth
     the observed width gives (else the start pose's), the axis in the image's direction at
     the start pose's pitch, the roll kept from the start pose (minimal rotation of its axis)."""
+    import cv2
+
     from stages.common.camera import pixel_rays
 
     out = np.array(init, np.float64)
@@ -189,14 +191,10 @@ def landmark_init(K, init, flag, lm: dict, cal: dict) -> np.ndarray:
         d = d * np.sqrt(1.0 - pitch * pitch) + np.array([0.0, 0.0, pitch])
         d /= np.linalg.norm(d)
         v = np.cross(d_old, d)
-        sn, cs = np.linalg.norm(v), float(np.dot(d_old, d))
-        if sn > 1e-9:
-            k = v / sn
-            Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-            Rm = np.eye(3) + sn * Kx + (1 - cs) * Kx @ Kx
-        else:
-            Rm = np.eye(3)                       # (opposite axes: left to the solver)
-        out[t, :3, :3] = Rm @ P[:3, :3]
+        sn = np.linalg.norm(v)
+        if sn > 1e-9:                            # (opposite axes: left to the solver)
+            rvec = v / sn * math.atan2(sn, float(np.dot(d_old, d)))
+            out[t, :3, :3] = cv2.Rodrigues(rvec.reshape(3, 1))[0] @ P[:3, :3]
         out[t, :3, 3] = C
     return out
 
@@ -331,13 +329,10 @@ def _add_anchors(cfg, p, out, conf, place, camera, landmarks, K, width_px=None) 
     if not keys:
         return 0
     a = place.attrs
-    band = {"gap": a.get("band", {}).get("gap", 0.004), "elbow": a.get("band", {}).get(
-        "elbow", 0.06), "hand": a.get("band", {}).get("hand", 0.0),
-        "min_facing": a.get("band", {}).get("min_facing", 0.5)}
     px = a["proxy"]
     tr, vis, X = redetect(FrameCache(camera["frames"]), K, out["poses"], keys,
                           proxy=(float(px["radius"]), tuple(px["z_range"])),
-                          hz=float(a["half_width"]), band=band,
+                          hz=float(a["half_width"]), band=dict(a["band"]),
                           arm_mask=None if landmarks is None else landmarks["mask"],
                           span=cfg.redetect_span, klt={"guide": "dis", "highpass": 3.0},
                           # a new anchor must follow the first estimate within a fifth of a

@@ -86,12 +86,11 @@ def _pnp(cfg: PnpCfg, track, place, camera, log, progress, lenient: bool = False
 
     K = np.asarray(camera["K"][:], dtype=np.float64)
     X, P1, f0 = place["anchors_obj"][:], place["pose"][:], int(place.attrs["frame"])
-    if lenient:
-        tr, vis = track["tracks"][:], track["visible"][:].astype(bool)
-        if int(vis[f0].sum()) < cfg.min_inliers:
-            log(f"{int(vis[f0].sum())} anchors at the placement frame: too few for PnP, the "
-                f"pose rests on the landmarks")
-            return _held(X, tr, vis, P1, f0)
+    tracks, visible = track["tracks"][:], track["visible"][:].astype(bool)
+    if lenient and int(visible[f0].sum()) < cfg.min_inliers:
+        log(f"{int(visible[f0].sum())} anchors at the placement frame: too few for PnP, the "
+            f"pose rests on the landmarks")
+        return _held(X, tracks, visible, P1, f0)
 
     def solve(tracks, visible, X):
         try:
@@ -101,7 +100,6 @@ def _pnp(cfg: PnpCfg, track, place, camera, log, progress, lenient: bool = False
         except PoseError as e:
             raise ValueError(f"pose: {e}") from None
 
-    tracks, visible = track["tracks"][:], track["visible"][:].astype(bool)
     res = solve(tracks, visible, X)
     if cfg.refine:
         tracks, visible = _refined(cfg, camera, place, K, X, P1, f0, res["poses"], progress)
