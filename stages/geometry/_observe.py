@@ -5,7 +5,8 @@ download): Pose (model_complexity=1 = pose_landmark_full, tracking mode, with it
 segmentation), Hands (tracking mode, model_complexity=1, two hands; see _hand.py) and, on frames
 where Pose finds no person, SelfieSegmentation (model_selection=0) for the mask. Close-ups of a
 forearm alone usually have no detectable body, so everything except the elbow also works from
-Hands + mask.
+Hands + mask. The mask also takes each confident hand's skin region (stages/geometry/_skin.py,
+the person's skin colour learnt from their palms): segmentation misses bare forearms on close-ups.
 
 One arm is followed through the clip by continuity: each frame's hands are matched to the
 previous wrist position (MediaPipe's handedness label flips from frame to frame, so it only
@@ -71,6 +72,9 @@ SEG_THRESHOLD = 0.5
 MAX_WIDTH = 2.0        # a width walk longer than this * |0-9| has run into the body
 ELBOW_PALMS = 1.0      # a pose elbow nearer the wrist than this * |0-9| is not trusted ...
 ELBOW_SUPPORT = 0.5    # ... nor one whose first RING of forearm is off the mask this often
+SKIN_HAND = 0.5        # hands this confident seed the skin region added to the mask ...
+SKIN_REACH = 3.0       # ... which reaches this many palm lengths |0-9| from the wrist ...
+SKIN_MISSED = 0.7      # ... and is added where the segmentation covers less of it than this
 
 
 def missing() -> str | None:
@@ -451,7 +455,8 @@ def observe(frames, *, arm: str = "auto", seed=None, seed_frame: int = 0, progre
             segment: bool = True) -> dict:
     """Follow one arm through a clip and observe its wrist, forearm and hand on every frame.
 
-    frames: a sequence with len() of u8[H,W,3] RGB (e.g. a zarr array); each is read once.
+    frames: a sequence with len() of u8[H,W,3] RGB (e.g. a zarr array); each is read once by the
+    models, and frames with a confident hand once more for the skin region.
     arm: "left" | "right" (the person's own arm) | "auto": the arm whose wrist is nearest `seed`
     ((x, y) px at frame `seed_frame`) if given, else the arm best seen over the clip. Following
     starts at the seed (or at the frame where the named arm is best seen) and runs forward, then
@@ -469,7 +474,7 @@ def observe(frames, *, arm: str = "auto", seed=None, seed_frame: int = 0, progre
       "width_conf" f32[T];
       "hand" f32[T,21,2] px, "hand_world" f32[T,21,3] m, "hand_score" f32[T];
       "palm_normal" f32[T,3] unit, out of the back of the hand (see the module docstring);
-      "mask" u8[T,H,W] 1 = person / arm; "conf" f32[T] overall 0..1;
+      "mask" u8[T,H,W] 1 = person / arm (segmentation and skin); "conf" f32[T] overall 0..1;
       "attrs": {"arm", "sources" (per frame: "pose" | "mask" | "none", where the axis came
       from), "source_counts", "wrist_sources" (per frame: "hand" | "pose" | "none"),
       "hands_frames" (frames with a hand matched to the arm), "pose_frames" (frames where Pose
@@ -505,6 +510,11 @@ def observe(frames, *, arm: str = "auto", seed=None, seed_frame: int = 0, progre
         frames, T, max_side=max_side, use_hands=hands, use_pose=pose, use_segment=segment,
         progress=progress)
     H, W = mask.shape[1:]
+    skin_frames = 0
+    if segment and hands:
+        t0 = time.perf_counter()
+        skin_frames = _add_skin(frames, hands_out, mask, s)
+        ms["skin"] = 1000.0 * (time.perf_counter() - t0) / T
     side, f0, p0 = _anchor(pose_xy, pose_vis, hands_out, arm, seed, int(seed_frame))
     t0 = time.perf_counter()
     args = (pose_xy, pose_vis, hands_out, mask if segment else None, (W, H))
@@ -527,10 +537,48 @@ def observe(frames, *, arm: str = "auto", seed=None, seed_frame: int = 0, progre
         "wrist_sources": out.pop("wrist_sources"),
         "hands_frames": int(np.sum(np.isfinite(out["hand_score"]) & (out["hand_score"] > 0))),
         "pose_frames": pose_found, "mask_frames": int(np.sum(mask.reshape(T, -1).any(axis=1))),
+        "skin_frames": skin_frames,
         "scale": float(s), "size": [int(W), int(H)],
         "ms_per_frame": {k: round(v, 2) for k, v in ms.items()},
     }
     return out
+
+
+def _add_skin(frames, hands_out, mask, s: float) -> int:
+    """Add each confident hand's skin region (stages/geometry/_skin.py: the skin connected to
+    the hand within SKIN_REACH palm lengths) to the segmentation mask u8[T,H,W] in place, on
+    frames where the segmentation missed it (covers less than SKIN_MISSED of it); the skin
+    model comes from every confident palm of the clip. Returns the frames it added to."""
+    import cv2
+
+    from stages.geometry import _skin
+
+    found = [(t, h[0]) for t, f in enumerate(hands_out) for h in f if h[3] >= SKIN_HAND]
+    skin = _skin.model(frames, found)
+    if skin is None:
+        return 0
+    T, H, W = mask.shape
+    size = (max(1, round(W * s)), max(1, round(H * s)))
+    n = 0
+    for i, f in enumerate(hands_out):
+        hs = [h for h in f if h[3] >= SKIN_HAND]
+        if not hs:
+            continue
+        img = np.asarray(frames[i])
+        if s != 1.0:  # at the models' size: the skin test is per pixel, the size only costs
+            img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+        add = np.zeros(img.shape[:2], np.uint8)
+        for h in hs:
+            L = (np.asarray(h[0], np.float64) + 0.5) * s - 0.5
+            add |= _skin.arm_region(img, skin, L, reach=SKIN_REACH * _palm_len(L))
+        if s != 1.0:
+            add = cv2.resize(add, (W, H), interpolation=cv2.INTER_NEAREST)
+        # only where segmentation missed the arm: where it found it, its outline is the
+        # better one (skin-coloured surroundings bleed into the skin region)
+        if add.any() and np.count_nonzero(add & mask[i]) < SKIN_MISSED * np.count_nonzero(add):
+            mask[i] |= add
+            n += 1
+    return n
 
 
 def _follow(pose_xy, pose_vis, hands_out, mask, size, side, f0, p0) -> dict:

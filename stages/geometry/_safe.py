@@ -350,34 +350,12 @@ def _add_anchors(cfg, p, out, conf, place, camera, landmarks, K, width_px=None) 
 
 def skin_model(frames, hands, hand_score, max_frames: int = 40):
     """(mean f64[2], inverse covariance f64[2,2]) of the skin's (Cr, Cb) in the palm polygons
-    (hand landmarks 0, 1, 5, 9, 13, 17) of up to max_frames frames with a confident hand, or
-    None when no hand is seen."""
-    import cv2
+    of up to max_frames frames with a confident hand (score > 0.5), or None when no hand is
+    seen (stages/geometry/_skin.model)."""
+    from stages.geometry import _skin
 
     idx = np.flatnonzero(np.asarray(hand_score) > 0.5)
-    if len(idx) == 0:
-        return None
-    idx = idx[np.linspace(0, len(idx) - 1, min(max_frames, len(idx))).astype(int)]
-    samples = []
-    for t in idx:
-        L = np.asarray(hands[t], np.float64)
-        poly = L[[0, 1, 5, 9, 13, 17]]
-        if not np.isfinite(poly).all():
-            continue
-        img = np.asarray(frames[t])
-        m = np.zeros(img.shape[:2], np.uint8)
-        cv2.fillConvexPoly(m, np.round(poly).astype(np.int32), 1)
-        ycc = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2YCrCb)
-        px = ycc[m > 0][:, 1:].astype(np.float64)
-        if len(px) > 2000:
-            px = px[:: len(px) // 2000]
-        samples.append(px)
-    if not samples:
-        return None
-    x = np.concatenate(samples)
-    mu = x.mean(0)
-    cov = np.cov(x.T) + np.eye(2) * 4.0          # at least 2 code values of spread
-    return mu, np.linalg.inv(cov)
+    return _skin.model(frames, [(int(t), hands[t]) for t in idx], max_frames=max_frames)
 
 
 def skin_fraction(frames, model, pc, ax, width_px, shown) -> np.ndarray:
@@ -385,13 +363,12 @@ def skin_fraction(frames, model, pc, ax, width_px, shown) -> np.ndarray:
     7x7 grid over where the bracelet sits (0.6 widths along the axis by 0.7 across, around
     the projected centre pc f[T,2], axis ax f[T,2]); NaN where not judged (hidden frames, no
     model, or the grid is off the image)."""
-    import cv2
+    from stages.geometry import _skin
 
     T = len(pc)
     out = np.full(T, np.nan)
     if model is None:
         return out
-    mu, icov = model
     g = np.linspace(-0.5, 0.5, 7)
     for t in np.flatnonzero(np.asarray(shown)):
         w = width_px[t] if np.isfinite(width_px[t]) else np.nan
@@ -407,10 +384,8 @@ def skin_fraction(frames, model, pc, ax, width_px, shown) -> np.ndarray:
         if ok.mean() < 0.5:
             continue
         q = np.round(pts[ok]).astype(int)
-        ycc = cv2.cvtColor(img[q[:, 1], q[:, 0]][None].astype(np.uint8),
-                           cv2.COLOR_RGB2YCrCb)[0, :, 1:].astype(np.float64)
-        d = ycc - mu
-        out[t] = float(np.mean(np.einsum("ni,ij,nj->n", d, icov, d) < 9.0))
+        d2 = _skin.distance2(img[q[:, 1], q[:, 0]].astype(np.uint8), model)
+        out[t] = float(np.mean(d2 < _skin.SKIN_D2))
     return out
 
 

@@ -1,0 +1,124 @@
+"""The person's own skin colour, learnt from their palms, and the skin region of one arm.
+
+A clip's skin model is the mean and covariance of (Cr, Cb) (OpenCV's YCrCb of sRGB) inside the
+palm polygons (hand landmarks 0, 1, 5, 9, 13, 17) of frames where a hand was found. A pixel is
+skin when its Mahalanobis distance to the model is below 3 (`SKIN_D2` = 9 on the squared
+distance). Chroma only: shading and shadows change luma far more than chroma.
+
+`arm_region` is the skin of one arm in one frame: the skin pixels, cleaned by a morphological
+opening and closing, in the connected components that touch the hand (its palm polygon or the
+wrist), within `reach` px of the wrist. It adds what person segmentation misses on close-ups of a
+bare forearm (seen on handpose3d cam0: the selfie segmenter takes the mouse pad and leaves the
+arm out); a sleeve is not skin, so a covered forearm still comes from the segmentation.
+
+Conventions: frames u8[H,W,3] sRGB RGB; points (x, y) = (column, row), integer pixel centres.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+PALM = [0, 1, 5, 9, 13, 17]   # the hand landmarks around the palm
+SKIN_D2 = 9.0                 # squared Mahalanobis distance below which a colour is skin
+MIN_SPREAD = 4.0              # variance added to the chroma covariance (2 code values)
+
+
+def _palm_poly(hand) -> np.ndarray | None:
+    L = np.asarray(hand, np.float64)
+    if L.shape != (21, 2):
+        return None
+    poly = L[PALM]
+    return poly if np.isfinite(poly).all() else None
+
+
+def model(frames, hands, max_frames: int = 40, max_samples: int = 2000):
+    """(mean f64[2], inverse covariance f64[2,2]) of the skin's (Cr, Cb), or None.
+
+    frames: a sequence of u8[H,W,3] RGB. hands: [(t, landmarks f[21,2] px), ...] confident hands
+    (any number per frame); up to max_frames frames, evenly spread, are read."""
+    import cv2
+
+    by_t: dict[int, list] = {}
+    for t, L in hands:
+        poly = _palm_poly(L)
+        if poly is not None:
+            by_t.setdefault(int(t), []).append(poly)
+    ts = sorted(by_t)
+    if not ts:
+        return None
+    ts = [ts[i] for i in np.linspace(0, len(ts) - 1, min(max_frames, len(ts))).astype(int)]
+    samples = []
+    for t in dict.fromkeys(ts):
+        img = np.ascontiguousarray(frames[t])
+        m = np.zeros(img.shape[:2], np.uint8)
+        for poly in by_t[t]:
+            cv2.fillConvexPoly(m, np.round(poly).astype(np.int32), 1)
+        ycc = cv2.cvtColor(img, cv2.COLOR_RGB2YCrCb)
+        px = ycc[m > 0][:, 1:].astype(np.float64)
+        if len(px) > max_samples:
+            px = px[:: len(px) // max_samples]
+        if len(px):
+            samples.append(px)
+    if not samples:
+        return None
+    x = np.concatenate(samples)
+    if len(x) < 3:
+        return None
+    mu = x.mean(0)
+    cov = np.cov(x.T) + np.eye(2) * MIN_SPREAD
+    return mu, np.linalg.inv(cov)
+
+
+def distance2(ycc_or_rgb, skin, *, is_ycc: bool = False) -> np.ndarray:
+    """f32[...]: squared Mahalanobis distance of each pixel's (Cr, Cb) to the skin model."""
+    import cv2
+
+    a = np.asarray(ycc_or_rgb)
+    if not is_ycc:
+        a = cv2.cvtColor(np.ascontiguousarray(a.reshape(-1, 1, 3) if a.ndim == 2 else a),
+                         cv2.COLOR_RGB2YCrCb).reshape(a.shape)
+    mu, icov = skin
+    d = a[..., 1:].astype(np.float32) - mu.astype(np.float32)
+    ic = icov.astype(np.float32)
+    return (d[..., 0] * d[..., 0] * ic[0, 0] + 2 * d[..., 0] * d[..., 1] * ic[0, 1]
+            + d[..., 1] * d[..., 1] * ic[1, 1])
+
+
+def arm_region(img, skin, hand=None, wrist=None, reach: float = 0.0) -> np.ndarray:
+    """u8[H,W] 1 = skin connected to this hand, within `reach` px of the wrist (0: anywhere).
+
+    img u8[H,W,3] RGB; hand f[21,2] landmarks or None; wrist f[2] or None (one of them is
+    needed: the seeds are the palm polygon and a 3 px disk at the wrist)."""
+    import cv2
+
+    H, W = img.shape[:2]
+    out = np.zeros((H, W), np.uint8)
+    if skin is None:
+        return out
+    seed = np.zeros((H, W), np.uint8)
+    poly = None if hand is None else _palm_poly(hand)
+    if poly is not None:
+        cv2.fillConvexPoly(seed, np.round(poly).astype(np.int32), 1)
+    w = None if wrist is None else np.asarray(wrist, np.float64)
+    if w is not None and np.isfinite(w).all():
+        cv2.circle(seed, (int(round(w[0])), int(round(w[1]))), 3, 1, -1)
+    elif poly is not None:
+        w = poly[0]
+    if not seed.any():
+        return out
+    sk = (distance2(img, skin) < SKIN_D2).astype(np.uint8)
+    if reach > 0 and w is not None:
+        lim = np.zeros((H, W), np.uint8)
+        cv2.circle(lim, (int(round(w[0])), int(round(w[1]))), int(round(reach)), 1, -1)
+        sk &= lim
+    k = np.ones((3, 3), np.uint8)
+    sk = cv2.morphologyEx(sk, cv2.MORPH_OPEN, k)
+    sk = cv2.morphologyEx(sk, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
+    n, lab = cv2.connectedComponents(sk, connectivity=8)
+    if n <= 1:
+        return out
+    hit = np.unique(lab[(seed > 0) & (sk > 0)])
+    hit = hit[hit > 0]
+    if len(hit):
+        out[np.isin(lab, hit)] = 1
+    return out
