@@ -21,6 +21,7 @@ import numpy as np
 PALM = [0, 1, 5, 9, 13, 17]   # the hand landmarks around the palm
 SKIN_D2 = 9.0                 # squared Mahalanobis distance below which a colour is skin
 MIN_SPREAD = 4.0              # variance added to the chroma covariance (2 code values)
+TRIM_D2, TRIM_ITERS = 6.0, 2  # refits on the samples nearer than this (squared distance)
 
 
 def _palm_poly(hand) -> np.ndarray | None:
@@ -64,9 +65,15 @@ def model(frames, hands, max_frames: int = 40, max_samples: int = 2000):
     x = np.concatenate(samples)
     if len(x) < 3:
         return None
-    mu = x.mean(0)
-    cov = np.cov(x.T) + np.eye(2) * MIN_SPREAD
-    return mu, np.linalg.inv(cov)
+    mu, cov = x.mean(0), np.cov(x.T)
+    for _ in range(TRIM_ITERS):
+        # palm polygons also catch what the hand holds or lies on: refit on the core
+        d = x - mu
+        keep = np.einsum("ni,ij,nj->n", d, np.linalg.inv(cov + np.eye(2) * MIN_SPREAD), d) < TRIM_D2
+        if keep.sum() < 3:
+            break
+        mu, cov = x[keep].mean(0), np.cov(x[keep].T)
+    return mu, np.linalg.inv(cov + np.eye(2) * MIN_SPREAD)
 
 
 def distance2(ycc_or_rgb, skin, *, is_ycc: bool = False) -> np.ndarray:
