@@ -161,7 +161,7 @@ def test_photo_wrist_and_axis(name):
     assert 0 <= x <= W - 1 and 0 <= y <= H - 1
     assert o["wrist_conf"][0] > 0.3
     assert abs(np.linalg.norm(o["axis"][0]) - 1) < 1e-4 and o["axis_conf"][0] > 0.3
-    assert o["attrs"]["sources"][0] in ("pose", "mask")
+    assert o["attrs"]["sources"][0] in ("pose", "mask", "skin")
     assert o["attrs"]["arm"] in ("left", "right")
     assert 0 < o["conf"][0] <= 1
     if np.isfinite(o["palm_normal"][0, 0]):

@@ -75,6 +75,8 @@ ELBOW_SUPPORT = 0.5    # ... nor one whose first RING of forearm is off the mask
 SKIN_HAND = 0.5        # hands this confident seed the skin region added to the mask ...
 SKIN_REACH = 3.0       # ... which reaches this many palm lengths |0-9| from the wrist ...
 SKIN_MISSED = 0.7      # ... and is added where the segmentation covers less of it than this
+SKIN_MAX_AREA = 6.0    # a region over this many squared palm lengths is not an arm: dropped
+SKIN_AXIS_MIN = 0.3    # least confidence of a forearm axis read from the skin region
 
 
 def missing() -> str | None:
@@ -475,8 +477,8 @@ def observe(frames, *, arm: str = "auto", seed=None, seed_frame: int = 0, progre
       "hand" f32[T,21,2] px, "hand_world" f32[T,21,3] m, "hand_score" f32[T];
       "palm_normal" f32[T,3] unit, out of the back of the hand (see the module docstring);
       "mask" u8[T,H,W] 1 = person / arm (segmentation and skin); "conf" f32[T] overall 0..1;
-      "attrs": {"arm", "sources" (per frame: "pose" | "mask" | "none", where the axis came
-      from), "source_counts", "wrist_sources" (per frame: "hand" | "pose" | "none"),
+      "attrs": {"arm", "sources" (per frame: "pose" | "mask" | "skin" | "none", where the
+      axis came from), "source_counts", "wrist_sources" (per frame: "hand" | "pose" | "none"),
       "hands_frames" (frames with a hand matched to the arm), "pose_frames" (frames where Pose
       found a person), "mask_frames", "scale" (model image / input), "size" [W, H],
       "ms_per_frame" (pose, hands, segment: model time averaged over all T frames; total: pass
@@ -510,14 +512,14 @@ def observe(frames, *, arm: str = "auto", seed=None, seed_frame: int = 0, progre
         frames, T, max_side=max_side, use_hands=hands, use_pose=pose, use_segment=segment,
         progress=progress)
     H, W = mask.shape[1:]
-    skin_frames = 0
+    skin_frames, skin = 0, None
     if segment and hands:
         t0 = time.perf_counter()
-        skin_frames = _add_skin(frames, hands_out, mask, s)
+        skin_frames, skin = _add_skin(frames, hands_out, mask, s)
         ms["skin"] = 1000.0 * (time.perf_counter() - t0) / T
     side, f0, p0 = _anchor(pose_xy, pose_vis, hands_out, arm, seed, int(seed_frame))
     t0 = time.perf_counter()
-    args = (pose_xy, pose_vis, hands_out, mask if segment else None, (W, H))
+    args = (pose_xy, pose_vis, hands_out, mask if segment else None, (W, H), skin)
     out = _follow(*args, side, f0, p0)
     if arm == "auto" and seed is not None:
         # name the followed arm by the hands' labels along its whole track, not one frame's
@@ -533,7 +535,7 @@ def observe(frames, *, arm: str = "auto", seed=None, seed_frame: int = 0, progre
     out["mask"] = mask
     out["attrs"] = {
         "arm": side, "sources": sources,
-        "source_counts": {k: sources.count(k) for k in ("pose", "mask", "none")},
+        "source_counts": {k: sources.count(k) for k in ("pose", "mask", "skin", "none")},
         "wrist_sources": out.pop("wrist_sources"),
         "hands_frames": int(np.sum(np.isfinite(out["hand_score"]) & (out["hand_score"] > 0))),
         "pose_frames": pose_found, "mask_frames": int(np.sum(mask.reshape(T, -1).any(axis=1))),
@@ -544,11 +546,12 @@ def observe(frames, *, arm: str = "auto", seed=None, seed_frame: int = 0, progre
     return out
 
 
-def _add_skin(frames, hands_out, mask, s: float) -> int:
+def _add_skin(frames, hands_out, mask, s: float):
     """Add each confident hand's skin region (stages/geometry/_skin.py: the skin connected to
     the hand within SKIN_REACH palm lengths) to the segmentation mask u8[T,H,W] in place, on
     frames where the segmentation missed it (covers less than SKIN_MISSED of it); the skin
-    model comes from every confident palm of the clip. Returns the frames it added to."""
+    model comes from every confident palm of the clip. Returns (frames it added to, the skin
+    regions u8[T,H,W] of every frame with a confident hand, or None without a skin model)."""
     import cv2
 
     from stages.geometry import _skin
@@ -556,10 +559,11 @@ def _add_skin(frames, hands_out, mask, s: float) -> int:
     found = [(t, h[0]) for t, f in enumerate(hands_out) for h in f if h[3] >= SKIN_HAND]
     skin = _skin.model(frames, found)
     if skin is None:
-        return 0
+        return 0, None
     T, H, W = mask.shape
     size = (max(1, round(W * s)), max(1, round(H * s)))
     n = 0
+    regions = np.zeros_like(mask)
     for i, f in enumerate(hands_out):
         hs = [h for h in f if h[3] >= SKIN_HAND]
         if not hs:
@@ -570,19 +574,25 @@ def _add_skin(frames, hands_out, mask, s: float) -> int:
         add = np.zeros(img.shape[:2], np.uint8)
         for h in hs:
             L = (np.asarray(h[0], np.float64) + 0.5) * s - 0.5
-            add |= _skin.arm_region(img, skin, L, reach=SKIN_REACH * _palm_len(L))
+            reg = _skin.arm_region(img, skin, L, reach=SKIN_REACH * _palm_len(L))
+            # larger than a hand and forearm: skin-coloured surroundings (fur, wood) joined in
+            if np.count_nonzero(reg) <= SKIN_MAX_AREA * _palm_len(L) ** 2:
+                add |= reg
         if s != 1.0:
             add = cv2.resize(add, (W, H), interpolation=cv2.INTER_NEAREST)
+        regions[i] = add
         # only where segmentation missed the arm: where it found it, its outline is the
         # better one (skin-coloured surroundings bleed into the skin region)
         if add.any() and np.count_nonzero(add & mask[i]) < SKIN_MISSED * np.count_nonzero(add):
             mask[i] |= add
             n += 1
-    return n
+    return n, regions
 
 
-def _follow(pose_xy, pose_vis, hands_out, mask, size, side, f0, p0) -> dict:
-    """Pass 2: match the followed arm frame by frame, forward from f0 then backward."""
+def _follow(pose_xy, pose_vis, hands_out, mask, size, skin, side, f0, p0) -> dict:
+    """Pass 2: match the followed arm frame by frame, forward from f0 then backward. skin:
+    the hands' skin regions u8[T,H,W] or None: a bare forearm's axis is read from them when
+    they show it at least as clearly as the mask (which merges an arm held against the body)."""
     T = len(hands_out)
     diag = math.hypot(*size)
     nanf = np.float32(np.nan)
@@ -686,6 +696,11 @@ def _follow(pose_xy, pose_vis, hands_out, mask, size, side, f0, p0) -> dict:
                                                      prior=state["axis"])
                 if np.all(np.isfinite(axis)):
                     sources[i] = "mask"
+                if skin is not None and hand is not None and skin[i].any():
+                    ax_s, c_s = forearm_axis_from_mask(skin[i], wrist, palm, hand_dir=hand_dir,
+                                                       prior=state["axis"])
+                    if np.all(np.isfinite(ax_s)) and c_s >= max(aconf, SKIN_AXIS_MIN):
+                        axis, aconf, sources[i] = ax_s, c_s, "skin"
             if np.all(np.isfinite(axis)):
                 state["axis"] = axis
                 o["axis"][i], o["axis_conf"][i] = axis, aconf * min(1.0, wconf / 0.5)

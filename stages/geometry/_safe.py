@@ -22,7 +22,8 @@ OUT = "wrist out of view"
 OFF = "drawn off the arm"
 COVERED = "wrist covered (no skin where the bracelet would sit)"
 DISAGREE = "pose disagrees with the landmarks"
-SEEN = 0.3          # a landmark confidence above this counts as an observation
+SEEN = 0.3          # a landmark confidence above this counts as an observation ...
+SUPPORT = 0.5       # ... and one at least this confident (wrist and axis) supports a frame
 
 
 def pnp_confidence(flag) -> tuple[np.ndarray, list]:
@@ -288,9 +289,11 @@ def _score(cfg, out, lm, cal, K, W, H, landmarks, frames=None):
         e_w = np.asarray(pf.get("wrist_err_px", np.full(T, np.nan)), np.float64) / wpx
         e_ax = np.asarray(pf.get("axis_err_deg", np.full(T, np.nan)), np.float64)
         agree = (e_w <= cfg.max_center_widths) & (e_ax <= cfg.max_axis_deg)
-        # an observation that agrees with the estimate supports it (0.65..1 by its confidence)
-        c_l = np.where(seen & agree, 0.5 + 0.5 * np.minimum(lm["wrist_conf"], lm["axis_conf"]),
-                       0.0)
+        # an observation that agrees with the estimate supports it (0.75..1 by its confidence)
+        # when both its wrist and its axis are confident (a held object merged into the arm
+        # mask gives an axis of confidence ~0.4: seen on the teddy clip)
+        c_obs = np.minimum(lm["wrist_conf"], lm["axis_conf"])
+        c_l = np.where(seen & agree & (c_obs >= SUPPORT), 0.5 + 0.5 * c_obs, 0.0)
         conf = np.maximum(c_a, c_l)
         bad = seen & ~agree & np.isfinite(e_w)
         conf = np.where(bad, np.minimum(conf, 0.25), conf)

@@ -175,7 +175,7 @@ class JointCfg(PnpCfg):
                                      "disagrees with the landmarks by more wrist widths is "
                                      "not supported")
     max_axis_deg: float = Field(25.0, gt=0, description="... or whose axis disagrees by more")
-    min_skin: float = Field(0.5, ge=0, le=1, description="least share of skin colour (the "
+    min_skin: float = Field(0.35, ge=0, le=1, description="least share of skin colour (the "
                             "hands' own, from the landmarks) where the bracelet sits; below: "
                             "the wrist is covered (a sleeve) and the bracelet hidden; 0: off")
     redetect: bool = Field(True, description="find anchors again where the tracked set thins "
