@@ -76,7 +76,9 @@ SKIN_HAND = 0.5        # hands this confident seed the skin region added to the 
 SKIN_REACH = 3.0       # ... which reaches this many palm lengths |0-9| from the wrist ...
 SKIN_MISSED = 0.7      # ... and is added where the segmentation covers less of it than this
 SKIN_MAX_AREA = 6.0    # a region over this many squared palm lengths is not an arm: dropped
-SKIN_AXIS_MIN = 0.3    # least confidence of a forearm axis read from the skin region
+SKIN_AXIS_MIN = 0.3    # least confidence of a forearm axis read from the skin region; ...
+SKIN_AXIS_PREFER = 0.5  # ... from this one it is taken over the mask's (a bare forearm's
+                        # outline is sharper than a segmentation's, which merges the body)
 
 
 def missing() -> str | None:
@@ -592,7 +594,8 @@ def _add_skin(frames, hands_out, mask, s: float):
 def _follow(pose_xy, pose_vis, hands_out, mask, size, skin, side, f0, p0) -> dict:
     """Pass 2: match the followed arm frame by frame, forward from f0 then backward. skin:
     the hands' skin regions u8[T,H,W] or None: a bare forearm's axis is read from them when
-    they show it at least as clearly as the mask (which merges an arm held against the body)."""
+    they show it confidently, or at least as clearly as the mask (which merges an arm held
+    against the body)."""
     T = len(hands_out)
     diag = math.hypot(*size)
     nanf = np.float32(np.nan)
@@ -699,7 +702,8 @@ def _follow(pose_xy, pose_vis, hands_out, mask, size, skin, side, f0, p0) -> dic
                 if skin is not None and hand is not None and skin[i].any():
                     ax_s, c_s = forearm_axis_from_mask(skin[i], wrist, palm, hand_dir=hand_dir,
                                                        prior=state["axis"])
-                    if np.all(np.isfinite(ax_s)) and c_s >= max(aconf, SKIN_AXIS_MIN):
+                    if np.all(np.isfinite(ax_s)) and (c_s >= SKIN_AXIS_PREFER or c_s >= max(
+                            aconf, SKIN_AXIS_MIN)):
                         axis, aconf, sources[i] = ax_s, c_s, "skin"
             if np.all(np.isfinite(axis)):
                 state["axis"] = axis

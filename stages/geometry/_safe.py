@@ -233,7 +233,10 @@ def joint_pose(cfg, p: dict, place, camera, landmarks, log):
                   axis_conf=lm["axis_conf"], sigma_wrist_px=cfg.sigma_wrist_px * wpx,
                   sigma_axis_deg=cfg.sigma_axis_deg)
         if cal["radius"] is not None:
-            kw.update(width_px=lm["width_px"], width_conf=lm["width_conf"],
+            # a low-confidence width is mostly a walk across the arm run into the body or a
+            # held object: kept out, as it drags the depth for as long as it lasts
+            kw.update(width_px=lm["width_px"],
+                      width_conf=np.where(lm["width_conf"] >= SUPPORT, lm["width_conf"], 0.0),
                       radius=cal["radius"], sigma_width=cfg.sigma_width)
         if cal["palm_normal_obj"] is not None:
             kw.update(palm_normal=lm["palm_normal"], palm_conf=lm["hand_score"],
