@@ -19,6 +19,7 @@ import numpy as np
 
 LOST = "tracking lost"
 OUT = "wrist out of view"
+NOT_SEEN = "wrist not found"  # landmarks and anchors both lost: behind something, blurred, gone
 OFF = "drawn off the arm"
 COVERED = "wrist covered (no skin where the bracelet would sit)"
 DISAGREE = "pose disagrees with the landmarks"
@@ -319,7 +320,8 @@ def _score(cfg, out, lm, cal, K, W, H, landmarks, frames=None):
             conf[t], why[t] = 0.0, COVERED
     for t in range(T):
         if conf[t] < cfg.min_confidence and why[t] is None:
-            why[t] = OUT if lm is not None and lm["conf"][t] <= SEEN and c_a[t] == 0 else LOST
+            why[t] = (NOT_SEEN if lm is not None and lm["conf"][t] <= SEEN and c_a[t] == 0
+                      else LOST)
     return conf, why
 
 
