@@ -107,3 +107,58 @@ def test_calibrate_refuses_landmarks_of_another_arm():
     P = pose_from_placement(K, [300, 240], [250, 240], [350, 240], 0.5)
     lm = _lm(2, [100.0, 400.0], [-1.0, 0.0], 60)               # a wrist far off the axis
     assert _safe.calibrate(K, np.tile(P, (2, 1, 1)), np.ones(2, bool), lm) is None
+
+
+def test_only_a_confident_observation_supports_a_frame():
+    # no anchors anywhere; the landmarks agree with the pose on every frame, but on frames 1
+    # and 3 their axis is unsure (an arm mask merged with a held object gives ~0.4)
+    from types import SimpleNamespace
+
+    P = pose_from_placement(K, [300, 240], [250, 240], [350, 240], 0.5)
+    T = 4
+    lm = _lm(T, [330.0, 240.0], [-1.0, 0.0], 60)
+    lm["axis_conf"] = np.array([0.9, 0.4, 0.6, 0.2])
+    out = {"poses": np.tile(P, (T, 1, 1)),
+           "per_frame": {"anchor_inliers": np.zeros(T), "wrist_err_px": np.ones(T),
+                         "axis_err_deg": np.ones(T)}}
+    cfg = SimpleNamespace(min_inliers=6, max_center_widths=1.0, max_axis_deg=25.0,
+                          min_confidence=0.5, min_skin=0.0)
+    conf, why = _safe._score(cfg, out, lm, {"width_px": 60.0}, K, 640, 480, None)
+    assert conf[0] == pytest.approx(0.95) and conf[2] == pytest.approx(0.8)
+    assert conf[1] < 0.5 and conf[3] < 0.5
+    assert why[0] is None and why[1] == _safe.LOST
+    # disagreeing landmarks are reported as such when they are seen at all (conf > 0.3)
+    out["per_frame"]["axis_err_deg"] = np.full(T, 40.0)
+    conf, why = _safe._score(cfg, out, lm, {"width_px": 60.0}, K, 640, 480, None)
+    assert (conf <= 0.25).all() and why == [_safe.DISAGREE] * 3 + [_safe.LOST]
+    # neither landmarks (conf 0) nor anchors: "wrist not found"
+    lm["conf"][:] = 0.0
+    lm["wrist_conf"][:] = 0.0
+    out["per_frame"]["axis_err_deg"] = np.ones(T)
+    conf, why = _safe._score(cfg, out, lm, {"width_px": 60.0}, K, 640, 480, None)
+    assert (conf == 0).all() and why == [_safe.NOT_SEEN] * T
+
+
+def test_a_short_shown_run_between_hidden_ones_stays_hidden():
+    # hidden 5-6 and 12-13: between them the bracelet would fade in for 5 frames and out again
+    conf = np.ones(30)
+    conf[[5, 6, 12, 13, 24]] = 0.0
+    why = [None] * 30
+    for t in (5, 6, 12, 13, 24):
+        why[t] = _safe.COVERED
+    shown, hidden = _safe.shown_weights(conf, why, "hide", 0.5, 3)
+    assert hidden == [{"frames": [5, 13], "why": _safe.COVERED},
+                      {"frames": [24, 24], "why": _safe.COVERED}]
+    assert (shown[5:14] == 0).all()
+    # 14..23 is 10 frames (>= 2 * 3 + 1): it fades in and out again
+    np.testing.assert_allclose(shown[14:24], [.25, .5, .75, 1, 1, 1, 1, .75, .5, .25])
+    # no fade: nothing is bridged
+    _, hidden = _safe.shown_weights(conf, why, "hide", 0.5, 0)
+    assert [h["frames"] for h in hidden] == [[5, 6], [12, 13], [24, 24]]
+
+
+def test_running_median_ignores_unjudged_frames():
+    x = np.array([1.0, np.nan, 0.0, 1.0, 1.0, np.nan, 0.2])
+    m = _safe.running_median(x, 1)
+    assert np.isnan(m[1]) and np.isnan(m[5])
+    np.testing.assert_allclose(m[[0, 2, 3, 4, 6]], [1.0, 0.5, 1.0, 1.0, 0.2])

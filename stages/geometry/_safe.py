@@ -74,13 +74,22 @@ def summary(hidden: list[dict]) -> str:
 def shown_weights(conf, why, on_lost: str, min_conf: float, fade: int, log=None):
     """(shown f32[T] opacity 0..1, hidden [{"frames": [a, b], "why": str}]) from the per-frame
     confidence f[T] and reasons. on_lost: "hide" (below min_conf: 0, fading in over `fade`
-    frames either side), "hold" (always 1; the low frames are only reported), "error" (raise)."""
+    frames either side; a shown run shorter than 2 * fade + 1 frames between two hidden ones
+    is hidden too), "hold" (always 1; the low frames are only reported), "error" (raise)."""
     conf = np.asarray(conf, np.float64)
     T = len(conf)
-    low = np.flatnonzero(~(conf >= min_conf))
+    is_low = ~(conf >= min_conf)
+    low = np.flatnonzero(is_low)
+    if on_lost == "hide" and fade > 0:
+        # a bracelet that would fade back in for fewer than 2 * fade + 1 frames between two
+        # hidden runs stays hidden: fading out, in and out again flickers
+        spans = ranges(low)
+        for (_, b0), (a1, _) in zip(spans, spans[1:]):
+            if a1 - b0 - 1 < 2 * fade + 1:
+                low = np.union1d(low, np.arange(b0 + 1, a1))
     hidden = []
     for a, b in ranges(low):
-        reasons = Counter(why[i] or LOST for i in range(a, b + 1))
+        reasons = Counter(why[i] or LOST for i in range(a, b + 1) if is_low[i])
         hidden.append({"frames": [a, b], "why": reasons.most_common(1)[0][0]})
     text = summary(hidden)
     if on_lost == "error" and hidden:
@@ -316,6 +325,9 @@ def _score(cfg, out, lm, cal, K, W, H, landmarks, frames=None):
         model = skin_model(frames, landmarks["hand"], lm["hand_score"])
         wpx = np.where(np.isfinite(lm["width_px"]), lm["width_px"], cal["width_px"])
         sk = skin_fraction(frames, model, pc, ax, wpx, conf >= cfg.min_confidence)
+        # a sleeve stays: judge the median of 5 frames (a real bracelet, a highlight or a
+        # blurred frame lowers one frame's share)
+        sk = running_median(sk, 2)
         for t in np.flatnonzero(sk < cfg.min_skin):
             conf[t], why[t] = 0.0, COVERED
     for t in range(T):
@@ -354,6 +366,17 @@ def _add_anchors(cfg, p, out, conf, place, camera, landmarks, K, width_px=None) 
     res = p["res"]
     res["inlier_mask"] = np.concatenate([res["inlier_mask"], vis], 1)
     return int(len(X))
+
+
+def running_median(x, half: int) -> np.ndarray:
+    """f64[T]: the median of the finite values of x f[T] within +-half frames of each frame
+    that is finite itself (NaN stays NaN)."""
+    x = np.asarray(x, np.float64)
+    out = np.full(len(x), np.nan)
+    for t in np.flatnonzero(np.isfinite(x)):
+        w = x[max(0, t - half):t + half + 1]
+        out[t] = float(np.median(w[np.isfinite(w)]))
+    return out
 
 
 def skin_model(frames, hands, hand_score, max_frames: int = 40):

@@ -1,9 +1,10 @@
 """The person's own skin colour, learnt from their palms, and the skin region of one arm.
 
 A clip's skin model is the mean and covariance of (Cr, Cb) (OpenCV's YCrCb of sRGB) inside the
-palm polygons (hand landmarks 0, 1, 5, 9, 13, 17) of frames where a hand was found. A pixel is
-skin when its Mahalanobis distance to the model is below 3 (`SKIN_D2` = 9 on the squared
-distance). Chroma only: shading and shadows change luma far more than chroma.
+palm polygons (hand landmarks 0, 1, 5, 9, 13, 17) of frames where a hand was found, estimated
+robustly (from the median, refit on the core) as the polygons also catch what the hand holds.
+A pixel is skin when its Mahalanobis distance to the model is below 3 (`SKIN_D2` = 9 on the
+squared distance). Chroma only: shading and shadows change luma far more than chroma.
 
 `arm_region` is the skin of one arm in one frame: the skin pixels, cleaned by a morphological
 opening and closing, in the connected components that touch the hand (its palm polygon or the
@@ -21,7 +22,7 @@ import numpy as np
 PALM = [0, 1, 5, 9, 13, 17]   # the hand landmarks around the palm
 SKIN_D2 = 9.0                 # squared Mahalanobis distance below which a colour is skin
 MIN_SPREAD = 4.0              # variance added to the chroma covariance (2 code values)
-TRIM_D2, TRIM_ITERS = 6.0, 2  # refits on the samples nearer than this (squared distance)
+TRIM_D2, TRIM_ITERS = 6.0, 3  # refits on the samples nearer than this (squared distance)
 
 
 def _palm_poly(hand) -> np.ndarray | None:
@@ -65,11 +66,14 @@ def model(frames, hands, max_frames: int = 40, max_samples: int = 2000):
     x = np.concatenate(samples)
     if len(x) < 3:
         return None
-    mu, cov = x.mean(0), np.cov(x.T)
+    # palm polygons also catch what the hand holds or lies on: start from the median and the
+    # median absolute deviation, then refit on the samples near the current estimate
+    mu = np.median(x, axis=0)
+    cov = np.diag((1.4826 * np.median(np.abs(x - mu), axis=0)) ** 2)
     for _ in range(TRIM_ITERS):
-        # palm polygons also catch what the hand holds or lies on: refit on the core
         d = x - mu
-        keep = np.einsum("ni,ij,nj->n", d, np.linalg.inv(cov + np.eye(2) * MIN_SPREAD), d) < TRIM_D2
+        keep = np.einsum("ni,ij,nj->n", d, np.linalg.inv(cov + np.eye(2) * MIN_SPREAD),
+                         d) < TRIM_D2
         if keep.sum() < 3:
             break
         mu, cov = x[keep].mean(0), np.cov(x[keep].T)
