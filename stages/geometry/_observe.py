@@ -78,7 +78,8 @@ SKIN_MISSED = 0.7      # ... and is added where the segmentation covers less of 
 SKIN_MAX_AREA = 6.0    # a region over this many squared palm lengths is not an arm: dropped
 SKIN_AXIS_MIN = 0.3    # least confidence of a forearm axis read from the skin region; ...
 SKIN_AXIS_PREFER = 0.5  # ... from this one it is taken over the mask's (a bare forearm's
-                        # outline is sharper than a segmentation's, which merges the body)
+                        # outline is sharper than a segmentation's, which merges the body) ...
+ELBOW_SKIN_DEG = 15.0   # ... and a pose elbow further than this off its line is not used
 
 
 def missing() -> str | None:
@@ -690,6 +691,18 @@ def _follow(pose_xy, pose_vis, hands_out, mask, size, skin, side, f0, p0) -> dic
                 palm = (0.35 * float(np.linalg.norm(o["elbow"][i] - wrist))
                         if np.isfinite(o["elbow"][i, 0]) else 0.06 * diag)
             axis, aconf = np.full(2, np.nan), 0.0
+            ax_s, c_s = np.full(2, np.nan), 0.0
+            if skin is not None and hand is not None and skin[i].any():
+                ax_s, c_s = forearm_axis_from_mask(skin[i], wrist, palm, hand_dir=hand_dir,
+                                                   prior=state["axis"])
+                if not np.all(np.isfinite(ax_s)):
+                    c_s = 0.0
+            if elbow_ok and c_s >= SKIN_AXIS_PREFER:
+                # a bare forearm seen as skin vetoes a pose elbow off its line (Pose guesses
+                # elbows out of view: seen on handpose3d cam0)
+                fore = o["elbow"][i] - wrist
+                elbow_ok = float(fore @ ax_s) >= math.cos(math.radians(ELBOW_SKIN_DEG)) * float(
+                    np.linalg.norm(fore))
             if elbow_ok:
                 fore = o["elbow"][i] - wrist
                 axis, aconf = fore / np.linalg.norm(fore), min(1.0, float(o["elbow_conf"][i]))
@@ -699,12 +712,8 @@ def _follow(pose_xy, pose_vis, hands_out, mask, size, skin, side, f0, p0) -> dic
                                                      prior=state["axis"])
                 if np.all(np.isfinite(axis)):
                     sources[i] = "mask"
-                if skin is not None and hand is not None and skin[i].any():
-                    ax_s, c_s = forearm_axis_from_mask(skin[i], wrist, palm, hand_dir=hand_dir,
-                                                       prior=state["axis"])
-                    if np.all(np.isfinite(ax_s)) and (c_s >= SKIN_AXIS_PREFER or c_s >= max(
-                            aconf, SKIN_AXIS_MIN)):
-                        axis, aconf, sources[i] = ax_s, c_s, "skin"
+                if c_s >= SKIN_AXIS_PREFER or c_s >= max(aconf, SKIN_AXIS_MIN):
+                    axis, aconf, sources[i] = ax_s, c_s, "skin"
             if np.all(np.isfinite(axis)):
                 state["axis"] = axis
                 o["axis"][i], o["axis_conf"][i] = axis, aconf * min(1.0, wconf / 0.5)
