@@ -23,6 +23,8 @@ PHOTOS = DATA / "photos"
 VIDEOS = DATA / "videos"
 CAM1 = VIDEOS / "handpose3d_cam1_test.mp4"
 PILLOW = VIDEOS / "cotracker_pillow.mp4"
+CAM0 = VIDEOS / "handpose3d_cam0_test.mp4"
+ANN = ROOT / "tests" / "data" / "annotations"
 
 MP_MISSING = _observe.missing()
 needs_mp = pytest.mark.skipif(MP_MISSING is not None, reason=str(MP_MISSING))
@@ -221,3 +223,21 @@ def test_seed_picks_the_nearest_arm_on_pillow():
     assert np.isfinite(x[5]) and abs(x[5] - 30) < 30
     assert np.isfinite(x).sum() >= 4 and np.all(x[np.isfinite(x)] < 200), x
     assert {a["attrs"]["arm"], b["attrs"]["arm"]} <= {"left", "right"}
+
+
+@needs_mp
+def test_cam0_skin_region_gives_the_arm_segmentation_missed():
+    # handpose3d cam0 frames 72-83 (top view of a bare forearm over a desk): the segmenter
+    # takes the mouse pad and leaves most of the arm out, so without the hand's skin region
+    # the forearm axis is lost on frames 75-84. With it the axis is found, near the annotation.
+    from stages.evaluate import _annotations
+
+    ann = _annotations.load(_need(ANN / "handpose3d_cam0_test.json"))
+    frames = _clip(CAM0, 72, 12)
+    o = _observe.observe(frames)
+    assert o["attrs"]["skin_frames"] >= 4
+    assert np.isfinite(o["axis"][:, 0]).sum() >= 10
+    for t in (75, 80):
+        e = _annotations.frame_errors(ann.frames[t], o["wrist"][t - 72], o["axis"][t - 72])
+        assert e["axis_err_deg"] <= 20.0, (t, e)      # measured 11 and 16 deg at 720 px
+        assert e["perp_widths"] <= 0.3, (t, e)
