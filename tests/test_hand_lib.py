@@ -283,3 +283,23 @@ def test_the_gui_starts_from_the_detected_hand(tmp_path):
     sec = yaml.safe_load(cfg.read_text())["place"]
     assert sec["impl"] == "manual" and sec["band_elbow"] == 0.1
     assert "hand_index" not in sec and "min_score" not in sec
+
+
+def test_native_start_up_lines_are_dropped_and_errors_kept(capfd):
+    import os
+    import sys
+
+    from stages.geometry._hand import native_logs_filtered
+
+    with native_logs_filtered():
+        os.write(2, b"W0000 00:00:1797765763.402038   10055 inference_feedback_manager.cc:114] "
+                    b"Feedback manager requires a model with a single signature inference.\n"
+                    b"INFO: Created TensorFlow Lite XNNPACK delegate for CPU.\n"
+                    b"WARNING: All log messages before absl::InitializeLog() is called are "
+                    b"written to STDERR\n"
+                    b"E0000 00:00:1797765763.5   10055 calculator.cc:1] a real error\n")
+        print("a Python warning", file=sys.stderr)
+    err = capfd.readouterr().err
+    assert "inference_feedback_manager" not in err and "XNNPACK" not in err
+    assert "InitializeLog" not in err
+    assert "a real error" in err and "a Python warning" in err

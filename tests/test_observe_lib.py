@@ -241,3 +241,12 @@ def test_cam0_skin_region_gives_the_arm_segmentation_missed():
         e = _annotations.frame_errors(ann.frames[t], o["wrist"][t - 72], o["axis"][t - 72])
         assert e["axis_err_deg"] <= 20.0, (t, e)      # measured 11 and 16 deg at 720 px
         assert e["perp_widths"] <= 0.3, (t, e)
+
+
+@needs_mp
+def test_observe_leaves_stderr_clean(capfd):
+    # MediaPipe's graphs print INFO/WARNING lines to fd 2 when they start; `flow run --quiet`
+    # and log files must not show them
+    _observe.observe(np.zeros((2, 96, 96, 3), np.uint8))
+    err = capfd.readouterr().err
+    assert "W0000" not in err and "XNNPACK" not in err, err

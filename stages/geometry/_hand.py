@@ -15,6 +15,11 @@ centres (OpenCV), "inside the image" meaning ``0 <= x <= W-1`` and ``0 <= y <= H
 
 from __future__ import annotations
 
+import contextlib
+import os
+import re
+import sys
+import tempfile
 from dataclasses import dataclass
 
 import numpy as np
@@ -72,6 +77,41 @@ def missing() -> str | None:
     return None
 
 
+# what MediaPipe's native code writes to the process's stderr (fd 2) when a graph starts:
+# absl/glog INFO and WARNING lines and TFLite's delegate notice, none of them actionable
+_NATIVE_NOISE = re.compile(r"^(?:[IW]\d{4} [\d:.]+ +\d+ \S+:\d+\] |INFO: Created TensorFlow Lite|"
+                           r"WARNING: All log messages before absl::InitializeLog)")
+
+
+@contextlib.contextmanager
+def native_logs_filtered():
+    """Run a block with fd 2 captured, then write back only what is not MediaPipe's start-up
+    noise (so `flow run --quiet` and log files stay clean; errors still show). Wrap model
+    construction and the first frames, not a whole clip: the capture is process-wide."""
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):      # no real fd 2 (an embedding host): leave it alone
+        yield
+        return
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield
+        finally:
+            try:
+                sys.stderr.flush()
+            except ValueError:
+                pass
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            text = tmp.read().decode("utf-8", errors="replace")
+            keep = [ln for ln in text.splitlines() if ln.strip() and not _NATIVE_NOISE.match(ln)]
+            if keep:
+                sys.stderr.write("\n".join(keep) + "\n")
+
+
 def solutions(*names: str, who: str = "hand detection") -> tuple:
     """MediaPipe's legacy solution modules `names` (e.g. "hands", "pose"), or one ValueError
     naming `who` needs them and how to install MediaPipe."""
@@ -105,10 +145,10 @@ def detect_hands(rgb_u8, *, max_hands: int = 2, min_score: float = 0.5,
         raise ValueError(f"detect_hands: min_score must be in [0, 1], got {min_score}")
     (hands,) = solutions("hands")
     H, W = img.shape[:2]
-    with hands.Hands(static_image_mode=True, max_num_hands=int(max_hands),
-                     model_complexity=int(model_complexity),
-                     min_detection_confidence=MP_THRESHOLD,
-                     min_tracking_confidence=MP_THRESHOLD) as mp_hands:
+    with native_logs_filtered(), hands.Hands(static_image_mode=True, max_num_hands=int(max_hands),
+                                             model_complexity=int(model_complexity),
+                                             min_detection_confidence=MP_THRESHOLD,
+                                             min_tracking_confidence=MP_THRESHOLD) as mp_hands:
         res = mp_hands.process(np.ascontiguousarray(img))
     lms = res.multi_hand_landmarks or []
     worlds = res.multi_hand_world_landmarks or [None] * len(lms)

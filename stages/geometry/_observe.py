@@ -50,7 +50,7 @@ from stages.geometry._hand import (
     WRIST,
 )
 from stages.geometry._hand import missing as _hand_missing
-from stages.geometry._hand import solutions
+from stages.geometry._hand import native_logs_filtered, solutions
 
 ARMS = ("left", "right")
 # Pose landmark indices (person's own side): shoulder, elbow, wrist, pinky, index, thumb
@@ -327,69 +327,76 @@ def _detect(frames, T, *, max_side, use_hands, use_pose, use_segment, progress):
     H, W = first.shape[:2]
     s = min(1.0, max_side / max(H, W))
     size = (max(1, round(W * s)), max(1, round(H * s)))  # (w, h) the models see
-    pose_m = mp_pose.Pose(static_image_mode=False, model_complexity=1, smooth_landmarks=True,
-                          enable_segmentation=use_segment, smooth_segmentation=True,
-                          min_detection_confidence=MP_THRESHOLD,
-                          min_tracking_confidence=MP_THRESHOLD) if use_pose else None
-    hands_m = mp_hands.Hands(static_image_mode=False, max_num_hands=2, model_complexity=1,
-                             min_detection_confidence=MP_THRESHOLD,
-                             min_tracking_confidence=MP_THRESHOLD) if use_hands else None
+    with native_logs_filtered():
+        pose_m = mp_pose.Pose(static_image_mode=False, model_complexity=1,
+                              smooth_landmarks=True, enable_segmentation=use_segment,
+                              smooth_segmentation=True, min_detection_confidence=MP_THRESHOLD,
+                              min_tracking_confidence=MP_THRESHOLD) if use_pose else None
+        hands_m = mp_hands.Hands(static_image_mode=False, max_num_hands=2, model_complexity=1,
+                                 min_detection_confidence=MP_THRESHOLD,
+                                 min_tracking_confidence=MP_THRESHOLD) if use_hands else None
     selfie_m = None
     ms = {"pose": 0.0, "hands": 0.0, "segment": 0.0, "total": 0.0}
     pose_xy = np.full((T, 33, 2), np.nan)
     pose_vis = np.zeros((T, 33))
     hands_out: list[list[tuple]] = []
     mask = np.zeros((T, H, W), np.uint8)
+
+    def one(i):
+        nonlocal selfie_m
+        t_all = time.perf_counter()
+        img = first if i == 0 else _check_frame(frames[i], i, first.shape)
+        small = img if s == 1.0 else cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+        small = np.ascontiguousarray(small)
+        seg = None
+        if pose_m is not None:
+            t0 = time.perf_counter()
+            res = pose_m.process(small)
+            ms["pose"] += time.perf_counter() - t0
+            if res.pose_landmarks is not None:
+                # normalised [0, 1] over the image's extent -> the input's pixel centres,
+                # which is the half-pixel rule applied to the small image's pixels
+                lm = res.pose_landmarks.landmark
+                pose_xy[i] = [[p.x * W - 0.5, p.y * H - 0.5] for p in lm]
+                pose_vis[i] = [p.visibility for p in lm]
+                seg = res.segmentation_mask
+        if seg is None and use_segment:
+            t0 = time.perf_counter()
+            if selfie_m is None:
+                selfie_m = mp_selfie.SelfieSegmentation(model_selection=0)
+            seg = selfie_m.process(small).segmentation_mask
+            ms["segment"] += time.perf_counter() - t0
+        if seg is not None:
+            seg = np.asarray(seg, np.float32)
+            if seg.shape != (H, W):
+                seg = cv2.resize(seg, (W, H), interpolation=cv2.INTER_LINEAR)
+            mask[i] = seg > SEG_THRESHOLD
+        found = []
+        if hands_m is not None:
+            t0 = time.perf_counter()
+            res = hands_m.process(small)
+            ms["hands"] += time.perf_counter() - t0
+            lms = res.multi_hand_landmarks or []
+            worlds = res.multi_hand_world_landmarks or [None] * len(lms)
+            labels = res.multi_handedness or [None] * len(lms)
+            for lm, wl, cl in zip(lms, worlds, labels):
+                xy = np.array([[p.x * W - 0.5, p.y * H - 0.5] for p in lm.landmark])
+                world = (np.full((21, 3), np.nan) if wl is None else
+                         np.array([[p.x, p.y, p.z] for p in wl.landmark]))
+                side, score = None, 0.0
+                if cl is not None and cl.classification:
+                    c = cl.classification[0]
+                    score = float(c.score)
+                    # MediaPipe assumes a mirrored selfie: its "Left" is the person's right
+                    side = {"Left": "right", "Right": "left"}.get(c.label)
+                found.append((xy, world, side, score))
+        hands_out.append(found)
+        ms["total"] += time.perf_counter() - t_all
+
     try:
         for i in range(T):
-            t_all = time.perf_counter()
-            img = first if i == 0 else _check_frame(frames[i], i, first.shape)
-            small = img if s == 1.0 else cv2.resize(img, size, interpolation=cv2.INTER_AREA)
-            small = np.ascontiguousarray(small)
-            seg = None
-            if pose_m is not None:
-                t0 = time.perf_counter()
-                res = pose_m.process(small)
-                ms["pose"] += time.perf_counter() - t0
-                if res.pose_landmarks is not None:
-                    # normalised [0, 1] over the image's extent -> the input's pixel centres,
-                    # which is the half-pixel rule applied to the small image's pixels
-                    lm = res.pose_landmarks.landmark
-                    pose_xy[i] = [[p.x * W - 0.5, p.y * H - 0.5] for p in lm]
-                    pose_vis[i] = [p.visibility for p in lm]
-                    seg = res.segmentation_mask
-            if seg is None and use_segment:
-                t0 = time.perf_counter()
-                if selfie_m is None:
-                    selfie_m = mp_selfie.SelfieSegmentation(model_selection=0)
-                seg = selfie_m.process(small).segmentation_mask
-                ms["segment"] += time.perf_counter() - t0
-            if seg is not None:
-                seg = np.asarray(seg, np.float32)
-                if seg.shape != (H, W):
-                    seg = cv2.resize(seg, (W, H), interpolation=cv2.INTER_LINEAR)
-                mask[i] = seg > SEG_THRESHOLD
-            found = []
-            if hands_m is not None:
-                t0 = time.perf_counter()
-                res = hands_m.process(small)
-                ms["hands"] += time.perf_counter() - t0
-                lms = res.multi_hand_landmarks or []
-                worlds = res.multi_hand_world_landmarks or [None] * len(lms)
-                labels = res.multi_handedness or [None] * len(lms)
-                for lm, wl, cl in zip(lms, worlds, labels):
-                    xy = np.array([[p.x * W - 0.5, p.y * H - 0.5] for p in lm.landmark])
-                    world = (np.full((21, 3), np.nan) if wl is None else
-                             np.array([[p.x, p.y, p.z] for p in wl.landmark]))
-                    side, score = None, 0.0
-                    if cl is not None and cl.classification:
-                        c = cl.classification[0]
-                        score = float(c.score)
-                        # MediaPipe assumes a mirrored selfie: its "Left" is the person's right
-                        side = {"Left": "right", "Right": "left"}.get(c.label)
-                    found.append((xy, world, side, score))
-            hands_out.append(found)
-            ms["total"] += time.perf_counter() - t_all
+            with native_logs_filtered():   # MediaPipe's start-up lines
+                one(i)
             if progress is not None:
                 progress(1)
     finally:
