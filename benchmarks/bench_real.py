@@ -124,7 +124,9 @@ def two_view(sets: list[str]) -> dict | None:
     """The handpose3d cam0 and cam1 poses of the same frames, mapped through the calibration
     (R_01 = R_1 R_0^T from rot_trans_c0/c1.dat): the angle between the bracelet axes, and the
     whole rotation once the constant roll offset about the axis (each view places its own
-    roll) is removed; frames shown in both views."""
+    roll) is removed; and per view, its 3D axis against the axis triangulated from both views'
+    image axes, with that axis's tilt out of the image plane and the view's own tilt; frames
+    shown in both views."""
     cal = ROOT.parent / "shared" / "data" / "calibration"
 
     def rt(path):
@@ -136,7 +138,7 @@ def two_view(sets: list[str]) -> dict | None:
     if not (cal / "rot_trans_c1.dat").exists():
         return None
     R01 = rt(cal / "rot_trans_c1.dat") @ rt(cal / "rot_trans_c0.dat").T
-    poses, shown = [], []
+    poses, shown, Ks = [], [], []
     for cam in ("cam0", "cam1"):
         cfg = dag.load_config(str(ROOT / "configs" / "clips" / f"handpose3d_{cam}.yaml"), sets)
         p = dag.plan(cfg, until="pose")
@@ -145,6 +147,7 @@ def two_view(sets: list[str]) -> dict | None:
             return None
         poses.append(np.asarray(v["poses"][:]))
         shown.append(np.asarray(v["shown"][:]) > 0)
+        Ks.append(np.asarray(executor.Inputs(p.store, "camera", p.nodes["camera"].key)["K"][:]))
     n = min(len(poses[0]), len(poses[1]))
     both = shown[0][:n] & shown[1][:n]
     if not both.any():
@@ -158,9 +161,38 @@ def two_view(sets: list[str]) -> dict | None:
     Rz = np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]])
     E = np.einsum("ji,tjk->tik", Rz, D)
     full = np.degrees(np.arccos(np.clip((np.trace(E, axis1=1, axis2=2) - 1) / 2, -1, 1)))
-    return {"frames": int(both.sum()), "axis_median_deg": float(np.median(ax)),
-            "axis_p95_deg": float(np.percentile(ax, 95)), "rotation_median_deg":
-            float(np.median(full)), "roll_offset_deg": float(np.degrees(phi))}
+    # which view is wrong: the forearm's 3D direction triangulated from the two image axes
+    # (each view's axis and the ray through its centre span a plane; the planes meet in it),
+    # against each view's own 3D axis (the image axes are accurate; the tilt out of the image
+    # plane is what one view alone hardly sees)
+    planes, rays = [], []
+    for K, P in zip(Ks, poses):
+        c = P[:n, :3, 3]
+        ends = [c, c - 0.05 * P[:n, :3, 2]]
+        r = [np.einsum("ij,tj->ti", np.linalg.inv(K), np.c_[_px(K, q), np.ones(n)])
+             for q in ends]
+        nrm = np.cross(r[0], r[1])
+        planes.append(nrm / np.linalg.norm(nrm, axis=1, keepdims=True))
+        rays.append(r[0] / np.linalg.norm(r[0], axis=1, keepdims=True))
+    a1 = np.cross(planes[0] @ R01.T, planes[1])
+    a1 /= np.linalg.norm(a1, axis=1, keepdims=True)
+    a1 *= np.sign(np.sum(a1 * poses[1][:n, :3, 2], axis=1))[:, None]
+    a0 = a1 @ R01
+    out = {"frames": int(both.sum()), "axis_median_deg": float(np.median(ax)),
+           "axis_p95_deg": float(np.percentile(ax, 95)), "rotation_median_deg":
+           float(np.median(full)), "roll_offset_deg": float(np.degrees(phi))}
+    for k, (a, P, r) in enumerate(zip((a0, a1), poses, rays)):
+        err = np.degrees(np.arccos(np.clip(np.sum(a * P[:n, :3, 2], axis=1), -1, 1)))
+        tilt = np.degrees(np.arcsin(np.clip(np.sum(a * r, axis=1), -1, 1)))
+        own = np.degrees(np.arcsin(np.clip(np.sum(P[:n, :3, 2] * r, axis=1), -1, 1)))
+        out[f"cam{k}_vs_triangulated_deg"] = float(np.median(err[both]))
+        out[f"cam{k}_tilt_true_deg"] = float(np.median(tilt[both]))
+        out[f"cam{k}_tilt_ours_deg"] = float(np.median(own[both]))
+    return out
+
+
+def _px(K, X):
+    return (X[:, :2] / X[:, 2:3]) * np.array([K[0, 0], K[1, 1]]) + K[:2, 2]
 
 
 def _f(x, fmt="{:.2f}"):
