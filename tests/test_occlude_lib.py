@@ -59,3 +59,21 @@ def test_depth_scale_is_the_closed_form_least_squares():
     z = X[:, 2]
     assert depth_scale(D, pts, X, P, 3) == pytest.approx(np.dot(d, z) / np.dot(d, d), rel=1e-6)
     assert np.isnan(depth_scale(D, pts[:2], X[:2], P, 3))      # too few anchors
+
+
+def test_depth_scale_ignores_anchors_on_another_surface():
+    # 6 of 30 anchors were tracked just off the arm: D there is the background, 5x farther
+    rng = np.random.default_rng(1)
+    D = rng.uniform(1.0, 2.0, (50, 60)).astype(np.float32)
+    pts = np.stack([rng.uniform(5, 55, 30), rng.uniform(5, 45, 30)], 1)
+    from stages.geometry._pose import sample_depth
+
+    d = sample_depth(D, pts)
+    X = np.stack([np.zeros(30), np.zeros(30), 0.7 * d * (1 + rng.normal(0, 0.01, 30))], 1)
+    far = np.round(pts[:6]).astype(int)
+    D[far[:, 1], far[:, 0]] *= 5.0
+    s = depth_scale(D, pts, X, np.eye(4), 3)
+    assert s == pytest.approx(0.7, rel=0.02)
+    # the plain closed form over all anchors would be far off
+    d_all = sample_depth(D, pts)
+    assert np.dot(d_all, X[:, 2]) / np.dot(d_all, d_all) < 0.4

@@ -1,7 +1,8 @@
 """The `occlude` stage: occlusion (supplement Sec. B).
 
 `occlude`: per frame, the closed-form depth scale s_t = sum(D x z) / sum(D^2) over the tracked
-inlier anchors (D = scene depth at the track, z = anchor depth under the frame's pose), then
+inlier anchors (D = scene depth at the track, z = anchor depth under the frame's pose; anchors
+whose own ratio z / D is far from the median are left out: they sample another surface), then
 where the bracelet's rendered depth is in front of s_t * D. As printed, the paper's O_t is 1
 where the scene is in front and the preview then weights the bracelet by blur(O_t); that is
 inverted. Here the bracelet's weight is M = alpha x (G_sigma * F), with F = 1 where the bracelet
@@ -24,8 +25,12 @@ class OccludeCfg(StageConfig):
     min_points: int = Field(3, ge=1, description="anchors needed to estimate s_t")
 
 
+RATIO_TOL = 0.15   # anchors whose z / D is this far (relative) from the median are not used
+
+
 def depth_scale(D, pts, X_obj, P, min_points: int) -> float:
-    """Closed-form s_t (supplement Sec. B); NaN if fewer than min_points usable anchors."""
+    """Closed-form s_t (supplement Sec. B) over the anchors that agree with the median ratio
+    z / D (within RATIO_TOL); NaN if fewer than min_points of them."""
     import numpy as np
 
     from stages.geometry._pose import sample_depth
@@ -38,6 +43,15 @@ def depth_scale(D, pts, X_obj, P, min_points: int) -> float:
     if ok.sum() < min_points:
         return float("nan")
     d, z = d[ok].astype(np.float64), z[ok]
+    # an anchor tracked just off the arm samples the background's depth (pillow clip, frame 0:
+    # s_t = 0.18 hid the band's front): the closed form over the anchors whose own ratio is
+    # within RATIO_TOL of the median ratio
+    r = z / np.maximum(d, 1e-12)
+    med = float(np.median(r))
+    keep = np.abs(r - med) <= RATIO_TOL * med
+    if keep.sum() < min_points:
+        return float("nan")
+    d, z = d[keep], z[keep]
     return float(np.dot(d, z) / np.dot(d, d))
 
 
