@@ -78,3 +78,28 @@ def test_depth_at_center_adds_the_radius_and_rejects_holes():
     with pytest.raises(_place.PlaceError, match="no valid depth"):
         _place.depth_at_center(D, (10, 10), 0.03)
 
+
+
+def test_hand_pitch_reads_the_hands_3d_tilt():
+    from stages.geometry.place import hand_pitch
+
+    T = 30
+    world = np.full((T, 21, 3), np.nan)
+    world[:, 0] = 0.0
+    # wrist -> middle knuckle 8 cm, its far end 4 cm nearer the camera: 30 deg toward it
+    world[:, 9] = [0.08 * math.cos(math.radians(30)), 0.0, -0.04]
+    score = np.full(T, 0.9)
+    lm = {"hand_score": score, "hand_world": world}
+    assert hand_pitch(lm, 15) == pytest.approx(30.0, abs=1e-6)
+    # a few wild frames do not move the median
+    world[10:13, 9] = [0.0, 0.0, 0.08]
+    assert hand_pitch(lm, 15) == pytest.approx(30.0, abs=1e-6)
+    # only confident hands near the frame count; fewer than three: unknown
+    score[:] = 0.0
+    score[[0, 1, 2]] = 0.9
+    assert hand_pitch(lm, 2) == pytest.approx(30.0, abs=1e-6)
+    assert hand_pitch(lm, 25) is None
+    # the drawn placement takes it as pitch_deg (hand end toward the camera: -z)
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    P = _place.pose_from_placement(K, [320, 240], [270, 240], [370, 240], 0.5, pitch_deg=30.0)
+    assert P[2, 2] == pytest.approx(-math.sin(math.radians(30)), abs=1e-9)

@@ -82,8 +82,7 @@ class AutoCfg(_Common):
     @classmethod
     def _manual_keys(cls, v):
         if isinstance(v, dict):
-            given = [k for k in ("center", "elbow", "hand", "depth", "width_px", "pitch_deg")
-                     if k in v]
+            given = [k for k in ("center", "elbow", "hand", "depth", "width_px") if k in v]
             if given:
                 raise ValueError(f"{', '.join(given)}: keys of a placement by hand; add "
                                  f"`impl: manual` to the place section (the default, `auto`, "
@@ -99,6 +98,10 @@ class AutoCfg(_Common):
     width_factor: float = Field(1.0, gt=0.3, le=3, description="bracelet inner diameter / "
                                 "measured wrist width")
     roll_deg: float = 0.0
+    pitch_deg: float | None = Field(None, ge=-89, le=89, description="the forearm's tilt, hand "
+                                    "end toward the camera (default: the hand's own tilt in "
+                                    "MediaPipe's 3D hand landmarks around the placement frame, "
+                                    "0 where no hand is seen)")
     want_anchors: int = Field(24, ge=4, description="loosen the detection until this many")
     min_anchors: int = Field(4, ge=4, description="fewer usable anchors is an error")
 
@@ -314,6 +317,31 @@ def placement_from_landmarks(landmarks, f: int, W: int, H: int, offset_widths: f
             "width_px": wpx * width_factor}
 
 
+def hand_pitch(landmarks, f: int, span: int = 10, min_frames: int = 3) -> float | None:
+    """The forearm's tilt out of the image plane at frame f, degrees, hand end toward the
+    camera (pose_from_placement's pitch_deg): the median over confident hands (score > 0.5)
+    within +-span frames of the tilt of wrist -> middle knuckle (landmarks 0 -> 9) in
+    MediaPipe's metric 3D hand landmarks (camera-aligned axes, z away). A single view sees
+    this tilt from nothing else; the hand tilts less than the forearm when the wrist bends
+    (handpose3d, the forearm triangulated from both views: hand 44 / forearm 57 deg toward the
+    camera on cam0, 16 / 22 on cam1). None with fewer than min_frames such hands."""
+    import numpy as np
+
+    T = int(landmarks["hand_score"].shape[0])
+    a, b = max(0, f - span), min(T, f + span + 1)
+    hs = np.asarray(landmarks["hand_score"][a:b], np.float64)
+    hw = np.asarray(landmarks["hand_world"][a:b], np.float64)
+    ok = (hs > 0.5) & np.isfinite(hw[:, [0, 9]]).all(axis=(1, 2))
+    if ok.sum() < min_frames:
+        return None
+    d = hw[ok, 9] - hw[ok, 0]
+    n = np.linalg.norm(d, axis=1)
+    good = n > 1e-4
+    if good.sum() < min_frames:
+        return None
+    return float(-np.degrees(np.median(np.arcsin(np.clip(d[good, 2] / n[good], -1, 1)))))
+
+
 @stage("place", impl="auto", config=AutoCfg, outputs=PLACE, inputs=_inputs_auto,
        default=True, version=1)
 def place_auto(camera, splat, landmarks, depth=None, *, cfg: AutoCfg, log) -> dict:
@@ -334,6 +362,14 @@ def place_auto(camera, splat, landmarks, depth=None, *, cfg: AutoCfg, log) -> di
         raise ValueError(f"place: the landmark stage does not see the wrist, forearm axis and "
                          f"width on frame {f}; choose another place.frame or leave it unset")
     pl = placement_from_landmarks(landmarks, f, W, H, cfg.offset_widths, cfg.width_factor)
+    pitch = cfg.pitch_deg
+    if pitch is None:
+        pitch = hand_pitch(landmarks, f)
+        if pitch is None:
+            pitch = 0.0
+        else:
+            log(f"forearm tilt {pitch:+.0f} deg (hand end toward the camera), from the hand's "
+                f"3D landmarks around frame {f}")
     base = cfg.model_dump(include=set(_Common.model_fields))
     base["frame"] = f
     tries = [(cfg.quality, cfg.min_distance, cfg.band_elbow),
@@ -343,7 +379,7 @@ def place_auto(camera, splat, landmarks, depth=None, *, cfg: AutoCfg, log) -> di
     best, err = None, None
     for i, (q, md, be) in enumerate(tries):
         man = ManualCfg(**{**base, **pl, "quality": q, "min_distance": md, "band_elbow": be,
-                           "roll_deg": cfg.roll_deg})
+                           "roll_deg": cfg.roll_deg, "pitch_deg": pitch})
         try:
             # the last try takes any anchor at all: the pose stage's landmark terms carry the
             # frames the anchors cannot
@@ -365,7 +401,7 @@ def place_auto(camera, splat, landmarks, depth=None, *, cfg: AutoCfg, log) -> di
         log(f"anchor detection loosened to quality {used[0]:.4g}, min_distance {used[1]}, "
             f"band_elbow {used[2]:.3g} m: {len(out['anchors'])} anchors")
     lm = {k: float(np.asarray(landmarks[k][f])) for k in ("conf", "axis_conf", "width_conf")}
-    out["attrs"]["placement"] = {**pl, "frame": f, **lm,
+    out["attrs"]["placement"] = {**pl, "frame": f, "pitch_deg": pitch, **lm,
                                  "anchor_settings": {"quality": used[0], "min_distance": used[1],
                                                      "band_elbow": used[2]}}
     return out
