@@ -169,7 +169,7 @@ class JointCfg(PnpCfg):
     sigma_width: float = Field(0.08, gt=0, description="arm-width noise (log ratio)")
     sigma_roll_deg: float = Field(20.0, gt=0, description="hand-plane roll noise, degrees")
     sigma_acc_m: float = Field(0.001, gt=0, description="constant-velocity prior, m/frame^2")
-    sigma_acc_deg: float = Field(0.2, gt=0, description="constant-velocity prior, "
+    sigma_acc_deg: float = Field(0.3, gt=0, description="constant-velocity prior, "
                                                         "degrees/frame^2")
     max_center_widths: float = Field(1.0, gt=0, description="a frame whose wrist-centre "
                                      "disagrees with the landmarks by more wrist widths is "
