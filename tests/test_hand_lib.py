@@ -303,3 +303,19 @@ def test_native_start_up_lines_are_dropped_and_errors_kept(capfd):
     assert "inference_feedback_manager" not in err and "XNNPACK" not in err
     assert "InitializeLog" not in err
     assert "a real error" in err and "a Python warning" in err
+
+
+def test_hand_tilt_deg_from_the_3d_landmarks():
+    import math
+
+    from stages.geometry._hand import hand_tilt_deg
+
+    w = np.full((3, 21, 3), np.nan)
+    w[:, 0] = 0.0
+    w[0, 9] = [0.0, -0.08, 0.0]                                        # in the image plane
+    w[1, 9] = [0.0, -0.08 * math.cos(math.radians(40)), -0.08 * math.sin(math.radians(40))]
+    w[2, 9] = [0.0, -0.08, 0.0]
+    t = hand_tilt_deg(w, [0.9, 0.9, 0.2])                              # frame 2: unsure
+    assert t[0] == pytest.approx(0.0, abs=1e-9)
+    assert t[1] == pytest.approx(40.0, abs=1e-9)                       # toward the camera
+    assert np.isnan(t[2])

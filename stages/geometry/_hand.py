@@ -112,6 +112,22 @@ def native_logs_filtered():
                 sys.stderr.write("\n".join(keep) + "\n")
 
 
+def hand_tilt_deg(hand_world, hand_score, min_score: float = 0.5) -> np.ndarray:
+    """f64[T] degrees, hand end toward the camera positive (place's pitch_deg): the tilt out of
+    the image plane of wrist -> middle knuckle (landmarks 0 -> 9) in MediaPipe's metric 3D hand
+    landmarks f[T,21,3] (camera-aligned axes, z away), on frames whose hand score exceeds
+    min_score; NaN elsewhere. The hand tilts less than the forearm when the wrist bends
+    (handpose3d, the forearm triangulated from both views: hand 44 / forearm 57 deg on cam0,
+    16 / 22 on cam1)."""
+    w = np.asarray(hand_world, np.float64)
+    d = w[:, 9] - w[:, 0]
+    n = np.linalg.norm(d, axis=1)
+    ok = (np.asarray(hand_score, np.float64) > min_score) & np.isfinite(n) & (n > 1e-4)
+    out = np.full(len(d), np.nan)
+    out[ok] = -np.degrees(np.arcsin(np.clip(d[ok, 2] / n[ok], -1.0, 1.0)))
+    return out
+
+
 def solutions(*names: str, who: str = "hand detection") -> tuple:
     """MediaPipe's legacy solution modules `names` (e.g. "hands", "pose"), or one ValueError
     naming `who` needs them and how to install MediaPipe."""

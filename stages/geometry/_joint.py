@@ -28,6 +28,9 @@ residual, i.e. the residual is scaled by sqrt(c_k); NaN observations are dropped
   (m / sigma_acc_m) and ``log(R_t^T R_{t+1}) - log(R_{t-1}^T R_t)`` (deg / sigma_acc_deg);
 * reference: ``ref_frame``'s pose is held at ``ref_pose`` exactly (default), or tied to it by
   a soft prior when ``ref_sigma=(m, deg)`` is given;
+* tilt (optional): the axis's tilt out of the image plane (:func:`pitch_deg`) against an
+  observed ``pitch_deg[t]`` (deg / sigma_pitch_deg), weight pitch_conf: the hand's own tilt in
+  MediaPipe's 3D hand landmarks, the one single-view cue for it besides the anchors;
 * a weak prior toward ``init`` (camera-frame rotation vector of ``R_t init_t^T`` in deg /
   sigma_init_deg, default 90, and ``t_t - init_t`` in m / sigma_init_m, default 0.1): it only
   holds directions nothing else observes (without it, landmark-only clips let the forearm's
@@ -182,6 +185,15 @@ def _project_cam(K: np.ndarray, Xc: np.ndarray) -> np.ndarray:
     return np.stack([K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 1] * y + K[1, 2]], axis=-1)
 
 
+def pitch_deg(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """f64[...]: the bracelet axis's tilt out of the image plane, degrees, hand end toward the
+    camera positive (place's pitch_deg): minus the angle between object +z (R[..., :, 2]) and
+    the plane normal to the viewing ray through the centre t."""
+    ray = t / np.maximum(np.linalg.norm(t, axis=-1, keepdims=True), 1e-12)
+    s = np.clip(np.sum(R[..., :, 2] * ray, axis=-1), -1.0, 1.0)
+    return -np.degrees(np.arcsin(s))
+
+
 def _signed_angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Signed angle (rad) from 2-D vectors a to b, f[...,2] -> f[...]."""
     return np.arctan2(a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0],
@@ -233,6 +245,7 @@ class _Problem:
         self.xi, self.xw = sel("axis_px", "axis_conf", "axis_ok")
         self.di, self.dw = sel("width_px", "width_conf", "width_ok")
         self.ri, self.rw = sel("palm_normal", "palm_conf", "palm_ok")
+        self.pi, self.pw = sel("pitch_deg", "pitch_conf", "pitch_ok")
         self.triples = np.arange(1, n - 1) if n >= 3 else np.zeros(0, int)
         self.init_prior = d["sigma_init"] is not None and len(self.free) > 0
         self.ref_soft = d["ref_soft"] if (fixed is None and d["ref_local"] is not None
@@ -276,6 +289,9 @@ class _Problem:
             i = self.ri
             n_obj = np.einsum("nji,nj->ni", R[i], d["palm_normal"][self.frames[i]])
             e["roll"] = _signed_angle(n_obj[:, :2], d["palm_obj"][None, :2])
+        if len(self.pi):
+            i = self.pi
+            e["pitch"] = pitch_deg(R[i], t[i]) - d["pitch_deg"][self.frames[i]]
         return e
 
     # -- whitened residual blocks
@@ -317,6 +333,9 @@ class _Problem:
         if "roll" in e:
             out.append(e["roll"] * self.rw / d["sigma_roll"])
             fr.append(self.ri)
+        if "pitch" in e:
+            out.append(e["pitch"] * self.pw / d["sigma_pitch"])
+            fr.append(self.pi)
         if self.ref_soft is not None:
             i = d["ref_local"](self.frames)
             P = d["ref_pose"]
@@ -553,7 +572,8 @@ def estimate_poses(K, init, *, ref_frame=None, ref_pose=None,
                    sigma_roll_deg=15.0, sigma_acc_m=0.004, sigma_acc_deg=2.0,
                    loss="soft_l1", window=None, overlap=None, max_nfev=100,
                    reject_px=None, ref_sigma=None, sigma_init_m=0.1, sigma_init_deg=90.0,
-                   solver="lm", progress=None) -> dict:
+                   pitch_deg=None, pitch_conf=None, sigma_pitch_deg=20.0, solver="lm",
+                   progress=None) -> dict:
     """Jointly estimate all T bracelet poses of a clip (see the module docstring for the terms).
 
     K: f64[3,3] px. init: f[T,4,4] initial object-to-camera poses (e.g. per-frame PnP, or the
@@ -627,6 +647,15 @@ def estimate_poses(K, init, *, ref_frame=None, ref_pose=None,
             raise JointError(f"ref_frame: expected an int in 0..{t_n - 1}, got {ref_frame!r}")
         ref_frame = int(ref_frame)
         ref_T = check_pose(ref_pose, "ref_pose", error=JointError)
+    d["pitch_deg"] = None
+    if pitch_deg is not None:
+        pd = _arr(pitch_deg, (t_n,), "pitch_deg")
+        if np.any(np.abs(pd[np.isfinite(pd)]) >= 90):
+            raise JointError("pitch_deg: expected degrees in (-90, 90) (NaN: none)")
+        _positive(sigma_pitch_deg=sigma_pitch_deg)
+        d["pitch_deg"], d["sigma_pitch"] = pd, float(sigma_pitch_deg)
+        d["pitch_ok"] = np.isfinite(pd)
+    d["pitch_conf"] = _conf(pitch_conf, t_n, "pitch_conf")
     d["sigma_init"] = None
     if sigma_init_m is not None or sigma_init_deg is not None:
         if sigma_init_m is None or sigma_init_deg is None:

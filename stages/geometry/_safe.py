@@ -251,6 +251,16 @@ def joint_pose(cfg, p: dict, place, camera, landmarks, log):
         if cal["palm_normal_obj"] is not None:
             kw.update(palm_normal=lm["palm_normal"], palm_conf=lm["hand_score"],
                       palm_normal_obj=cal["palm_normal_obj"], sigma_roll_deg=cfg.sigma_roll_deg)
+        if getattr(cfg, "sigma_pitch_deg", None) is not None:
+            from stages.geometry._hand import hand_tilt_deg
+
+            # the hand's own tilt, a running median over 11 frames (the per-frame 3D
+            # landmarks scatter by ~15 deg)
+            tilt = running_median(hand_tilt_deg(landmarks["hand_world"][:], lm["hand_score"]),
+                                  5)
+            if np.isfinite(tilt).any():
+                kw.update(pitch_deg=tilt, pitch_conf=lm["hand_score"],
+                          sigma_pitch_deg=cfg.sigma_pitch_deg)
     if lm is not None:
         init = landmark_init(K, init, flag, lm, cal)
 

@@ -319,27 +319,18 @@ def placement_from_landmarks(landmarks, f: int, W: int, H: int, offset_widths: f
 
 def hand_pitch(landmarks, f: int, span: int = 10, min_frames: int = 3) -> float | None:
     """The forearm's tilt out of the image plane at frame f, degrees, hand end toward the
-    camera (pose_from_placement's pitch_deg): the median over confident hands (score > 0.5)
-    within +-span frames of the tilt of wrist -> middle knuckle (landmarks 0 -> 9) in
-    MediaPipe's metric 3D hand landmarks (camera-aligned axes, z away). A single view sees
-    this tilt from nothing else; the hand tilts less than the forearm when the wrist bends
-    (handpose3d, the forearm triangulated from both views: hand 44 / forearm 57 deg toward the
-    camera on cam0, 16 / 22 on cam1). None with fewer than min_frames such hands."""
+    camera (pose_from_placement's pitch_deg): the median over the confident hands within
+    +-span frames of their own tilt (stages/geometry/_hand.hand_tilt_deg); one view sees this
+    tilt from nothing else. None with fewer than min_frames such hands."""
     import numpy as np
+
+    from stages.geometry._hand import hand_tilt_deg
 
     T = int(landmarks["hand_score"].shape[0])
     a, b = max(0, f - span), min(T, f + span + 1)
-    hs = np.asarray(landmarks["hand_score"][a:b], np.float64)
-    hw = np.asarray(landmarks["hand_world"][a:b], np.float64)
-    ok = (hs > 0.5) & np.isfinite(hw[:, [0, 9]]).all(axis=(1, 2))
-    if ok.sum() < min_frames:
-        return None
-    d = hw[ok, 9] - hw[ok, 0]
-    n = np.linalg.norm(d, axis=1)
-    good = n > 1e-4
-    if good.sum() < min_frames:
-        return None
-    return float(-np.degrees(np.median(np.arcsin(np.clip(d[good, 2] / n[good], -1, 1)))))
+    t = hand_tilt_deg(landmarks["hand_world"][a:b], landmarks["hand_score"][a:b])
+    t = t[np.isfinite(t)]
+    return float(np.median(t)) if len(t) >= min_frames else None
 
 
 @stage("place", impl="auto", config=AutoCfg, outputs=PLACE, inputs=_inputs_auto,

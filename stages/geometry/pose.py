@@ -171,6 +171,10 @@ class JointCfg(PnpCfg):
     sigma_acc_m: float = Field(0.001, gt=0, description="constant-velocity prior, m/frame^2")
     sigma_acc_deg: float = Field(0.3, gt=0, description="constant-velocity prior, "
                                                         "degrees/frame^2")
+    sigma_pitch_deg: float | None = Field(40.0, gt=0, description="the forearm's tilt out of "
+                                          "the image plane against the hand's own tilt in the "
+                                          "3D hand landmarks (null: off; the hand tilts less "
+                                          "than the forearm where the wrist bends)")
     max_center_widths: float = Field(1.0, gt=0, description="a frame whose wrist-centre "
                                      "disagrees with the landmarks by more wrist widths is "
                                      "not supported")
