@@ -319,3 +319,17 @@ def test_hand_tilt_deg_from_the_3d_landmarks():
     assert t[0] == pytest.approx(0.0, abs=1e-9)
     assert t[1] == pytest.approx(40.0, abs=1e-9)                       # toward the camera
     assert np.isnan(t[2])
+
+
+def test_straightness_of_the_hand_against_the_forearm():
+    from stages.geometry._hand import straightness
+
+    hand = np.full((4, 21, 2), np.nan)
+    hand[:, 0] = [100.0, 100.0]
+    # forearm axis toward the elbow: -x, so the hand continues it along +x
+    axis = np.tile([-1.0, 0.0], (4, 1))
+    for i, deg in enumerate((0.0, 30.0, 60.0)):
+        r = np.radians(deg)
+        hand[i, 9] = hand[i, 0] + 50.0 * np.array([np.cos(r), np.sin(r)])
+    s = straightness(hand, axis)                  # frame 3: no knuckle -> unknown
+    np.testing.assert_allclose(s, [1.0, 0.5, 0.0, 0.0], atol=1e-9)

@@ -128,6 +128,29 @@ def hand_tilt_deg(hand_world, hand_score, min_score: float = 0.5) -> np.ndarray:
     return out
 
 
+STRAIGHT_DEG = (20.0, 40.0)   # a hand bent this much off the forearm in the image: full / no
+
+
+def straightness(hand, axis) -> np.ndarray:
+    """f64[T] 0..1: how well the hand continues the forearm in the image, from the angle between
+    wrist -> middle knuckle (hand f[T,21,2] px) and the forearm's direction toward the hand
+    (-axis f[T,2], the landmarks' wrist -> elbow axis): 1 up to STRAIGHT_DEG[0], 0 from
+    STRAIGHT_DEG[1] (0 where unknown). Where the wrist bends, the hand's tilt is not the
+    forearm's (bends on the shared clips, median: handpose3d 13-14, backpack 23, pillow 35,
+    teddy 80 deg)."""
+    h = np.asarray(hand, np.float64)
+    a = np.asarray(axis, np.float64)
+    d = h[:, 9] - h[:, 0]
+    nd, na = np.linalg.norm(d, axis=1), np.linalg.norm(a, axis=1)
+    ok = np.isfinite(nd) & np.isfinite(na) & (nd > 1e-9) & (na > 1e-9)
+    out = np.zeros(len(d))
+    c = -np.sum(d[ok] * a[ok], axis=1) / (nd[ok] * na[ok])
+    bend = np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+    lo, hi = STRAIGHT_DEG
+    out[ok] = np.clip((hi - bend) / (hi - lo), 0.0, 1.0)
+    return out
+
+
 def solutions(*names: str, who: str = "hand detection") -> tuple:
     """MediaPipe's legacy solution modules `names` (e.g. "hands", "pose"), or one ValueError
     naming `who` needs them and how to install MediaPipe."""

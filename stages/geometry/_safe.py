@@ -252,15 +252,15 @@ def joint_pose(cfg, p: dict, place, camera, landmarks, log):
             kw.update(palm_normal=lm["palm_normal"], palm_conf=lm["hand_score"],
                       palm_normal_obj=cal["palm_normal_obj"], sigma_roll_deg=cfg.sigma_roll_deg)
         if getattr(cfg, "sigma_pitch_deg", None) is not None:
-            from stages.geometry._hand import hand_tilt_deg
+            from stages.geometry._hand import hand_tilt_deg, straightness
 
             # the hand's own tilt, a running median over 11 frames (the per-frame 3D
-            # landmarks scatter by ~15 deg)
+            # landmarks scatter by ~15 deg), trusted as far as the hand continues the forearm
             tilt = running_median(hand_tilt_deg(landmarks["hand_world"][:], lm["hand_score"]),
                                   5)
-            if np.isfinite(tilt).any():
-                kw.update(pitch_deg=tilt, pitch_conf=lm["hand_score"],
-                          sigma_pitch_deg=cfg.sigma_pitch_deg)
+            w = lm["hand_score"] * straightness(landmarks["hand"][:], lm["axis"])
+            if (np.isfinite(tilt) & (w > 0)).any():
+                kw.update(pitch_deg=tilt, pitch_conf=w, sigma_pitch_deg=cfg.sigma_pitch_deg)
     if lm is not None:
         init = landmark_init(K, init, flag, lm, cal)
 

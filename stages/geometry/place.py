@@ -320,15 +320,20 @@ def placement_from_landmarks(landmarks, f: int, W: int, H: int, offset_widths: f
 def hand_pitch(landmarks, f: int, span: int = 10, min_frames: int = 3) -> float | None:
     """The forearm's tilt out of the image plane at frame f, degrees, hand end toward the
     camera (pose_from_placement's pitch_deg): the median over the confident hands within
-    +-span frames of their own tilt (stages/geometry/_hand.hand_tilt_deg); one view sees this
-    tilt from nothing else. None with fewer than min_frames such hands."""
+    +-span frames that continue the forearm (_hand.straightness >= 0.5) of their own tilt
+    (_hand.hand_tilt_deg); one view sees this tilt from nothing else. None with fewer than
+    min_frames such hands."""
     import numpy as np
 
-    from stages.geometry._hand import hand_tilt_deg
+    from stages.geometry._hand import hand_tilt_deg, straightness
 
     T = int(landmarks["hand_score"].shape[0])
     a, b = max(0, f - span), min(T, f + span + 1)
     t = hand_tilt_deg(landmarks["hand_world"][a:b], landmarks["hand_score"][a:b])
+    if "hand" in landmarks and "axis" in landmarks:
+        # only hands that continue the forearm: a bent wrist tilts the hand, not the arm
+        t = np.where(straightness(landmarks["hand"][a:b], landmarks["axis"][a:b]) >= 0.5, t,
+                     np.nan)
     t = t[np.isfinite(t)]
     return float(np.median(t)) if len(t) >= min_frames else None
 
