@@ -125,8 +125,8 @@ def two_view(sets: list[str]) -> dict | None:
     (R_01 = R_1 R_0^T from rot_trans_c0/c1.dat): the angle between the bracelet axes, and the
     whole rotation once the constant roll offset about the axis (each view places its own
     roll) is removed; and per view, its 3D axis against the axis triangulated from both views'
-    image axes, with that axis's tilt out of the image plane and the view's own tilt; frames
-    shown in both views."""
+    image axes, with that axis's tilt out of the image plane and the view's own (as
+    place.pitch_deg: hand end toward the camera positive); frames shown in both views."""
     cal = ROOT.parent / "shared" / "data" / "calibration"
 
     def rt(path):
@@ -165,15 +165,15 @@ def two_view(sets: list[str]) -> dict | None:
     # (each view's axis and the ray through its centre span a plane; the planes meet in it),
     # against each view's own 3D axis (the image axes are accurate; the tilt out of the image
     # plane is what one view alone hardly sees)
-    planes, rays = [], []
+    from stages.evaluate.real import bracelet_image
+    from stages.geometry._joint import pitch_deg
+
+    planes = []
     for K, P in zip(Ks, poses):
-        c = P[:n, :3, 3]
-        ends = [c, c - 0.05 * P[:n, :3, 2]]
-        r = [np.einsum("ij,tj->ti", np.linalg.inv(K), np.c_[_px(K, q), np.ones(n)])
-             for q in ends]
+        c, a = bracelet_image(K, P[:n])                 # image centre and axis direction
+        r = [np.einsum("ij,tj->ti", np.linalg.inv(K), np.c_[q, np.ones(n)]) for q in (c, c + a)]
         nrm = np.cross(r[0], r[1])
         planes.append(nrm / np.linalg.norm(nrm, axis=1, keepdims=True))
-        rays.append(r[0] / np.linalg.norm(r[0], axis=1, keepdims=True))
     a1 = np.cross(planes[0] @ R01.T, planes[1])
     a1 /= np.linalg.norm(a1, axis=1, keepdims=True)
     a1 *= np.sign(np.sum(a1 * poses[1][:n, :3, 2], axis=1))[:, None]
@@ -181,18 +181,14 @@ def two_view(sets: list[str]) -> dict | None:
     out = {"frames": int(both.sum()), "axis_median_deg": float(np.median(ax)),
            "axis_p95_deg": float(np.percentile(ax, 95)), "rotation_median_deg":
            float(np.median(full)), "roll_offset_deg": float(np.degrees(phi))}
-    for k, (a, P, r) in enumerate(zip((a0, a1), poses, rays)):
+    for k, (a, P) in enumerate(zip((a0, a1), poses)):
         err = np.degrees(np.arccos(np.clip(np.sum(a * P[:n, :3, 2], axis=1), -1, 1)))
-        tilt = np.degrees(np.arcsin(np.clip(np.sum(a * r, axis=1), -1, 1)))
-        own = np.degrees(np.arcsin(np.clip(np.sum(P[:n, :3, 2] * r, axis=1), -1, 1)))
         out[f"cam{k}_vs_triangulated_deg"] = float(np.median(err[both]))
-        out[f"cam{k}_tilt_true_deg"] = float(np.median(tilt[both]))
-        out[f"cam{k}_tilt_ours_deg"] = float(np.median(own[both]))
+        # tilt out of the image plane, hand end toward the camera positive (place.pitch_deg)
+        out[f"cam{k}_pitch_true_deg"] = float(np.median(pitch_deg(a, P[:n, :3, 3])[both]))
+        out[f"cam{k}_pitch_ours_deg"] = float(np.median(
+            pitch_deg(P[:n, :3, 2], P[:n, :3, 3])[both]))
     return out
-
-
-def _px(K, X):
-    return (X[:, :2] / X[:, 2:3]) * np.array([K[0, 0], K[1, 1]]) + K[:2, 2]
 
 
 def _f(x, fmt="{:.2f}"):

@@ -255,7 +255,7 @@ def test_tilt_term_fixes_the_tilt_out_of_the_image_plane():
     tilt = Rot.from_euler("y", 30, degrees=True).as_matrix()    # hand end 30 deg away
     gt[:, :3, :3] = tilt @ gt[:, :3, :3]
     lm, _ = _landmarks(rng, gt)
-    true_tilt = JO.pitch_deg(gt[:, :3, :3], gt[:, :3, 3])
+    true_tilt = JO.pitch_deg(gt[:, :3, 2], gt[:, :3, 3])
     assert np.abs(true_tilt).min() > 20                          # the clip is tilted
     init = gt.copy()
     for i in range(len(init)):                                   # untilt every start pose
@@ -265,12 +265,12 @@ def test_tilt_term_fixes_the_tilt_out_of_the_image_plane():
         ang = np.arcsin(np.linalg.norm(ax))
         R = Rot.from_rotvec(ax / np.linalg.norm(ax) * ang).as_matrix()
         init[i, :3, :3] = R @ init[i, :3, :3]
-    assert np.abs(JO.pitch_deg(init[:, :3, :3], init[:, :3, 3])).max() < 1e-6
+    assert np.abs(JO.pitch_deg(init[:, :3, 2], init[:, :3, 3])).max() < 1e-6
     obs = true_tilt + rng.normal(0, 5.0, len(gt))
     without = JO.estimate_poses(K, init, **lm)["poses"]
     r = JO.estimate_poses(K, init, pitch_deg=obs, sigma_pitch_deg=10.0, **lm)
-    e0 = np.abs(JO.pitch_deg(without[:, :3, :3], without[:, :3, 3]) - true_tilt)
-    e1 = np.abs(JO.pitch_deg(r["poses"][:, :3, :3], r["poses"][:, :3, 3]) - true_tilt)
+    e0 = np.abs(JO.pitch_deg(without[:, :3, 2], without[:, :3, 3]) - true_tilt)
+    e1 = np.abs(JO.pitch_deg(r["poses"][:, :3, 2], r["poses"][:, :3, 3]) - true_tilt)
     assert np.median(e0) > 8 and np.median(e1) < 4, (np.median(e0), np.median(e1))
     # NaN observations are skipped; a bad one is one line
     obs[::2] = np.nan

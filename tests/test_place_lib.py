@@ -89,7 +89,10 @@ def test_hand_pitch_reads_the_hands_3d_tilt():
     # wrist -> middle knuckle 8 cm, its far end 4 cm nearer the camera: 30 deg toward it
     world[:, 9] = [0.08 * math.cos(math.radians(30)), 0.0, -0.04]
     score = np.full(T, 0.9)
-    lm = {"hand_score": score, "hand_world": world}
+    hand = np.full((T, 21, 2), np.nan)                           # in line with the forearm
+    hand[:, 0], hand[:, 9] = [100.0, 100.0], [150.0, 100.0]
+    axis = np.tile([-1.0, 0.0], (T, 1))
+    lm = {"hand_score": score, "hand_world": world, "hand": hand, "axis": axis}
     assert hand_pitch(lm, 15) == pytest.approx(30.0, abs=1e-6)
     # a few wild frames do not move the median
     world[10:13, 9] = [0.0, 0.0, 0.08]
@@ -99,6 +102,10 @@ def test_hand_pitch_reads_the_hands_3d_tilt():
     score[[0, 1, 2]] = 0.9
     assert hand_pitch(lm, 2) == pytest.approx(30.0, abs=1e-6)
     assert hand_pitch(lm, 25) is None
+    # a hand bent 60 deg off the forearm in the image does not count
+    score[:] = 0.9
+    hand[:, 9] = [125.0, 100.0 + 25.0 * math.sqrt(3)]
+    assert hand_pitch(lm, 15) is None
     # the drawn placement takes it as pitch_deg (hand end toward the camera: -z)
     K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
     P = _place.pose_from_placement(K, [320, 240], [270, 240], [370, 240], 0.5, pitch_deg=30.0)

@@ -185,12 +185,13 @@ def _project_cam(K: np.ndarray, Xc: np.ndarray) -> np.ndarray:
     return np.stack([K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 1] * y + K[1, 2]], axis=-1)
 
 
-def pitch_deg(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """f64[...]: the bracelet axis's tilt out of the image plane, degrees, hand end toward the
-    camera positive (place's pitch_deg): minus the angle between object +z (R[..., :, 2]) and
-    the plane normal to the viewing ray through the centre t."""
+def pitch_deg(z: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """f64[...]: the tilt out of the image plane of the unit camera-frame direction z f[...,3]
+    (the bracelet's +z, toward the hand: ``R[..., :, 2]``) at the point t f[...,3], degrees, the
+    hand end toward the camera positive (place's pitch_deg): minus the angle between z and the
+    plane normal to the viewing ray through t."""
     ray = t / np.maximum(np.linalg.norm(t, axis=-1, keepdims=True), 1e-12)
-    s = np.clip(np.sum(R[..., :, 2] * ray, axis=-1), -1.0, 1.0)
+    s = np.clip(np.sum(z * ray, axis=-1), -1.0, 1.0)
     return -np.degrees(np.arcsin(s))
 
 
@@ -291,7 +292,7 @@ class _Problem:
             e["roll"] = _signed_angle(n_obj[:, :2], d["palm_obj"][None, :2])
         if len(self.pi):
             i = self.pi
-            e["pitch"] = pitch_deg(R[i], t[i]) - d["pitch_deg"][self.frames[i]]
+            e["pitch"] = pitch_deg(R[i][:, :, 2], t[i]) - d["pitch_deg"][self.frames[i]]
         return e
 
     # -- whitened residual blocks

@@ -704,14 +704,13 @@ def _follow(pose_xy, pose_vis, hands_out, mask, size, skin, side, f0, p0) -> dic
                                                    prior=state["axis"])
                 if not np.all(np.isfinite(ax_s)):
                     c_s = 0.0
+            fore = o["elbow"][i] - wrist
             if elbow_ok and c_s >= SKIN_AXIS_PREFER:
                 # a bare forearm seen as skin vetoes a pose elbow off its line (Pose guesses
                 # elbows out of view: seen on handpose3d cam0)
-                fore = o["elbow"][i] - wrist
                 elbow_ok = float(fore @ ax_s) >= math.cos(math.radians(ELBOW_SKIN_DEG)) * float(
                     np.linalg.norm(fore))
             if elbow_ok:
-                fore = o["elbow"][i] - wrist
                 axis, aconf = fore / np.linalg.norm(fore), min(1.0, float(o["elbow_conf"][i]))
                 sources[i] = "pose"
             elif mask is not None:

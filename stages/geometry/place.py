@@ -330,11 +330,9 @@ def hand_pitch(landmarks, f: int, span: int = 10, min_frames: int = 3) -> float 
     T = int(landmarks["hand_score"].shape[0])
     a, b = max(0, f - span), min(T, f + span + 1)
     t = hand_tilt_deg(landmarks["hand_world"][a:b], landmarks["hand_score"][a:b])
-    if "hand" in landmarks and "axis" in landmarks:
-        # only hands that continue the forearm: a bent wrist tilts the hand, not the arm
-        t = np.where(straightness(landmarks["hand"][a:b], landmarks["axis"][a:b]) >= 0.5, t,
-                     np.nan)
-    t = t[np.isfinite(t)]
+    # only hands that continue the forearm: a bent wrist tilts the hand, not the arm
+    t = t[(straightness(landmarks["hand"][a:b], landmarks["axis"][a:b]) >= 0.5)
+          & np.isfinite(t)]
     return float(np.median(t)) if len(t) >= min_frames else None
 
 
