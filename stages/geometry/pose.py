@@ -164,7 +164,7 @@ class JointCfg(PnpCfg):
     landmarks: bool = Field(True, description="use the landmark stage's wrist, forearm axis, "
                                               "width and hand plane")
     sigma_px: float = Field(2.0, gt=0, description="anchor reprojection noise, px")
-    sigma_wrist_px: float = Field(0.25, gt=0, description="wrist-centre noise, wrist widths")
+    sigma_wrist_px: float = Field(0.12, gt=0, description="wrist-centre noise, wrist widths")
     sigma_axis_deg: float = Field(8.0, gt=0, description="forearm-axis noise, degrees")
     sigma_width: float = Field(0.08, gt=0, description="arm-width noise (log ratio)")
     sigma_roll_deg: float = Field(20.0, gt=0, description="hand-plane roll noise, degrees")
