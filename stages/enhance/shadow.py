@@ -4,6 +4,14 @@ A shadow map of the bracelet's Gaussians toward the light fitted by relight (the
 direction of the SH irradiance) plus contact occlusion near the band, applied as a darkening
 of the shading S in M_surr only (never in M_bg). Output: the enhanced shading S (linear RGB)
 and the shadow's visibility factor (1 = unshadowed).
+
+The skin the band rests on is taken from the forearm proxy (the cylinder `place` fitted, at
+the frame's pose) wherever a pixel's ray meets it, and from the aligned depth elsewhere: on
+real footage the estimated depth lies centimetres off the band, so a contact shadow read from
+it alone never shows. The contact shadow's strength follows the scene: the darkening of the
+arm's own shading from its lit to its shaded side (1 - p10 / p90 of the shading's luminance
+on the proxy's pixels), clipped to [contact_min, contact_max]; an evenly lit arm gets a soft
+contact shadow, a contrasty one a deep one.
 """
 
 from __future__ import annotations
@@ -108,9 +116,25 @@ class ShadowCfg(StageConfig):
     cell: float = Field(5e-4, gt=0, description="shadow-map cell, m")
     bias: float = Field(1e-3, ge=0, description="shadow-map depth bias, m")
     soft: int = Field(2, ge=0, le=8, description="PCF radius, cells")
-    contact_sigma: float = Field(0.003, gt=0, description="contact-shadow falloff, m")
-    contact_strength: float = Field(0.4, ge=0, le=1)
+    contact_sigma: float = Field(0.008, gt=0, description="contact-shadow falloff, m")
+    contact_min: float = Field(0.25, ge=0, le=1, description="least contact-shadow strength "
+                               "(share of the light lost where skin touches the band)")
+    contact_max: float = Field(0.6, ge=0, le=1, description="most contact-shadow strength")
     max_direct: float = Field(0.9, ge=0, le=1, description="most of the light a shadow removes")
+    proxy: bool = Field(True, description="the skin under the band from the forearm proxy where "
+                                          "rays meet it (else the aligned depth only)")
+
+
+def contact_strength(shading_luma: np.ndarray, lo: float, hi: float) -> float:
+    """The contact shadow's strength from the scene's own shading contrast: 1 - p10 / p90 of
+    the shading luminance f[M] over the arm, clipped to [lo, hi] (lo with too few pixels)."""
+    v = np.asarray(shading_luma, np.float64)
+    v = v[np.isfinite(v)]
+    if v.size < 16:
+        return float(lo)
+    p10, p90 = np.percentile(v, [10, 90])
+    c = 1.0 - p10 / p90 if p90 > 1e-9 else 0.0
+    return float(np.clip(c, lo, hi))
 
 
 @stage("shadow", impl="physical", config=ShadowCfg, kind="per_frame",
@@ -118,7 +142,7 @@ class ShadowCfg(StageConfig):
        inputs={"relight": "relight", "regions": "regions", "depth": "depth",
                "normals": "normals", "occlude": "occlude", "pose": "pose", "splat": "splat",
                "place": "place", "camera": "camera"},
-       dims_from="camera", default=True, version=1)
+       dims_from="camera", default=True, version=2)
 def shadow_physical(relight, regions, depth, normals, occlude, pose, splat, place, camera, *,
                     cfg: ShadowCfg, t: slice) -> dict:
     """A shadow map of the bracelet toward the fitted light, plus contact occlusion; only the
@@ -127,6 +151,7 @@ def shadow_physical(relight, regions, depth, normals, occlude, pose, splat, plac
 
     from stages.common.camera import unproject
     from stages.common.colour import LUMA64
+    from stages.common.proxy import cylinder_hits
     from stages.enhance.relight import eval_sh
     from stages.splat.gaussians import from_view
 
@@ -145,22 +170,37 @@ def shadow_physical(relight, regions, depth, normals, occlude, pose, splat, plac
     scale = np.asarray(occlude["scale"][t], np.float64)
     poses = pose["poses"][t]
     n, H, W = SURR.shape
+    px = place.attrs.get("proxy") if cfg.proxy else None
     out, vis = np.empty_like(S), np.ones((n, H, W), np.float32)
     for i in range(n):
         region = (SURR[i] > 0) & np.isfinite(D[i]) & (D[i] > 0)
         if not region.any() or not np.isfinite(L[i]).all():
             out[i] = S[i]
             continue
-        ys, xs = np.nonzero(region)
-        s_t = scale[i] if np.isfinite(scale[i]) else 1.0
-        z = s_t * D[i][ys, xs].astype(np.float64)
-        pts = unproject(K, np.stack([xs, ys], 1), z)
         P = poses[i]
+        if px is not None:      # the band's own skin: the proxy, where the ray meets it
+            ys, xs = np.nonzero((SURR[i] > 0) & np.isfinite(D[i]))
+            zp = cylinder_hits(K, P, float(px["radius"]), tuple(px["z_range"]),
+                               np.stack([xs, ys], 1).astype(np.float64))
+            on = np.isfinite(zp) & (zp > 0)
+            keep_px = on | (D[i][ys, xs] > 0)
+            ys, xs, zp, on = ys[keep_px], xs[keep_px], zp[keep_px], on[keep_px]
+        else:
+            ys, xs = np.nonzero(region)
+            zp, on = np.full(len(xs), np.nan), np.zeros(len(xs), bool)
+        if not len(xs):
+            out[i] = S[i]
+            continue
+        s_t = scale[i] if np.isfinite(scale[i]) else 1.0
+        z = np.where(on, zp, s_t * D[i][ys, xs].astype(np.float64))
+        pts = unproject(K, np.stack([xs, ys], 1), z)
         caster = means @ P[:3, :3].T + P[:3, 3]
         v = shadow_visibility(pts, caster, radii, L[i], cell=cfg.cell, bias=cfg.bias,
                               soft=cfg.soft)
-        ao = contact_occlusion(pts, caster, sigma=cfg.contact_sigma,
-                               strength=cfg.contact_strength)
+        arm = on if on.sum() >= 16 else np.ones(len(xs), bool)
+        k = contact_strength(S[i][ys[arm], xs[arm]].astype(np.float64) @ LUMA64,
+                             cfg.contact_min, cfg.contact_max)
+        ao = contact_occlusion(pts, caster, sigma=cfg.contact_sigma, strength=k)
         nrm = N[i][ys, xs].astype(np.float64)
         nn = np.linalg.norm(nrm, axis=1, keepdims=True)
         nrm = np.where(nn > 0.5, nrm / np.maximum(nn, 1e-9), -L[i][None])

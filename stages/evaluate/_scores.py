@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -71,3 +73,65 @@ def region_scores(a, b, region) -> tuple[float, float]:
         return psnr, float("nan")
     _, smap = structural_similarity(a[c], b[c], channel_axis=2, full=True, data_range=255)
     return psnr, float(smap[m].mean())
+
+
+def _grown(mask: np.ndarray, px: int) -> np.ndarray:
+    import cv2
+
+    m = np.asarray(mask).astype(np.uint8)
+    if px <= 0:
+        return m > 0
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
+    return cv2.dilate(m, k) > 0
+
+
+GHOST_LEVEL = 40   # u8 levels: a smoothed pixel this far from the refined frame is a ghost
+GHOST_GROW = 3     # px around the bracelet mask where the re-rendered bracelet may differ
+
+
+def ghost_pixels(final, refined, bracelet, *, level: int = GHOST_LEVEL,
+                 grow: int = GHOST_GROW) -> np.ndarray:
+    """i64[T] per frame: pixels outside the bracelet mask (bracelet f[T,H,W] > 0.01, grown by
+    `grow` px) where the final video differs from the refined (enhanced) frames by more than
+    `level` u8 levels in any channel: what temporal smoothing added that enhancement did not
+    (blobs and rings of a shadow carried by a wrong flow)."""
+    out = np.zeros(len(final), np.int64)
+    for t in range(len(final)):
+        d = np.abs(np.asarray(final[t], np.int16) - np.asarray(refined[t], np.int16)).max(2)
+        out[t] = int(((d > level) & ~_grown(np.asarray(bracelet[t]) > 0.01, grow)).sum())
+    return out
+
+
+def ring_darkening(enhanced, preview, bracelet, background=None, *, arm=None,
+                   ring_px: int | None = None, dark: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
+    """(f64[T] median luminance ratio enhanced / preview on the ring next to the bracelet (NaN
+    where the bracelet is not drawn), i64[T] ring pixels darkened to `dark` or less).
+
+    The ring: pixels within `ring_px` (default 0.5 % of the image diagonal, at least 2) of the
+    bracelet mask (> 0.5), outside the mask (> 0.01) grown by 1 px, outside the background
+    mask and, given `arm` (bool[T,H,W], e.g. the landmark stage's arm mask), on it: the skin,
+    not the floor behind a bangle wider than the wrist. Ratios of linear luminance. A contact
+    shadow shows as a median below 1."""
+    from stages.common.colour import LUMA, to_linear
+
+    T = len(bracelet)
+    H, W = np.asarray(bracelet[0]).shape[:2] if T else (0, 0)
+    r = ring_px if ring_px is not None else max(2, int(round(0.005 * math.hypot(H, W))))
+    med, n_dark = np.full(T, np.nan), np.zeros(T, np.int64)
+    for t in range(T):
+        m = np.asarray(bracelet[t], np.float32)
+        if not (m > 0.5).any():
+            continue
+        ring = _grown(m > 0.5, r) & ~_grown(m > 0.01, 1)
+        if background is not None:
+            ring &= ~np.asarray(background[t]).astype(bool)
+        if arm is not None:
+            ring &= np.asarray(arm[t]).astype(bool)
+        if not ring.any():
+            continue
+        a = to_linear(np.asarray(enhanced[t])[ring]) @ LUMA
+        b = to_linear(np.asarray(preview[t])[ring]) @ LUMA
+        q = (a + 1e-4) / (b + 1e-4)
+        med[t] = float(np.median(q))
+        n_dark[t] = int((q <= dark).sum())
+    return med, n_dark

@@ -29,14 +29,14 @@ class MetricsCfg(StageConfig):
 
 def _inputs(c: MetricsCfg) -> dict:
     d = {"camera": "camera", "preview": "preview", "srgb": "srgb", "blend": "blend",
-         "regions": "regions"}
+         "regions": "regions", "landmarks": "landmarks"}
     if c.truth or c.oracle:
         d.update({"scene": "scene", "pose": "pose", "decode": "decode", "occlude": "occlude",
                   "splat": "splat"})
     if c.oracle:
         d["oracle"] = "oracle"
     if c.annotations is not None:
-        d.update({"pose": "pose", "decode": "decode", "landmarks": "landmarks"})
+        d.update({"pose": "pose", "decode": "decode"})
     if c.clip is not None and c.clip_reference is None:
         d.update({"render": "render", "place": "place"})
     return d
@@ -54,12 +54,21 @@ def _mean(x):
     return float(np.nanmean(x)) if np.isfinite(x).any() else None
 
 
+def _median(x):
+    import numpy as np
+
+    x = np.asarray(x, np.float64)
+    return float(np.nanmedian(x)) if np.isfinite(x).any() else None
+
+
 @stage("metrics", impl="default", config=MetricsCfg, inputs=_inputs,
        outputs={"warp_preview": "f64[S] warping error in M per frame pair",
                 "warp_enhanced": "f64[S] warping error in M per frame pair",
-                "warp_final": "f64[S] warping error in M per frame pair"},
+                "warp_final": "f64[S] warping error in M per frame pair",
+                "ghost_pixels": "i64[T] per frame: smoothing's pixels off the refined frame",
+                "ring_ratio": "f64[T] per frame: enhanced / preview next to the bracelet"},
        files=("metrics.json",), nokey=("output", "clip_device"), external=_external,
-       exports=lambda c: {"metrics.json": c.output}, default=True, version=1)
+       exports=lambda c: {"metrics.json": c.output}, default=True, version=2)
 def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode=None,
             occlude=None, splat=None, oracle=None, render=None, place=None, landmarks=None, *,
             cfg: MetricsCfg,
@@ -70,7 +79,8 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
 
     import numpy as np
 
-    from stages.evaluate._scores import region_scores, warping_errors
+    from stages.evaluate._scores import (ghost_pixels, region_scores, ring_darkening,
+                                         warping_errors)
 
     src = camera["frames"][:]
     M = np.asarray(regions["bracelet"][:], np.float32) > 0.5
@@ -83,9 +93,34 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
                              for t in range(len(v) - 1)]) for k, v in vids.items()}
     fidelity = np.array([region_scores(vids["final"][t], vids["preview"][t], M[t])
                          for t in range(len(src))])
+    soft = np.asarray(regions["bracelet"][:], np.float32)
+    bg = np.asarray(regions["background"][:], bool)
+    ghosts = ghost_pixels(vids["final"], vids["enhanced"], soft)
+    arm = None           # the skin ring: the observed arm, where the landmark stage saw one
+    if landmarks is not None and "mask" in landmarks:
+        arm = np.asarray(landmarks["mask"][:]) > 0
+        arm = arm if arm.shape == bg.shape and arm.any() else None
+    ring, ring_dark = ring_darkening(vids["enhanced"], vids["preview"], soft, bg, arm=arm)
+    ring_f, ring_dark_f = ring_darkening(vids["final"], vids["preview"], soft, bg, arm=arm)
+    drawn = np.isfinite(ring)
     report = {
         "frames": int(len(src)),
         "warping_error_in_M": {k: _mean(v) for k, v in warp.items()},
+        "ghost_pixels": {"frames_with_any": int((ghosts > 0).sum()), "max": int(ghosts.max(
+            initial=0)), "total": int(ghosts.sum()),
+            "what": "pixels outside the grown bracelet mask where the final video differs "
+                    "from the enhanced one by more than 40 levels"},
+        "shadow_ring": {"frames": int(drawn.sum()),
+                        "median_ratio_enhanced": _median(ring),
+                        "median_ratio_final": _median(ring_f),
+                        "darkened_px_per_frame_enhanced": _mean(np.where(drawn, ring_dark,
+                                                                         np.nan)),
+                        "darkened_px_per_frame_final": _mean(np.where(drawn, ring_dark_f,
+                                                                      np.nan)),
+                        "ring": "the arm (landmark mask)" if arm is not None else
+                                "all pixels outside M_bg (no arm mask)",
+                        "what": "luminance ratio to the preview on the ring next to the "
+                                "bracelet (1: no shadow); pixels darkened by 10 % or more"},
         "frame_to_frame_abs_diff_in_M": consistency,
         "final_vs_plain_render_in_M": {"psnr_db": _mean(fidelity[:, 0]),
                                        "ssim": _mean(fidelity[:, 1])},
@@ -120,7 +155,8 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
                                                        "ssim": _mean(sc[:, 1])}
     (out_dir / "metrics.json").write_text(json.dumps(report, indent=2))
     return {"warp_preview": warp["preview"], "warp_enhanced": warp["enhanced"],
-            "warp_final": warp["final"], "attrs": {"summary": report}}
+            "warp_final": warp["final"], "ghost_pixels": ghosts, "ring_ratio": ring,
+            "attrs": {"summary": report}}
 
 
 def _clip(cfg: MetricsCfg, vids, regions, render, place, progress) -> dict:

@@ -9,8 +9,10 @@
   rasterised once (stages/splat/raster/weights.py) and every Adam step is a sparse product.
 * `interpolate_ratio`: keyframe interpolation of the shadow as a ratio to the source frame,
   warped with dense optical flow (OpenCV DIS) of the source video and blended by temporal
-  distance. A ratio keeps the video's own texture and noise in every frame and only moves the
-  darkening; interpolating RGB would ghost the moving skin texture.
+  distance; where the flow fails its forward-backward and brightness checks
+  (`flow_consistent`) the frame keeps its own ratio. A ratio keeps the video's own texture
+  and noise in every frame and only moves the darkening; interpolating RGB would ghost the
+  moving skin texture.
 """
 
 from __future__ import annotations
@@ -149,16 +151,48 @@ def keyframes(T: int, every: int) -> list[int]:
     return ks
 
 
-def interpolate_ratio(t: int, ks: list[int], ratio_at, gray_at, dis=None) -> np.ndarray:
+def flow_consistent(fw: np.ndarray, bw: np.ndarray, g_src=None, g_dst=None, *,
+                    tol_px: float = 1.0, tol_rel: float = 0.05,
+                    tol_gray: float = 12.0) -> np.ndarray:
+    """bool[H,W] where a flow can be trusted. fw the flow t -> k, bw the flow k -> t: pixel x
+    passes where going to x + fw(x) and back lands within tol_px + tol_rel |fw(x)| px of x
+    (occlusion boundaries fail it), and, given the two grey frames (u8 or f32 0..255), where
+    frame k at x + fw(x) matches frame t at x within tol_gray levels (mean over 5 x 5 px; a
+    dense flow smooths over content that is simply not there: a cut, something passing in
+    front)."""
+    back = warp(np.ascontiguousarray(bw, np.float32), fw)
+    err = np.linalg.norm(fw + back, axis=2)
+    ok = err <= tol_px + tol_rel * np.linalg.norm(fw, axis=2)
+    if g_src is not None and g_dst is not None:
+        import cv2
+
+        seen = warp(np.asarray(g_dst, np.float32), fw)
+        d = cv2.blur(np.abs(seen - np.asarray(g_src, np.float32)), (5, 5))  # not pixel luck
+        ok &= d <= tol_gray
+    return ok
+
+
+def interpolate_ratio(t: int, ks: list[int], ratio_at, gray_at, dis=None, *, own=None,
+                      tol_px: float = 1.0) -> np.ndarray:
     """f32[H,W,C] the ratio at frame t from its nearest keyframes: each keyframe's ratio warped
     into frame t with the flow t -> k, blended by temporal distance (exactly the keyframe's own
-    ratio at a keyframe)."""
+    ratio at a keyframe). With `own` (f[H,W,C], frame t's own ratio), a keyframe's ratio is
+    only carried where the flow passes the forward-backward and brightness checks
+    (flow_consistent); the other pixels take `own` instead, so a failed flow never moves a
+    shadow onto them."""
     if t in ks:
         return ratio_at(t)
     i = int(np.searchsorted(ks, t))
     k0, k1 = ks[i - 1], ks[i]
     a = (t - k0) / (k1 - k0)
     g = gray_at(t)
-    r0 = warp(ratio_at(k0), flow(g, gray_at(k0), dis))
-    r1 = warp(ratio_at(k1), flow(g, gray_at(k1), dis))
-    return ((1.0 - a) * r0 + a * r1).astype(np.float32)
+    out = 0.0
+    for k, w in ((k0, 1.0 - a), (k1, a)):
+        gk = gray_at(k)
+        fw = flow(g, gk, dis)
+        r = warp(ratio_at(k), fw)
+        if own is not None:
+            ok = flow_consistent(fw, flow(gk, g, dis), g, gk, tol_px=tol_px)
+            r = np.where(ok.reshape(ok.shape + (1,) * (r.ndim - 2)), r, own)
+        out = out + w * r
+    return np.asarray(out, np.float32)

@@ -1,7 +1,14 @@
 """The `smooth-shadow` stage (paper Sec. 3.3): the shadow at uniform keyframes, carried to the
 other frames as a ratio to the source frame (linear RGB), warped by DIS optical flow of the
 source video and blended by temporal distance; only the box around the bracelet's region is
-computed. `none` passes the enhanced frames through."""
+computed. `none` passes the enhanced frames through.
+
+Smoothing can only move a shadow, never add one: a ratio is at most 1 (a shadow only
+darkens) and 1 on and next to the bracelet and in M_bg; it is carried only where the flow
+passes a forward-backward check and elsewhere is the frame's own; it stays within the frame's
+own shadow support and within `max_change` of the frame's own ratio. The bracelet's pixels
+(M, grown by `bracelet_grow` px) keep the refined frame's bytes: smooth-bracelet and blend
+replace them."""
 
 from __future__ import annotations
 
@@ -14,30 +21,70 @@ from stages.temporal.smooth_bracelet import NoSmoothCfg
 class FlowCfg(StageConfig):
     every: int = Field(8, ge=1, description="a keyframe every n frames")
     eps: float = Field(1e-3, gt=0, description="linear-RGB floor of the ratio's denominator")
+    tol_px: float = Field(1.0, gt=0, description="forward-backward flow check: most px a pixel "
+                                                 "may land from itself (plus 5 % of the flow)")
+    max_change: float = Field(0.15, ge=0, le=1, description="most the carried ratio may differ "
+                                                            "from the frame's own")
+    bracelet_grow: int = Field(2, ge=0, description="px around M kept as refined")
+    support_grow: int = Field(4, ge=0, description="px around the frame's own shadow a carried "
+                                                   "shadow may reach")
 
 
-def _ratio(enh, src, bg, eps):
-    """f32[H,W,3] shadow ratio I_enh / I_src in linear RGB, 1 in the background."""
+def _grow(mask, px: int):
+    import cv2
+    import numpy as np
+
+    if px <= 0:
+        return mask.astype(bool)
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
+    return cv2.dilate(mask.astype(np.uint8), k) > 0
+
+
+def shadow_ratio(enh, src, bg, m, eps: float, grow: int):
+    """f32[H,W,3] the shadow as a ratio I_enh / I_src in linear RGB, at most 1 (a shadow only
+    darkens); 1 in the background (bool[H,W]) and on the bracelet (m f[H,W] > 0.01, grown by
+    `grow` px)."""
     import numpy as np
 
     from stages.common.colour import to_linear
 
-    r = (to_linear(enh) + eps) / (to_linear(src) + eps)
-    r[bg.astype(bool)] = 1.0
+    r = np.minimum((to_linear(enh) + eps) / (to_linear(src) + eps), 1.0)
+    r[bg.astype(bool) | _grow(m > 0.01, grow)] = 1.0
     return r.astype(np.float32)
+
+
+def carried_frame(src, enh, bg, m, r_carried, r_own, cfg: FlowCfg):
+    """u8[H,W,3] frame t with its shadow taken from r_carried (the keyframes' ratio seen in
+    frame t), limited to the frame's own shadow support and to max_change of r_own; the
+    bracelet (m grown) and the background keep enh's and src's bytes."""
+    import numpy as np
+
+    from stages.common.colour import to_linear, to_srgb, to_u8
+
+    support = _grow((r_own < 1.0 - 1e-3).any(axis=2), cfg.support_grow)
+    r = np.clip(r_carried, r_own - cfg.max_change, r_own + cfg.max_change)
+    r = np.where(support[..., None], np.minimum(r, 1.0), 1.0)
+    frame = to_u8(to_srgb((to_linear(src) + cfg.eps) * r - cfg.eps))
+    keep = _grow(m > 0.01, cfg.bracelet_grow)
+    frame[keep] = enh[keep]
+    unchanged = (r >= 1.0).all(axis=2) & (r_own >= 1.0).all(axis=2)
+    frame[unchanged] = enh[unchanged]       # no shadow either way: the refined bytes
+    b = bg.astype(bool)
+    frame[b] = src[b]
+    return frame
 
 
 @stage("smooth-shadow", impl="flow", config=FlowCfg, kind="per_frame",
        outputs={"frames": "u8[T,H,W,3] sRGB, I_interp"},
        inputs={"srgb": "srgb", "preview": "preview", "regions": "regions"},
-       dims_from="preview", default=True, version=1)
+       dims_from="preview", default=True, version=2)
 def smooth_flow(srgb, preview, regions, *, cfg: FlowCfg, t: slice) -> dict:
     """Shadows at keyframes, carried to the other frames by optical flow of the source video
-    (as a ratio to the source frame) and blended by temporal distance."""
+    (as a ratio to the source frame, where the flow is consistent) and blended by temporal
+    distance."""
     import cv2
     import numpy as np
 
-    from stages.common.colour import to_linear, to_srgb, to_u8
     from stages.common.frames import mask_box
     from stages.temporal._smooth import interpolate_ratio, keyframes
 
@@ -47,32 +94,37 @@ def smooth_flow(srgb, preview, regions, *, cfg: FlowCfg, t: slice) -> dict:
     # whole chunks are read at once (a single frame of a zarr chunk decodes all of it)
     SRC, ENH = np.asarray(preview["frames"][t]), np.asarray(srgb["frames"][t])
     BG = np.asarray(regions["background"][t]).astype(bool)
+    MB = np.asarray(regions["bracelet"][t], np.float32)
     key: dict = {}
 
     def keyframe(k):
         if k not in key:
             key[k] = (np.asarray(srgb["frames"][k]), np.asarray(preview["frames"][k]),
-                      np.asarray(regions["background"][k]).astype(bool))
+                      np.asarray(regions["background"][k]).astype(bool),
+                      np.asarray(regions["bracelet"][k], np.float32))
         return key[k]
 
     out = []
     for i in range(t.start, t.stop):
-        src, enh, bg = SRC[i - t.start], ENH[i - t.start], BG[i - t.start]
+        j = i - t.start
+        src, enh, bg, m = SRC[j], ENH[j], BG[j], MB[j]
         if i in ks or bg.all():
             out.append(enh)
             continue
-        j = int(np.searchsorted(ks, i))
-        near = (ks[j - 1], ks[j])
+        n = int(np.searchsorted(ks, i))
+        near = (ks[n - 1], ks[n])
         # only the region around the bracelet changes: flows and ratios on its box (the
         # union over this frame and its two keyframes, plus a margin for the motion)
         c = mask_box(~np.logical_and.reduce([bg] + [keyframe(k)[2] for k in near]), 32)
-        r = interpolate_ratio(i, ks, lambda k: _ratio(*(a[c] for a in keyframe(k)), cfg.eps),
-                              lambda k: cv2.cvtColor(np.ascontiguousarray(
-                                  src[c] if k == i else keyframe(k)[1][c]), cv2.COLOR_RGB2GRAY),
-                              dis)
+        own = shadow_ratio(enh[c], src[c], bg[c], m[c], cfg.eps, cfg.bracelet_grow)
+        r = interpolate_ratio(
+            i, ks, lambda k: shadow_ratio(*(a[c] for a in keyframe(k)), cfg.eps,
+                                          cfg.bracelet_grow),
+            lambda k: cv2.cvtColor(np.ascontiguousarray(
+                src[c] if k == i else keyframe(k)[1][c]), cv2.COLOR_RGB2GRAY),
+            dis, own=own, tol_px=cfg.tol_px)
         frame = enh.copy()
-        frame[c] = to_u8(to_srgb((to_linear(src[c]) + cfg.eps) * r - cfg.eps))
-        frame[bg] = src[bg]
+        frame[c] = carried_frame(src[c], enh[c], bg[c], m[c], r, own, cfg)
         out.append(frame)
     return {"frames": np.stack(out)}
 
