@@ -1,10 +1,15 @@
-"""The enhancement path (decompose -> normals -> regions -> relight -> shadow -> srgb) on the
-built-in demo at 640x480, in frames per second; also preview vs enhanced against the oracle.
+"""The enhancement path (decompose -> normals -> regions -> relight -> shadow -> srgb, and with
+--until blend the smoothing and the blend) on the built-in demo, in frames per second; also
+preview vs enhanced against the oracle.
 
 Everything up to the preview is computed first in a separate run, so the table times only
-the enhancement stages. Prints seconds per stage and the path's frames per second.
+the enhancement stages. Prints seconds per stage, the path's frames per second and the
+process's peak memory. --full also runs the path with every stage's work box grown to the
+whole frame (decompose, normals and relight margins of 100000 px: what the cost was before
+the stages worked on the bracelet's region), side by side in the same process.
 
-    python benchmarks/bench_enhance.py [--frames 48] [--workers N] [--oracle]
+    python benchmarks/bench_enhance.py [--frames 48] [--size 1920x1080] [--until blend]
+                                       [--full] [--workers N] [--oracle]
 """
 
 from __future__ import annotations
@@ -33,23 +38,43 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=48)
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--oracle", action="store_true", help="also PSNR/SSIM against the oracle")
+    ap.add_argument("--size", default="640x480", help="frame size WxH of the demo scene")
+    ap.add_argument("--until", default="enhance", choices=("enhance", "blend"))
+    ap.add_argument("--full", action="store_true", help="also the whole-frame work boxes")
     a = ap.parse_args()
-    cfg = dag.load_config(None, [f"scene.frames={a.frames}"])
+    w, h = (int(v) for v in a.size.lower().split("x"))
+    base = [f"scene.frames={a.frames}", f"scene.width={w}", f"scene.height={h}"]
+    full = [f"{s}.margin=100000" for s in ("decompose", "normals", "relight")]
+    cfg = dag.load_config(None, base)
     with tempfile.TemporaryDirectory() as tmp:
         executor.run(dag.plan(cfg, until="preview", store=tmp), quiet=True, workers=a.workers)
-        t0 = time.perf_counter()
-        p = dag.plan(cfg, until="enhance", store=tmp)
-        res = executor.run(p, quiet=True, workers=a.workers)
-        wall = time.perf_counter() - t0
-        st = res.manifest["stages"]
-        print(f"demo enhancement path, {a.frames} frames at 640x480, workers={a.workers}")
-        print(f"{'stage':<10} {'status':<8} {'s':>7} {'ms/frame':>9}")
-        for name in res.manifest["order"]:
-            r = st[name]
-            if r["status"] != "cached":
-                print(f"{name:<10} {r['status']:<8} {r['seconds']:7.2f} "
-                      f"{1000 * r['seconds'] / a.frames:9.1f}")
-        print(f"decompose -> srgb: {a.frames / wall:.1f} frames/s")
+        print(f"demo enhancement path -> {a.until}, {a.frames} frames at {w}x{h}, "
+              f"workers={a.workers}")
+        runs = [("bracelet box", cfg)] + ([("whole frame", dag.load_config(None, base + full))]
+                                          if a.full else [])
+        fps = {}
+        for label, c in runs:
+            t0 = time.perf_counter()
+            p = dag.plan(c, until=a.until, store=tmp)
+            res = executor.run(p, quiet=True, workers=a.workers)
+            wall = time.perf_counter() - t0
+            st = res.manifest["stages"]
+            print(f"-- {label}")
+            print(f"{'stage':<16} {'status':<8} {'s':>7} {'ms/frame':>9}")
+            for name in res.manifest["order"]:
+                r = st[name]
+                if r["status"] != "cached":
+                    print(f"{name:<16} {r['status']:<8} {r['seconds']:7.2f} "
+                          f"{1000 * r['seconds'] / a.frames:9.1f}")
+            fps[label] = a.frames / wall
+            print(f"decompose -> {a.until}: {fps[label]:.2f} frames/s")
+        if len(fps) == 2:
+            print(f"speed-up of the bracelet box: {fps['bracelet box'] / fps['whole frame']:.2f}x")
+        import resource
+
+        print(f"peak memory (this process): "
+              f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+        p = dag.plan(cfg, until=a.until, store=tmp)
         if a.oracle:
             from stages.evaluate._scores import region_scores
 

@@ -34,8 +34,14 @@ def test_recovered_shading_follows_the_true_shading(run):
     n = len(S)                                              # decode takes the first n frames
     truth = _a(run, "scene", "shading")[:n].astype(np.float32)
     skin = _a(run, "scene", "skin")[:n] > 0
-    away = _a(run, "regions", "background") > 0            # the preview's own pixels
-    m = skin & away
+    # decompose works in the box around the bracelet's region (0 outside it): its skin pixels
+    # off the bracelet (M grown 3 px), where the preview is the source frame
+    import cv2
+
+    M = _a(run, "regions", "bracelet") > 0.01
+    near = np.stack([cv2.dilate(m.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0 for m in M])
+    m = skin & (S > 0) & ~near
+    assert m.sum() > 1000
     r = np.corrcoef(S[m], truth[m])[0, 1]
     print(f"shading correlation with the true shading on skin: {r:.3f}")
     assert r > 0.8

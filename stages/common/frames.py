@@ -16,6 +16,14 @@ def mask_box(mask: np.ndarray, margin: int = 0):
             slice(max(0, xs.min() - margin), min(W, xs.max() + margin + 1)))
 
 
+def work_box(background: np.ndarray, margin: int):
+    """(rows, cols) slices of the box enhancement works in for one frame: everything outside
+    M_bg (bool[H,W], regions' background) grown by `margin` px of context; None when the whole
+    frame is background (the bracelet is not drawn). Enhancement costs what the bracelet
+    covers, not what the frame does."""
+    return mask_box(~np.asarray(background, bool), margin)
+
+
 def blend_u8(base: np.ndarray, weight: np.ndarray, rgb: np.ndarray) -> np.ndarray:
     """u8[n,H,W,3] base frames with weight * rgb + (1 - weight) * base, in place of base.
 

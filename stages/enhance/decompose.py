@@ -27,7 +27,7 @@ def illuminant(img_lin: np.ndarray, p: float = 6.0, weight=None) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- decomposition
 def decompose(img_lin: np.ndarray, *, radii=(4, 16, 48), eps: float = 0.02,
-              albedo_max: float = 1.0, floor: float = 1e-4):
+              albedo_max: float = 1.0, floor: float = 1e-4, illum=None):
     """(albedo, shading, residual) f32[H,W,3] with img_lin = albedo * shading + residual exactly.
 
     Shading: the log-luminance smoothed by guided filters at several radii (radii >= 12 px at
@@ -37,7 +37,8 @@ def decompose(img_lin: np.ndarray, *, radii=(4, 16, 48), eps: float = 0.02,
     chromaticity-preserving quotient img / shading, capped at `albedo_max` (a diffuse surface
     reflects at most what it receives). Residual: what the diffuse model can't explain (the
     part above the cap: highlights), >= 0. Exact recombination: residual is defined as
-    img - albedo * shading, computed in float32.
+    img - albedo * shading, computed in float32. illum: f[3] the illuminant colour (default:
+    shades of grey over img; give the whole frame's when img is a crop of it).
     """
     import cv2
 
@@ -56,7 +57,8 @@ def decompose(img_lin: np.ndarray, *, radii=(4, 16, 48), eps: float = 0.02,
         else:
             acc += cv2.ximgproc.guidedFilter(log_l, log_l, int(r), float(eps))
     grey = np.exp(acc / len(radii)).astype(np.float32)
-    shading = grey[..., None] * illuminant(img)[None, None, :]
+    e = illuminant(img) if illum is None else np.asarray(illum, np.float32)
+    shading = grey[..., None] * e[None, None, :]
     albedo = np.clip(img / np.maximum(shading, floor), 0.0, albedo_max).astype(np.float32)
     residual = (img - albedo * shading).astype(np.float32)
     return albedo, shading.astype(np.float32), residual
@@ -67,6 +69,10 @@ class RetinexCfg(StageConfig):
     radii: list[int] = Field([4, 16, 48], min_length=1, description="guided-filter radii, px")
     eps: float = Field(0.02, gt=0, description="guided-filter edge threshold (log luminance^2)")
     albedo_max: float = Field(1.0, gt=0, description="albedo cap; the excess is residual")
+    margin: int = Field(96, ge=0, description="px of context around the region enhancement "
+                                              "changes (M and M_surr); outside it the maps are "
+                                              "0 (at least relight's and the widest guided "
+                                              "filter's 48 px)")
 
 
 INTRINSICS = {"albedo": "f16[T,H,W,3] linear reflectance",
@@ -75,22 +81,31 @@ INTRINSICS = {"albedo": "f16[T,H,W,3] linear reflectance",
 
 
 @stage("decompose", impl="retinex", config=RetinexCfg, outputs=INTRINSICS, kind="per_frame",
-       inputs={"preview": "preview"}, dims_from="preview", default=True,
-       version=1)
-def decompose_retinex(preview, *, cfg: RetinexCfg, t: slice) -> dict:
-    """I_lin = A * S + R: edge-aware multi-scale shading of log luminance (no weights)."""
+       inputs={"preview": "preview", "regions": "regions"}, dims_from="preview", default=True,
+       version=2)
+def decompose_retinex(preview, regions, *, cfg: RetinexCfg, t: slice) -> dict:
+    """I_lin = A * S + R: edge-aware multi-scale shading of log luminance (no weights), in the
+    box around the bracelet's region (0 outside); the illuminant from the whole frame."""
+    import cv2
     import numpy as np
 
     from stages.common.colour import to_linear
+    from stages.common.frames import work_box
 
-    out = {k: [] for k in INTRINSICS}
-    for f in preview["frames"][t]:
-        a, s, r = decompose(to_linear(f), radii=tuple(cfg.radii), eps=cfg.eps,
-                            albedo_max=cfg.albedo_max)
-        out["albedo"].append(a)
-        out["shading"].append(s)
-        out["residual"].append(r)
-    return {k: _f16(np.stack(v)) for k, v in out.items()}
+    F = np.asarray(preview["frames"][t])
+    BG = np.asarray(regions["background"][t]).astype(bool)
+    out = {k: np.zeros(F.shape, np.float16) for k in INTRINSICS}
+    for i, f in enumerate(F):
+        c = work_box(BG[i], cfg.margin)
+        if c is None:
+            continue
+        H, W = f.shape[:2]
+        small = cv2.resize(f, (max(1, W // 4), max(1, H // 4)), interpolation=cv2.INTER_AREA)
+        a, s, r = decompose(to_linear(f[c]), radii=tuple(cfg.radii), eps=cfg.eps,
+                            albedo_max=cfg.albedo_max, illum=illuminant(to_linear(small)))
+        for k, v in (("albedo", a), ("shading", s), ("residual", r)):
+            out[k][i][c] = _f16(v)
+    return out
 
 
 def _intrinsic_missing() -> str | None:

@@ -53,19 +53,33 @@ class DepthNormalsCfg(StageConfig):
     edge_ratio: float = Field(1.05, gt=1, description="a depth jump of this ratio is an edge")
     resolution: float = Field(0.5, gt=0.1, le=1, description="normals computed at this scale "
                                                             "and upsampled (they are smooth)")
+    margin: int = Field(96, ge=0, description="px of context around the region enhancement "
+                                              "changes (M and M_surr); 0 (unknown) outside")
 
 
 @stage("normals", impl="depth", config=DepthNormalsCfg, kind="per_frame",
        outputs={"normals": "f16[T,H,W,3] unit camera-frame, facing the camera (0 = unknown)"},
-       inputs={"depth": "depth", "camera": "camera"}, dims_from="camera",
-       default=True, version=1)
-def normals_depth(depth, camera, *, cfg: DepthNormalsCfg, t: slice) -> dict:
-    """Scene normals from the depth stage (kornia.geometry.depth.depth_to_normals)."""
+       inputs={"depth": "depth", "camera": "camera", "regions": "regions"}, dims_from="camera",
+       default=True, version=2)
+def normals_depth(depth, camera, regions, *, cfg: DepthNormalsCfg, t: slice) -> dict:
+    """Scene normals from the depth stage (kornia.geometry.depth.depth_to_normals), in the box
+    around the bracelet's region (0 = unknown outside)."""
     import numpy as np
 
-    pass
+    from stages.common.frames import work_box
 
-    n = normals_from_depth(np.asarray(depth["depth"][t], np.float32),
-                           np.asarray(camera["K"][:], np.float64), smooth=cfg.smooth,
-                           edge_ratio=cfg.edge_ratio, resolution=cfg.resolution)
-    return {"normals": _f16(n)}
+    D = np.asarray(depth["depth"][t], np.float32)
+    BG = np.asarray(regions["background"][t]).astype(bool)
+    K = np.asarray(camera["K"][:], np.float64)
+    out = np.zeros(D.shape + (3,), np.float16)
+    for i in range(len(D)):
+        c = work_box(BG[i], cfg.margin)
+        if c is None:
+            continue
+        Kc = K.copy()               # the crop's intrinsics: the principal point moves
+        Kc[0, 2] -= c[1].start
+        Kc[1, 2] -= c[0].start
+        out[i][c] = _f16(normals_from_depth(D[i][c][None], Kc, smooth=cfg.smooth,
+                                            edge_ratio=cfg.edge_ratio,
+                                            resolution=cfg.resolution)[0])
+    return {"normals": out}

@@ -140,6 +140,8 @@ class RelightCfg(StageConfig):
                                                      "(material detail)")
     near_px: float = Field(60.0, gt=0, description="fit weight falls off with distance, px")
     step: int = Field(3, ge=1, description="fit on every n-th pixel")
+    margin: int = Field(96, ge=0, description="px of context around the region enhancement "
+                                              "changes (M and M_surr) the fit reads")
 
 
 @stage("relight", impl="physical", config=RelightCfg, kind="per_frame",
@@ -147,7 +149,7 @@ class RelightCfg(StageConfig):
        inputs={"decompose": "decompose", "normals": "normals", "render": "render",
                "regions": "regions", "pose": "pose", "place": "place", "camera": "camera"},
        dims_from="camera",
-       default=True, version=1)
+       default=True, version=2)
 def relight_physical(decompose, normals, render, regions, pose, place, camera, *,
                      cfg: RelightCfg, t: slice) -> dict:
     """SH irradiance fitted to the shading of the forearm around the bracelet (outside M, where
@@ -160,29 +162,44 @@ def relight_physical(decompose, normals, render, regions, pose, place, camera, *
         np.asarray(normals["normals"][t], np.float32),
         np.asarray(render["normals"][t], np.float32),
         np.asarray(regions["bracelet"][t], np.float32),
-        np.asarray(camera["K"][:], np.float64), pose["poses"][t], place.attrs["proxy"], cfg)
+        np.asarray(camera["K"][:], np.float64), pose["poses"][t], place.attrs["proxy"], cfg,
+        background=np.asarray(regions["background"][t]).astype(bool))
     return {"shading": _f16(shading), "sh": sh, "light_dir": ld}
 
 
-def relight_frames(S, Ns, Nb, M, K, poses, proxy: dict, cfg: RelightCfg):
+def relight_frames(S, Ns, Nb, M, K, poses, proxy: dict, cfg: RelightCfg, background=None):
     """(shading f32[n,H,W,3], sh f32[n,9,3], light_dir f32[n,3]): the physical relight of n
     frames of shading S, scene normals Ns, bracelet normals Nb and bracelet mask M at poses
     [n,4,4] with the place stage's forearm proxy (also the light the `diffusion` relight hands
-    to the shadow stage)."""
+    to the shadow stage). background: bool[n,H,W] M_bg or None: each frame is worked on in
+    the box around the rest (frames.work_box, cfg.margin px of context); outside it the
+    shading is S."""
     import numpy as np
 
     from stages.common.proxy import cylinder_depth
     pass
 
+    from stages.common.frames import work_box
+
     H, W = M.shape[1:]
     out, sh, ld = [], [], []
     for i in range(len(S)):
+        b = (slice(0, H), slice(0, W)) if background is None else work_box(
+            background[i], cfg.margin)
+        if b is None:                 # nothing drawn: as relight() does with nothing to fit
+            out.append(np.asarray(S[i], np.float32))
+            sh.append(np.zeros((SH_K, 3)))
+            ld.append(np.array([0.0, 0.0, -1.0]))
+            continue
+        box = (b[1].start, b[0].start, b[1].stop, b[0].stop)
         arm = np.isfinite(cylinder_depth(K, poses[i], proxy["radius"], tuple(proxy["z_range"]),
-                                         H, W, far=np.inf))
-        ctx = arm & (M[i] <= 0.01)
-        s, c, d = relight(S[i], Ns[i], Nb[i], M[i], ctx, beta=cfg.beta, near_px=cfg.near_px,
-                          step=cfg.step)
-        out.append(s)
+                                         H, W, far=np.inf, box=box))[b]
+        ctx = arm & (M[i][b] <= 0.01) & (np.asarray(S[i][b]).max(-1) > 0)  # decomposed there
+        s, c, d = relight(S[i][b], Ns[i][b], Nb[i][b], M[i][b], ctx, beta=cfg.beta,
+                          near_px=cfg.near_px, step=cfg.step)
+        full = np.array(S[i], np.float32)
+        full[b] = s
+        out.append(full)
         sh.append(c)
         ld.append(d)
     return np.stack(out), np.stack(sh).astype(np.float32), np.stack(ld).astype(np.float32)

@@ -11,7 +11,8 @@ real footage the estimated depth lies centimetres off the band, so a contact sha
 it alone never shows. The contact shadow's strength follows the scene: the darkening of the
 arm's own shading from its lit to its shaded side (1 - p10 / p90 of the shading's luminance
 on the proxy's pixels), clipped to [contact_min, contact_max]; an evenly lit arm gets a soft
-contact shadow, a contrasty one a deep one.
+contact shadow, a contrasty one a deep one. The contact occlusion takes away only ambient
+light, the shadow map only direct light (the shares from the fitted SH irradiance).
 """
 
 from __future__ import annotations
@@ -99,12 +100,19 @@ def contact_occlusion(points: np.ndarray, caster: np.ndarray, *, sigma: float = 
 
 def apply_shadow(shading: np.ndarray, surround: np.ndarray, visibility: np.ndarray,
                  ao: np.ndarray, direct: np.ndarray) -> np.ndarray:
-    """S_enhanced f32[H,W,3]: inside the surrounding region (weight `surround` 0..1) the shading
-    loses the direct share `direct` f[H,W] (0..1) of its light where the bracelet blocks it
-    (1 - visibility) and is multiplied by the contact occlusion `ao`; elsewhere unchanged."""
-    f = (1.0 - direct * (1.0 - visibility)) * ao
-    f = 1.0 - surround * (1.0 - f)
-    return (shading * f[..., None]).astype(np.float32)
+    """S_enhanced f32[H,W,3]: inside the surrounding region (weight `surround` 0..1) the direct
+    share `direct` f[H,W] (0..1) of the light is kept where the bracelet does not block it
+    (visibility) and the ambient rest where the band does not occlude it (the contact
+    occlusion `ao`); elsewhere unchanged."""
+    return (shading * shadow_factor(surround, visibility, ao, direct)[..., None]).astype(
+        np.float32)
+
+
+def shadow_factor(surround, visibility, ao, direct):
+    """The factor apply_shadow multiplies the shading by (any matching shapes, e.g. a frame's
+    pixels): 1 - surround * (1 - (direct * visibility + (1 - direct) * ao))."""
+    f = direct * visibility + (1.0 - direct) * ao
+    return 1.0 - surround * (1.0 - f)
 
 
 SHADOW_OUT = {"shading": "f16[T,H,W,3] linear S_enhanced",
@@ -119,7 +127,7 @@ class ShadowCfg(StageConfig):
     contact_sigma: float = Field(0.008, gt=0, description="contact-shadow falloff, m")
     contact_min: float = Field(0.25, ge=0, le=1, description="least contact-shadow strength "
                                "(share of the light lost where skin touches the band)")
-    contact_max: float = Field(0.6, ge=0, le=1, description="most contact-shadow strength")
+    contact_max: float = Field(0.4, ge=0, le=1, description="most contact-shadow strength")
     max_direct: float = Field(0.9, ge=0, le=1, description="most of the light a shadow removes")
     proxy: bool = Field(True, description="the skin under the band from the forearm proxy where "
                                           "rays meet it (else the aligned depth only)")
@@ -142,7 +150,7 @@ def contact_strength(shading_luma: np.ndarray, lo: float, hi: float) -> float:
        inputs={"relight": "relight", "regions": "regions", "depth": "depth",
                "normals": "normals", "occlude": "occlude", "pose": "pose", "splat": "splat",
                "place": "place", "camera": "camera"},
-       dims_from="camera", default=True, version=2)
+       dims_from="camera", default=True, version=3)
 def shadow_physical(relight, regions, depth, normals, occlude, pose, splat, place, camera, *,
                     cfg: ShadowCfg, t: slice) -> dict:
     """A shadow map of the bracelet toward the fitted light, plus contact occlusion; only the
@@ -207,9 +215,8 @@ def shadow_physical(relight, regions, depth, normals, occlude, pose, splat, plac
         e = np.maximum(eval_sh(SH[i], nrm) @ LUMA64, 1e-6)
         e_amb = max(float((eval_sh(SH[i], -L[i][None]) @ LUMA64)[0]), 0.0)
         direct = np.clip(1.0 - e_amb / e, 0.0, cfg.max_direct)
-        vmap, amap, dmap = (np.ones((H, W), np.float32), np.ones((H, W), np.float32),
-                            np.zeros((H, W), np.float32))
-        vmap[ys, xs], amap[ys, xs], dmap[ys, xs] = v, ao, direct
-        out[i] = apply_shadow(S[i], SURR[i], vmap, amap, dmap)
-        vis[i] = vmap
+        # only the surround's pixels change (apply_shadow's factor is 1 elsewhere)
+        out[i] = S[i]
+        out[i][ys, xs] *= shadow_factor(SURR[i][ys, xs], v, ao, direct)[:, None]
+        vis[i][ys, xs] = v
     return {"shading": _f16(out), "visibility": _f16(vis)}

@@ -34,23 +34,28 @@ class SrgbCfg(StageConfig):
        inputs={"decompose": "decompose", "shadow": "shadow", "regions": "regions",
                "preview": "preview"},
        dims_from="preview", default=True,
-       aliases=("enhance",), version=1)
+       aliases=("enhance",), version=2)
 def srgb_physical(decompose, shadow, regions, preview, *, cfg: SrgbCfg, t: slice) -> dict:
     """A * S_enhanced + R back to sRGB; the bracelet's highlights follow its new shading;
     background pixels are the input's bytes."""
     import numpy as np
 
     from stages.common.colour import LUMA
+    from stages.common.frames import mask_box
 
-    A = np.asarray(decompose["albedo"][t], np.float32)
-    S0 = np.asarray(decompose["shading"][t], np.float32)
-    R = np.asarray(decompose["residual"][t], np.float32)
-    S = np.asarray(shadow["shading"][t], np.float32)
-    M = np.asarray(regions["bracelet"][t], np.float32)
-    BG = np.asarray(regions["background"][t])
+    BG = np.asarray(regions["background"][t]).astype(bool)
     F = np.asarray(preview["frames"][t])
+    out = F.copy()
     lo, hi = cfg.highlight_gain
-    gain = np.clip((S @ LUMA) / np.maximum(S0 @ LUMA, 1e-6), lo, hi)
-    gain = 1.0 + M * (gain - 1.0)
-    return {"frames": np.stack([recombine(A[i], S[i], R[i], F[i], BG[i], gain=gain[i])
-                                for i in range(len(F))])}
+    # whole chunks read once (as stored), each frame converted only in its box
+    As, S0s, Rs = (np.asarray(decompose[k][t]) for k in ("albedo", "shading", "residual"))
+    Ss, Ms = np.asarray(shadow["shading"][t]), np.asarray(regions["bracelet"][t])
+    for i in range(len(F)):
+        b = mask_box(~BG[i])      # only what is not M_bg changes; the rest keeps F's bytes
+        if b is None:
+            continue
+        A, S0, R, S, M = (np.asarray(x[i][b], np.float32) for x in (As, S0s, Rs, Ss, Ms))
+        gain = np.clip((S @ LUMA) / np.maximum(S0 @ LUMA, 1e-6), lo, hi)
+        gain = 1.0 + M * (gain - 1.0)
+        out[i][b] = recombine(A, S, R, F[i][b], BG[i][b], gain=gain)
+    return {"frames": out}
