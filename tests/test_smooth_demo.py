@@ -34,23 +34,19 @@ def test_final_flickers_less_than_the_enhanced_frames(tmp_path):
     print(f"warping error in M: preview {e_prev:.6f}, enhanced {e_enh:.6f}, final {e_fin:.6f} "
           f"(ratio {e_fin / e_enh:.3f}); final vs enhanced in M: PSNR {psnr:.2f} dB")
     # The issue's goal: final <= 0.5 x enhanced while staying faithful (> 25 dB to the enhanced
-    # frames in M). Measured with the defaults (2 Adam steps per frame, lr_dc 1e-2): preview
-    # 0.000705, enhanced 0.001666, final 0.000800 = 0.480 x at 26.22 dB. THE MARGIN IS THIN:
-    # 0.020 (4%) on the ratio, 1.2 dB on PSNR. Float differences: the same run with numpy,
-    # torch, OpenCV and numba on their generic (non-AVX) code paths gave 0.485 x at 26.22 dB
-    # (thread counts and Adam's fused vs foreach kernel: no change in 6 digits): the margin is
-    # ~4x the shift that emulated machine made; a library version that changes the DIS flow
-    # or the pose could move it further. Resampling the 23 frame pairs puts the ratio's 90%
-    # interval at 0.458-0.503. The ratio is bounded below by the preview's own 0.423 x (the
-    # plain render, no enhancement to flicker) and every setting that moves toward it costs
-    # fidelity (steps x lr_dc -> ratio, PSNR): 2 x 1e-2 0.480 x 26.22 dB (default);
-    # 4 x 4e-3 0.473 x 26.23; 2 x 8.5e-3 0.455 x 25.75; 4 x 3.5e-3 0.457 x 25.90;
-    # 2 x 8e-3 0.447 x 25.58; 4 x 3e-3 0.441 x 25.54; 2 x 7e-3 0.429 x 25.23; 2 x 5e-3
-    # 0.398 x 24.48; 3 x 1e-2 0.563 x 27.9. window 7 or 9, sigma 2: within 0.01 x of the
-    # default; smooth-shadow.every 4: 0.497 x, 16: 0.480 x. A longer clip is no remedy: the
-    # whole 96-frame clip gives 0.640 x at 29.1 dB (4 x 3e-3: 0.595 x), its preview 0.735 x:
-    # the source video's flow misses the bracelet's edges, a floor no smoothing removes.
-    # Thresholds and defaults are left as they are (the defaults' owner decides).
+    # frames in M). Measured with the defaults (2 Adam steps per frame, lr_dc 8.5e-3), on this
+    # 2-core machine, 2026-12-20: enhanced 0.001719, final 0.000810 = 0.471 x at 25.52 dB.
+    # THE MARGINS ARE THIN: 0.029 on the ratio, 0.5 dB on PSNR. History: lr_dc 1e-2 gave
+    # 0.480 x at 26.22 dB until the enhancement moved to the bracelet's box and the contact
+    # shadow came from the proxy (enhanced frames changed, 0.001666 -> 0.001719); then it gave
+    # 0.496 x with the old smooth-shadow and 0.500 x with the one that never carries the
+    # bracelet out of M, too close to 0.5. Earlier sweeps (steps x lr_dc -> ratio, PSNR, with
+    # the older enhancement): 2 x 1e-2 0.480 x 26.22 dB; 2 x 8.5e-3 0.455 x 25.75; 2 x 8e-3
+    # 0.447 x 25.58; 2 x 7e-3 0.429 x 25.23; 3 x 1e-2 0.563 x 27.9. Float differences between
+    # machines moved the ratio by ~0.005 (generic, non-AVX code paths: 0.485 vs 0.480). The
+    # ratio is bounded below by the preview's own (the plain render, nothing to flicker) and
+    # every setting that moves toward it costs fidelity. A longer clip is no remedy: the
+    # source video's flow misses the bracelet's edges, a floor no smoothing removes.
     assert e_fin <= 0.5 * e_enh
     assert psnr > 25.0
     bg = a("regions", "background").astype(bool)

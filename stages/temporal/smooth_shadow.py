@@ -4,11 +4,12 @@ source video and blended by temporal distance; only the box around the bracelet'
 computed. `none` passes the enhanced frames through.
 
 Smoothing can only move a shadow, never add one: a ratio is at most 1 (a shadow only
-darkens) and 1 on and next to the bracelet and in M_bg; it is carried only where the flow
-passes a forward-backward check and elsewhere is the frame's own; it stays within the frame's
-own shadow support and within `max_change` of the frame's own ratio. The bracelet's pixels
-(M, grown by `bracelet_grow` px) keep the refined frame's bytes: smooth-bracelet and blend
-replace them."""
+darkens) and 1 on the bracelet and in M_bg; it is carried only where the flow passes a
+forward-backward and a brightness check and elsewhere is the frame's own; it stays within the
+frame's own shadow support and within `max_change` of the frame's own ratio, and next to the
+bracelet (`bracelet_grow` px) it is the frame's own. I_interp holds no bracelet (the source
+frame under M, every frame alike): blend lays smooth-bracelet's re-rendered bracelet over
+it with M, so the bracelet's edges are the re-render's, not each refined frame's."""
 
 from __future__ import annotations
 
@@ -43,7 +44,7 @@ def _grow(mask, px: int):
 def shadow_ratio(enh, src, bg, m, eps: float, grow: int):
     """f32[H,W,3] the shadow as a ratio I_enh / I_src in linear RGB, at most 1 (a shadow only
     darkens); 1 in the background (bool[H,W]) and on the bracelet (m f[H,W] > 0.01, grown by
-    `grow` px)."""
+    `grow` px: a keyframe's ratio is carried without the bracelet's edge colours)."""
     import numpy as np
 
     from stages.common.colour import to_linear
@@ -54,9 +55,12 @@ def shadow_ratio(enh, src, bg, m, eps: float, grow: int):
 
 
 def carried_frame(src, enh, bg, m, r_carried, r_own, cfg: FlowCfg):
-    """u8[H,W,3] frame t with its shadow taken from r_carried (the keyframes' ratio seen in
-    frame t), limited to the frame's own shadow support and to max_change of r_own; the
-    bracelet (m grown) and the background keep enh's and src's bytes."""
+    """u8[H,W,3] I_interp of frame t: the source frame under the shadow, without the bracelet
+    (blend lays the re-rendered bracelet over it with M). The shadow is r_carried (the
+    keyframes' ratio seen in frame t) limited to the frame's own shadow support and to
+    max_change of r_own, and the frame's own r_own within `bracelet_grow` px of the bracelet
+    (m > 0.01), where a carried ratio would bring the bracelet's edge colours along; on the
+    bracelet the source frame; in the background (bool) the source's bytes."""
     import numpy as np
 
     from stages.common.colour import to_linear, to_srgb, to_u8
@@ -64,10 +68,12 @@ def carried_frame(src, enh, bg, m, r_carried, r_own, cfg: FlowCfg):
     support = _grow((r_own < 1.0 - 1e-3).any(axis=2), cfg.support_grow)
     r = np.clip(r_carried, r_own - cfg.max_change, r_own + cfg.max_change)
     r = np.where(support[..., None], np.minimum(r, 1.0), 1.0)
+    on = m > 0.01
+    near = _grow(on, cfg.bracelet_grow) & ~on
+    r[near] = r_own[near]
+    r[on] = 1.0
     frame = to_u8(to_srgb((to_linear(src) + cfg.eps) * r - cfg.eps))
-    keep = _grow(m > 0.01, cfg.bracelet_grow)
-    frame[keep] = enh[keep]
-    unchanged = (r >= 1.0).all(axis=2) & (r_own >= 1.0).all(axis=2)
+    unchanged = (r >= 1.0).all(axis=2) & (r_own >= 1.0).all(axis=2) & ~on
     frame[unchanged] = enh[unchanged]       # no shadow either way: the refined bytes
     b = bg.astype(bool)
     frame[b] = src[b]
@@ -77,7 +83,7 @@ def carried_frame(src, enh, bg, m, r_carried, r_own, cfg: FlowCfg):
 @stage("smooth-shadow", impl="flow", config=FlowCfg, kind="per_frame",
        outputs={"frames": "u8[T,H,W,3] sRGB, I_interp"},
        inputs={"srgb": "srgb", "preview": "preview", "regions": "regions"},
-       dims_from="preview", default=True, version=2)
+       dims_from="preview", default=True, version=3)
 def smooth_flow(srgb, preview, regions, *, cfg: FlowCfg, t: slice) -> dict:
     """Shadows at keyframes, carried to the other frames by optical flow of the source video
     (as a ratio to the source frame, where the flow is consistent) and blended by temporal
@@ -108,15 +114,22 @@ def smooth_flow(srgb, preview, regions, *, cfg: FlowCfg, t: slice) -> dict:
     for i in range(t.start, t.stop):
         j = i - t.start
         src, enh, bg, m = SRC[j], ENH[j], BG[j], MB[j]
-        if i in ks or bg.all():
+        if bg.all():
             out.append(enh)
+            continue
+        if i in ks:            # the frame's own shadow, the same I_interp as the others
+            c = mask_box(~bg, 0)
+            own = shadow_ratio(enh[c], src[c], bg[c], m[c], cfg.eps, 0)
+            frame = enh.copy()
+            frame[c] = carried_frame(src[c], enh[c], bg[c], m[c], own, own, cfg)
+            out.append(frame)
             continue
         n = int(np.searchsorted(ks, i))
         near = (ks[n - 1], ks[n])
         # only the region around the bracelet changes: flows and ratios on its box (the
         # union over this frame and its two keyframes, plus a margin for the motion)
         c = mask_box(~np.logical_and.reduce([bg] + [keyframe(k)[2] for k in near]), 32)
-        own = shadow_ratio(enh[c], src[c], bg[c], m[c], cfg.eps, cfg.bracelet_grow)
+        own = shadow_ratio(enh[c], src[c], bg[c], m[c], cfg.eps, 0)
         r = interpolate_ratio(
             i, ks, lambda k: shadow_ratio(*(a[c] for a in keyframe(k)), cfg.eps,
                                           cfg.bracelet_grow),
