@@ -46,7 +46,7 @@ def test_shapes(mid):
     assert 0 <= o["mask"].min() and o["mask"].max() <= 1
     assert 0 <= o["shadow"].min() and o["shadow"].max() <= 1 + 1e-6
     assert np.isfinite(o["depth"]).all()
-    with pytest.raises(ValueError, match="kind='gold_bangle' only, got 'beaded'"):
+    with pytest.raises(ValueError, match=r"gold_bangle, silver_bangle\), got 'beaded'"):
         O.render_oracle(MID, 0, 1, kind="beaded")
 
 

@@ -1,5 +1,5 @@
-"""Ground-truth "oracle" frames: the demo scene (stages/demo/_scene.py) with the built-in gold bangle
-physically present at ``bracelet_poses(p)[t]``.
+"""Ground-truth "oracle" frames: the demo scene (stages/demo/_scene.py) with a built-in metal bangle
+(``ORACLE_KINDS``: gold_bangle, silver_bangle) physically present at ``bracelet_poses(p)[t]``.
 
 Each frame is rendered exactly like ``_scene._render_frame`` (same helpers, same order of
 operations, same seeded sensor noise), then, before the sRGB encoding:
@@ -17,6 +17,10 @@ operations, same seeded sensor noise), then, before the sRGB encoding:
   Lambert + GGX, the scene's hemispherical ambient x a crease occlusion, the arm's shadow via
   ``_scene._vis``, the band's self shadow) and scene subsamples (with the band's shadow).
 
+The metal (F0, albedo) comes from the ``_METALS`` table, one entry per supported bracelet
+kind; the bead kinds (beaded, jade_beads, glass_beads) and stone_bangle would need ray-sphere
+and gem geometry and are not supported (render_oracle raises).
+
 Pixels outside the band and its shadow keep the scene's linear colour bit for bit, so the
 encoded frames there equal ``_scene.render``'s frames byte for byte (noise included).
 
@@ -30,10 +34,20 @@ import numpy as np
 
 from stages.common.colour import LUMA64, srgb_to_linear
 from stages.demo import _scene as S
-from stages.splat._bracelets import BAND_THICKNESS, BAND_WIDTH, GOLD
+from stages.splat._bracelets import (
+    BAND_THICKNESS,
+    BAND_WIDTH,
+    GOLD,
+    GOLD_F0,
+    SILVER,
+    SILVER_F0,
+)
 
-_GOLD_F0 = np.array([1.0, 0.766, 0.336])          # linear F0 of gold (as _bracelets.GOLD)
-_GOLD_ALB = srgb_to_linear(np.array(GOLD.base))    # linear diffuse albedo = lin(GOLD.base)
+# bracelet kind -> (linear F0 f64[3], linear diffuse albedo f64[3] = lin(Finish.base)), the
+# same metal as the Gaussian bracelet of that kind (stages/splat/_bracelets.py)
+_METALS = {"gold_bangle": (np.array(GOLD_F0), srgb_to_linear(np.array(GOLD.base))),
+           "silver_bangle": (np.array(SILVER_F0), srgb_to_linear(np.array(SILVER.base)))}
+ORACLE_KINDS = tuple(_METALS)
 _EPS = 2e-5                                        # shadow-ray offset from band surfaces (m)
 
 
@@ -194,8 +208,9 @@ def _shade_scene(c, fr, tr, rx, ry, ao, vb):
     return rgb, shade
 
 
-def _shade_band(fr, band, face, px, py, pz, roughness):
-    """Linear rgb f64[N,3] of band points (bracelet-local f64[N], face ids): gold Lambert +
+def _shade_band(fr, band, face, px, py, pz, roughness, metal):
+    """Linear rgb f64[N,3] of band points (bracelet-local f64[N], face ids): metal (an
+    ``_METALS`` entry: linear F0 f64[3], linear albedo f64[3]) Lambert +
     GGX specular under the scene light, hemispherical ambient x crease occlusion, the arm's
     soft shadow (``_scene._vis``) and the band's own shadow."""
     nx, ny, nz = band.normal(face, px, py)
@@ -219,13 +234,14 @@ def _shade_band(fr, band, face, px, py, pz, roughness):
     k = roughness ** 2 / 2.0
     nl = np.maximum(ndl, 0.0)
     G = (nl / (nl * (1 - k) + k)) * (ndv / (ndv * (1 - k) + k))
-    F = _GOLD_F0 + (1.0 - _GOLD_F0) * ((1.0 - vdh) ** 5)[:, None]
+    f0, albedo = metal
+    F = f0 + (1.0 - f0) * ((1.0 - vdh) ** 5)[:, None]
     # the scene's convention: radiance = albedo x irradiance (no 1/pi), hence pi x BRDF
     spec = (math.pi * Dg * G / (4.0 * ndv) * vis)[:, None] * F
     amb = S._AMB_GROUND + (S._AMB_SKY - S._AMB_GROUND) * (0.5 + 0.5 * S._dot(fr.up, nx, ny, nz))[:, None]
     lc = S._L_INT * S._L_COLOR
     E = amb * occ[:, None] + lc * (nl * vis)[:, None]
-    return _GOLD_ALB * E + lc * spec
+    return albedo * E + lc * spec
 
 
 def _box(c, P):
@@ -265,7 +281,7 @@ def _sub_rays(c, ii, jj, s):
             ((ii[:, None] + oy[None]) - c.K[1, 2]) / c.f)
 
 
-def _oracle_frame(c, t, band, aa, n_rays, roughness):
+def _oracle_frame(c, t, band, aa, n_rays, roughness, metal):
     fr = S._Frame(c, t)
     H, W = c.p.height, c.p.width
     # ---- the scene, exactly as _scene._render_frame (linear colour before encoding)
@@ -356,7 +372,8 @@ def _oracle_frame(c, t, band, aa, n_rays, roughness):
                 d = S._xf(fr.Rac.T, rx.ravel()[bsel], ry.ravel()[bsel], 1.0)
                 tt = ts.ravel()[bsel]
                 col[bsel] = _shade_band(fr, band, fs.ravel()[bsel],
-                                        *(ob[k] + tt * d[k] for k in range(3)), roughness)
+                                        *(ob[k] + tt * d[k] for k in range(3)), roughness,
+                                        metal)
             ssel = np.nonzero(px & ~vis_b)[0]                   # scene subsamples of covered px
             if ssel.size:
                 trq = (trs[0][ssel], trs[1][ssel], tuple(x[ssel] for x in trs[2]), trs[3][ssel],
@@ -379,19 +396,22 @@ def _oracle_frame(c, t, band, aa, n_rays, roughness):
 def render_oracle(p: S.SceneParams, t0: int, t1: int, *, inner_radius: float = 0.034,
                   kind: str = "gold_bangle", aa: int = 4, shadow_rays: int = 32,
                   roughness: float = 0.4) -> dict:
-    """Frames [t0, t1) of the demo scene with the gold bangle physically present at
-    ``bracelet_poses(p)[t]`` (see the module docstring).
+    """Frames [t0, t1) of the demo scene with the built-in bangle ``kind`` (one of
+    ORACLE_KINDS: gold_bangle, silver_bangle) physically present at ``bracelet_poses(p)[t]``
+    (see the module docstring).
 
     Returns frames u8[n,H,W,3] sRGB (byte-identical to ``_scene.render`` away from the band and
     its shadow); mask f32[n,H,W] visible band coverage (fraction of aa x aa subsamples);
     shadow f32[n,H,W] oracle / original scene shading at pixel centres (1 = unshadowed, 1 where
     the pixel centre sees the band); depth f32[n,H,W] z-depth (m) with the band.
     aa: band subsamples per pixel side; shadow_rays: rays over the light's disk; roughness:
-    GGX perceptual roughness of the gold (alpha = roughness^2).
+    GGX perceptual roughness of the metal (alpha = roughness^2).
     """
     from concurrent.futures import ThreadPoolExecutor
-    if kind != "gold_bangle":
-        raise ValueError(f"render_oracle supports kind='gold_bangle' only, got {kind!r}")
+    if kind not in _METALS:
+        raise ValueError(f"render_oracle supports the plain metal bangles only "
+                         f"(kind in {', '.join(ORACLE_KINDS)}), got {kind!r}")
+    metal = _METALS[kind]
     if not 0 <= t0 <= t1 <= p.frames:
         raise ValueError(f"frame range [{t0}, {t1}) outside [0, {p.frames})")
     if not (math.isfinite(inner_radius) and inner_radius > S.wrist_radius()):
@@ -407,7 +427,7 @@ def render_oracle(p: S.SceneParams, t0: int, t1: int, *, inner_radius: float = 0
         for k0 in range(0, n, 4 * S._THREADS):
             ts = range(t0 + k0, min(t1, t0 + k0 + 4 * S._THREADS))
             res = ex.map(lambda t: _oracle_frame(c, t, band, int(aa), int(shadow_rays),
-                                                 float(roughness)), ts)
+                                                 float(roughness), metal), ts)
             for k, r in zip(range(k0, n), res):
                 for key, v in zip(keys, r):
                     out[key][k] = v

@@ -1,11 +1,14 @@
-"""The demo's oracle as a stage: the scene's frames with the built-in gold bangle rendered
+"""The demo's oracle as a stage: the scene's frames with a built-in metal bangle rendered
 physically at its true pose (analytic ray casting, the scene's own light, the bangle's cast
 shadow on the arm and the arm's shadow on it). What perfect enhancement would produce; it
-shares no code with the enhancement stages. Not part of a normal run (`--until oracle`)."""
+shares no code with the enhancement stages. Not part of a normal run (`--until oracle`).
+
+The bangle is ``oracle.kind`` (gold_bangle or silver_bangle); like ``inner_radius`` it must be
+set to the same value as the splat stage's (``splat.kind``) for a meaningful comparison."""
 
 from __future__ import annotations
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from dag import StageConfig, stage
 
@@ -14,6 +17,18 @@ class OracleCfg(StageConfig):
     inner_radius: float = Field(0.034, gt=0.005, lt=0.2, description="m, as splat.inner_radius")
     aa: int = Field(4, ge=1, le=8, description="sub-samples per pixel side on the band")
     shadow_rays: int = Field(32, ge=1, le=256, description="rays over the light's disk")
+    kind: str = Field("gold_bangle", description="as splat.kind; the oracle renders the plain "
+                      "metal bangles only: gold_bangle, silver_bangle")
+
+    @field_validator("kind")
+    @classmethod
+    def _supported(cls, v: str) -> str:
+        from stages.demo._oracle import ORACLE_KINDS
+
+        if v not in ORACLE_KINDS:
+            raise ValueError(f"the oracle cannot render bracelet kind {v!r}; supported: "
+                             f"{', '.join(ORACLE_KINDS)}")
+        return v
 
 
 def _prepare(cfg, scene, decode):
@@ -27,9 +42,9 @@ def _prepare(cfg, scene, decode):
                 "mask": "f32[T,H,W] mask: visible band coverage",
                 "shadow": "f32[T,H,W] mask: oracle / original shading (1 = unshadowed)",
                 "depth": "f32[T,H,W] m z-depth with the band"},
-       inputs={"scene": "scene", "decode": "decode"}, prepare=_prepare, version=1)
+       inputs={"scene": "scene", "decode": "decode"}, prepare=_prepare, version=2)
 def oracle_scene(scene, decode, *, cfg: OracleCfg, t: slice) -> dict:
-    """The demo frames with a physically rendered gold bangle (ground truth for enhancement)."""
+    """The demo frames with a physically rendered metal bangle (ground truth for enhancement)."""
     import numpy as np
 
     from stages.demo import _scene
@@ -41,7 +56,7 @@ def oracle_scene(scene, decode, *, cfg: OracleCfg, t: slice) -> dict:
     sel = [int(i) for i in idx[t]]
     parts = {k: [] for k in ("frames", "mask", "shadow", "depth")}
     for i in sel:           # decoded frame -> scene frame (decode may stride)
-        o = render_oracle(p, i, i + 1, inner_radius=cfg.inner_radius, aa=cfg.aa,
+        o = render_oracle(p, i, i + 1, inner_radius=cfg.inner_radius, kind=cfg.kind, aa=cfg.aa,
                           shadow_rays=cfg.shadow_rays)
         for k in parts:
             parts[k].append(o[k][0])

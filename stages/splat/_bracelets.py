@@ -19,13 +19,17 @@ origin (``center``). ``convert_mesh`` also returns that 4x4 source -> object tra
 
 Procedural bracelets are built with trimesh primitives and go through the same sampler;
 their metal/stone parts get SH degree 3 with a view-dependent highlight (``specular_sh``).
+Bead kinds draw each bead's colour around a natural stone (seeded) and mottle it with a cheap
+3D noise of the point position (``Finish.texture``).
 
 Only stdlib and numpy at module top: trimesh/PIL are imported inside functions.
 """
 
 from __future__ import annotations
 
+import colorsys
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -408,24 +412,34 @@ def specular_sh(normals: np.ndarray, spec_rgb: np.ndarray,
 @dataclass(frozen=True)
 class Finish:
     """Appearance of one procedural part: base colour seen away from the highlight and the
-    colour added at the highlight peak (display/sRGB-ish values)."""
+    colour added at the highlight peak (display/sRGB-ish values).
+
+    texture: optional per-point base colour, object-frame points f64[k,3] (m) -> f64[k,3] sRGB
+    in [0,1]; it replaces ``base`` on that part (``base`` stays the part's mean colour, used
+    for the mesh's face colours). The highlight ``spec`` stays one colour per part."""
 
     base: tuple[float, float, float]
     spec: tuple[float, float, float]
+    texture: Callable[[np.ndarray], np.ndarray] | None = None
 
 
-def _metal(f0_linear, env: float = 0.45) -> Finish:
+def _metal(f0_linear, env: float = 0.45, gloss: float = 1.0) -> Finish:
     """Stylised polished metal from its linear reflectance F0: the peak is a white light's
     mirror image, srgb(F0); away from it the metal mirrors a dim environment already tinted by
-    the metal itself (one inter-reflection), srgb(F0^2 * env). Lobe interpolates in sRGB."""
+    the metal itself (one inter-reflection), srgb(F0^2 * env). Lobe interpolates in sRGB.
+    gloss in (0, 1] scales the highlight (< 1: a satin / brushed finish, peak below srgb(F0))."""
     f0 = np.asarray(f0_linear, dtype=np.float64)
     base = linear_to_srgb(f0 * f0 * env)
     peak = linear_to_srgb(f0)
-    return Finish(tuple(base), tuple(peak - base))
+    return Finish(tuple(base), tuple(gloss * (peak - base)))
 
 
-GOLD = _metal((1.0, 0.766, 0.336))    # F0 of gold: base ~ (0.70, 0.55, 0.25) sRGB
-SILVER = _metal((0.972, 0.960, 0.915))
+GOLD_F0 = (1.0, 0.766, 0.336)       # linear reflectance of gold
+SILVER_F0 = (0.972, 0.960, 0.915)   # linear reflectance of silver
+GOLD = _metal(GOLD_F0)              # base ~ (0.70, 0.55, 0.25) sRGB
+SILVER = _metal(SILVER_F0)          # base ~ (0.69, 0.68, 0.62), peak ~ (0.99, 0.98, 0.96)
+# satin silver: base ~ (0.60, 0.59, 0.55), peak ~ (0.74, 0.73, 0.69): half the contrast of SILVER
+BRUSHED_SILVER = _metal(SILVER_F0, env=0.32, gloss=0.4)
 
 
 def _dielectric(base, white: float) -> Finish:
@@ -443,12 +457,17 @@ GEMS = tuple(_dielectric(c, 0.35) for c in (
     (0.95, 0.70, 0.10),   # citrine
     (0.35, 0.80, 0.88),   # aquamarine
 ))
-BEADS = tuple(_dielectric(c, 0.2) for c in (
-    (0.10, 0.68, 0.66),   # turquoise
-    (0.93, 0.45, 0.38),   # coral
-    (0.08, 0.08, 0.09),   # onyx
-    (0.92, 0.90, 0.84),   # pearl
-))
+# natural stones of the ``beaded`` kind (sRGB mean colours; each bead varies around its stone)
+STONES = (
+    (0.50, 0.33, 0.16),   # tiger's eye
+    (0.09, 0.09, 0.10),   # onyx
+    (0.24, 0.31, 0.45),   # lapis, blue-grey
+    (0.80, 0.66, 0.66),   # rose quartz
+)
+BEADS = tuple(_dielectric(c, 0.2) for c in STONES)
+JADE = (0.30, 0.55, 0.38)          # sRGB, natural mid jade green
+SMOKY_GLASS = (0.22, 0.20, 0.18)   # sRGB, smoky quartz-coloured glass
+CORD = _dielectric((0.12, 0.10, 0.09), 0.05)
 
 BAND_WIDTH = 0.007       # m along the axis
 BAND_THICKNESS = 0.003   # m radially
@@ -491,15 +510,34 @@ def _radial_frame(angle: float, radius: float, z: float = 0.0) -> np.ndarray:
     return t
 
 
-def _gold_bangle(inner_radius):
+def _gold_bangle(inner_radius, seed=0):
     return [_coloured(_band(inner_radius), GOLD)]
 
 
-def _silver_bangle(inner_radius):
+def _silver_bangle(inner_radius, seed=0):
     return [_coloured(_band(inner_radius), SILVER)]
 
 
-def _stone_bangle(inner_radius, count: int = 16, stone_r: float = 0.0018):
+def _brushed(finish: Finish, seed: int) -> Finish:
+    """``finish`` with faint circumferential brush lines: the base colour varies by ~+-3 %
+    with the axial coordinate z only (lines run around the band), 0.1-0.4 mm periods."""
+    rng = np.random.default_rng([seed, 7])
+    freq = 2 * np.pi / rng.uniform(1e-4, 4e-4, 12)   # rad/m
+    phase = rng.uniform(0, 2 * np.pi, 12)
+    base = np.asarray(finish.base)
+
+    def texture(points):
+        lines = np.sin(points[:, 2:3] * freq + phase).mean(1)   # f64[k], std ~0.2
+        return np.clip(base * (1.0 + 0.12 * lines[:, None]), 0.0, 1.0)
+
+    return Finish(finish.base, finish.spec, texture)
+
+
+def _brushed_silver(inner_radius, seed=0):
+    return [_coloured(_band(inner_radius), _brushed(BRUSHED_SILVER, seed))]
+
+
+def _stone_bangle(inner_radius, seed=0, count: int = 16, stone_r: float = 0.0018):
     """Gold band + ``count`` faceted stones (flattened icospheres) in gold bezel cups."""
     import trimesh
 
@@ -516,46 +554,133 @@ def _stone_bangle(inner_radius, count: int = 16, stone_r: float = 0.0018):
     return parts
 
 
-def _beaded(inner_radius, count: int = 24, bead_r: float = 0.0035):
-    """``count`` spherical beads (alternating colours) on a thin dark cord; the beads' inner
-    tangent circle has radius inner_radius."""
+def bead_count(inner_radius: float, bead_r: float) -> int:
+    """Most beads of radius bead_r (m) that fit, touching or nearly (gap < one bead's share of
+    the circumference), on a ring whose inner tangent circle has radius inner_radius (m):
+    centres on radius R = inner_radius + bead_r, neighbours 2 R sin(pi / count) >= 2 bead_r."""
+    return max(3, int(math.floor(math.pi / math.asin(bead_r / (inner_radius + bead_r)))))
+
+
+def _vary(rgb, rng, hue: float, sat: float, val: float) -> np.ndarray:
+    """f64[3] sRGB: rgb with its HSV hue shifted by U(-hue, hue) turns and saturation / value
+    scaled by 1 + U(-sat, sat) / 1 + U(-val, val)."""
+    h, s, v = colorsys.rgb_to_hsv(*rgb)
+    dh, ds, dv = rng.uniform(-1, 1, 3) * (hue, sat, val)
+    out = colorsys.hsv_to_rgb((h + dh) % 1.0, min(s * (1 + ds), 1.0), min(v * (1 + dv), 1.0))
+    return np.array(out)
+
+
+def _mottled(base, centre, scale: float, amount: float, rng) -> Callable:
+    """Per-point texture (see ``Finish.texture``) of one bead: base f64[3] sRGB times
+    1 + amount * m(p), m a cheap deterministic 3D noise of the point p relative to the bead
+    centre f64[3] (m): the mean of 6 plane waves with random directions, phases and periods
+    of 1-2.5 x scale (m), so low-frequency blotches; |m| <= 1, std ~0.3."""
+    dirs = rng.normal(size=(6, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    k = dirs * (2 * np.pi / (scale * rng.uniform(1.0, 2.5, 6)))[:, None]   # rad/m
+    phase = rng.uniform(0, 2 * np.pi, 6)
+    base, centre = np.asarray(base, dtype=np.float64), np.asarray(centre, dtype=np.float64)
+
+    def texture(points):
+        m = np.sin((points - centre) @ k.T + phase).mean(1)
+        return np.clip(base * (1.0 + amount * m[:, None]), 0.0, 1.0)
+
+    return texture
+
+
+def _cord(centre_r: float, count: int, bead_r: float, radius: float = 0.0005,
+          depth: float = 0.0008) -> list:
+    """Thin dark cord (tube of ``radius`` m on the circle of radius centre_r about +z) in
+    ``count`` arcs, one between each pair of neighbouring beads, each reaching ``depth`` m
+    into both beads: no cord inside a bead to show through its surfels."""
     import trimesh
 
+    t = np.linspace(0.0, 2 * np.pi, 13)   # counter-clockwise in (r, z): outward normals
+    profile = np.c_[centre_r + radius * np.cos(t), radius * np.sin(t)]
+    half = 2 * math.asin(min(bead_r / (2 * centre_r), 1.0)) - depth / centre_r   # rad
+    span = 2 * np.pi / count - 2 * half
+    parts = []
+    for i in range(count):
+        a = 2 * np.pi * i / count + half
+        rot = trimesh.transformations.rotation_matrix(a, (0.0, 0.0, 1.0))
+        arc = trimesh.creation.revolve(profile, angle=span,
+                                       sections=max(2, int(math.ceil(span / 0.05))),
+                                       transform=rot)
+        parts.append(_coloured(arc, CORD))
+    return parts
+
+
+def _bead_ring(inner_radius, seed, *, bead_r, colours, white, vary, mottle, salt,
+               count=None):
+    """Spherical beads on a thin dark cord (``_cord``); the beads' inner tangent circle has
+    radius inner_radius (m). count: None = as many as touch (``bead_count``). Bead i's colour:
+    ``colours[i % len(colours)]`` (sRGB) varied by ``_vary(*vary)`` and mottled by ``mottle``
+    (fraction), drawn from a generator seeded by (seed, salt); highlight _dielectric(white)."""
+    import trimesh
+
+    count = bead_count(inner_radius, bead_r) if count is None else count
+    rng = np.random.default_rng([seed, salt])
     centre_r = inner_radius + bead_r
-    parts = [_coloured(trimesh.creation.torus(centre_r, 0.0006, major_sections=128,
-                                              minor_sections=12),
-                       _dielectric((0.12, 0.10, 0.09), 0.05))]
+    parts = _cord(centre_r, count, bead_r)
     for i in range(count):
         a = 2 * np.pi * i / count
+        centre = (centre_r * math.cos(a), centre_r * math.sin(a), 0.0)
         bead = trimesh.creation.icosphere(subdivisions=3, radius=bead_r)
-        bead.apply_translation((centre_r * math.cos(a), centre_r * math.sin(a), 0.0))
-        parts.append(_coloured(bead, BEADS[i % len(BEADS)]))
+        bead.apply_translation(centre)
+        f = _dielectric(_vary(colours[i % len(colours)], rng, *vary), white)
+        tex = _mottled(f.base, centre, 2 * bead_r, mottle, rng)
+        parts.append(_coloured(bead, Finish(f.base, f.spec, tex)))
     return parts
+
+
+def _beaded(inner_radius, seed=0):
+    """24 natural-stone beads (tiger's eye, onyx, lapis, rose quartz in turn, 7 mm) on a cord."""
+    return _bead_ring(inner_radius, seed, bead_r=0.0035, colours=STONES, white=0.2,
+                      vary=(0.015, 0.10, 0.10), mottle=0.10, salt=1, count=24)
+
+
+def _jade_beads(inner_radius, seed=0):
+    """9 mm jade beads, as many as touch around the wrist, each its own green, mottled."""
+    return _bead_ring(inner_radius, seed, bead_r=0.0045, colours=(JADE,), white=0.25,
+                      vary=(0.025, 0.12, 0.12), mottle=0.08, salt=2)
+
+
+def _glass_beads(inner_radius, seed=0):
+    """8 mm smoky glass beads: dark, slightly varied tint, strong white highlight."""
+    return _bead_ring(inner_radius, seed, bead_r=0.004, colours=(SMOKY_GLASS,), white=0.6,
+                      vary=(0.02, 0.15, 0.10), mottle=0.04, salt=3)
 
 
 _PROC_OPACITY = 0.95
 _PROC_THICKNESS_RATIO = 0.1
 _BUILDERS = {"gold_bangle": _gold_bangle, "stone_bangle": _stone_bangle,
-             "silver_bangle": _silver_bangle, "beaded": _beaded}
+             "silver_bangle": _silver_bangle, "beaded": _beaded,
+             "brushed_silver": _brushed_silver, "jade_beads": _jade_beads,
+             "glass_beads": _glass_beads}
 BRACELET_KINDS = tuple(_BUILDERS)
 
 
 def procedural_bracelet(kind: str, *, inner_radius: float = 0.034, n: int = 20000,
                         seed: int = 0) -> Gaussians:
     """A built-in bracelet as n Gaussians, metres, axis +z, centred at the origin, SH degree 3
-    (base colour + the ``specular_sh`` highlight of ``LIGHT_DIR``). Kinds: BRACELET_KINDS."""
+    (base colour, per point where a part's Finish has a texture, + the ``specular_sh``
+    highlight of ``LIGHT_DIR``). Kinds: BRACELET_KINDS. seed: the surface sampling and the
+    per-bead colours of the bead kinds (deterministic)."""
     if kind not in _BUILDERS:
         raise SplatError(f"unknown bracelet kind {kind!r}; valid kinds: "
                          f"{', '.join(BRACELET_KINDS)}")
     if not (math.isfinite(inner_radius) and 0.005 <= inner_radius <= 0.2):
         raise SplatError(f"inner_radius must be in [0.005, 0.2] m, got {inner_radius}")
     _check_args(n, _PROC_OPACITY, _PROC_THICKNESS_RATIO)
-    meshes, finishes = zip(*_BUILDERS[kind](float(inner_radius)))
+    meshes, finishes = zip(*_BUILDERS[kind](float(inner_radius), seed=seed))
     s = _sample_parts(list(meshes), int(n), seed)  # same sampler as mesh_to_gaussians
     g = _surfels_to_gaussians(s.points, s.normals, s.rgb, np.full(n, _PROC_OPACITY),
                               math.sqrt(s.area / n), _PROC_THICKNESS_RATIO)
     base = np.array([f.base for f in finishes])[s.part]  # f64[n,3] exact (face colours are uint8)
     spec = np.array([f.spec for f in finishes])[s.part]  # f64[n,3]
+    for i, f in enumerate(finishes):
+        if f.texture is not None and (sel := s.part == i).any():
+            base[sel] = f.texture(s.points[sel])
     sh = specular_sh(s.normals, spec)
     sh[:, 0, :] += rgb_to_sh_dc(base)
     g.sh = sh.astype(np.float32)
