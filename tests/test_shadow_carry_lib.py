@@ -132,6 +132,12 @@ def test_ring_darkening_reads_a_darkened_ring_on_the_arm_only():
     assert abs(med2[0] - lin) < 0.01
     none, _ = ring_darkening(enh, prev, np.zeros_like(m))
     assert np.isnan(none[0])
+    per_frame, dark_pf = ring_darkening(enh, prev, m, ring_px=np.array([3.0]))
+    assert per_frame[0] == med[0] and dark_pf[0] == dark[0]       # a width per frame
+    wide, _ = ring_darkening(enh, prev, m, ring_px=np.array([8.0]))
+    assert wide[0] > med[0] + 0.03                 # a wider ring reaches past the shadow
+    fallback, _ = ring_darkening(enh, prev, m, ring_px=np.array([np.nan]))
+    assert np.isfinite(fallback[0])                # 0.5 % of the diagonal: 1 px -> 2 px
 
 
 def test_contact_strength_follows_the_scenes_shading_contrast():

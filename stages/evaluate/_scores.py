@@ -103,11 +103,13 @@ def ghost_pixels(final, refined, bracelet, *, level: int = GHOST_LEVEL,
 
 
 def ring_darkening(enhanced, preview, bracelet, background=None, *, arm=None,
-                   ring_px: int | None = None, dark: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
+                   ring_px=None, dark: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
     """(f64[T] median luminance ratio enhanced / preview on the ring next to the bracelet (NaN
     where the bracelet is not drawn), i64[T] ring pixels darkened to `dark` or less).
 
-    The ring: pixels within `ring_px` (default 0.5 % of the image diagonal, at least 2) of the
+    The ring: pixels within `ring_px` (an int, or f[T] per frame, e.g. a share of the wrist's
+    width so that it is the same stretch of skin at every size; NaN or None: 0.5 % of the image
+    diagonal; at least 2) of the
     bracelet mask (> 0.5), outside the mask (> 0.01) grown by 1 px, outside the background
     mask and, given `arm` (bool[T,H,W], e.g. the landmark stage's arm mask), on it: the skin,
     not the floor behind a bangle wider than the wrist. Ratios of linear luminance. A contact
@@ -116,9 +118,11 @@ def ring_darkening(enhanced, preview, bracelet, background=None, *, arm=None,
 
     T = len(bracelet)
     H, W = np.asarray(bracelet[0]).shape[:2] if T else (0, 0)
-    r = ring_px if ring_px is not None else max(2, int(round(0.005 * math.hypot(H, W))))
+    r0 = max(2, int(round(0.005 * math.hypot(H, W))))
+    rs = np.broadcast_to(np.asarray(np.nan if ring_px is None else ring_px, np.float64), (T,))
     med, n_dark = np.full(T, np.nan), np.zeros(T, np.int64)
     for t in range(T):
+        r = max(2, int(round(rs[t]))) if np.isfinite(rs[t]) else r0
         m = np.asarray(bracelet[t], np.float32)
         if not (m > 0.5).any():
             continue

@@ -47,6 +47,9 @@ def _external(c: MetricsCfg) -> dict:
                               ("annotations", c.annotations)) if v is not None}
 
 
+RING_WIDTHS = 0.15   # the contact-shadow ring: this share of the wrist's width (~8 mm of skin)
+
+
 def _mean(x):
     import numpy as np
 
@@ -100,8 +103,15 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
     if landmarks is not None and "mask" in landmarks:
         arm = np.asarray(landmarks["mask"][:]) > 0
         arm = arm if arm.shape == bg.shape and arm.any() else None
-    ring, ring_dark = ring_darkening(vids["enhanced"], vids["preview"], soft, bg, arm=arm)
-    ring_f, ring_dark_f = ring_darkening(vids["final"], vids["preview"], soft, bg, arm=arm)
+    ring_px = None       # the ring: RING_WIDTHS of the observed wrist width, where observed
+    if arm is not None and "width_px" in landmarks:
+        w = np.asarray(landmarks["width_px"][:], np.float64)
+        if np.isfinite(w).any():
+            ring_px = RING_WIDTHS * np.where(np.isfinite(w), w, np.nanmedian(w))
+    ring, ring_dark = ring_darkening(vids["enhanced"], vids["preview"], soft, bg, arm=arm,
+                                     ring_px=ring_px)
+    ring_f, ring_dark_f = ring_darkening(vids["final"], vids["preview"], soft, bg, arm=arm,
+                                         ring_px=ring_px)
     drawn = np.isfinite(ring)
     report = {
         "frames": int(len(src)),
@@ -117,8 +127,11 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
                                                                          np.nan)),
                         "darkened_px_per_frame_final": _mean(np.where(drawn, ring_dark_f,
                                                                       np.nan)),
-                        "ring": "the arm (landmark mask)" if arm is not None else
-                                "all pixels outside M_bg (no arm mask)",
+                        "ring": (f"the arm (landmark mask), {RING_WIDTHS} wrist widths wide"
+                                 if ring_px is not None else "the arm (landmark mask), 0.5 % "
+                                 "of the diagonal wide" if arm is not None else
+                                 "all pixels outside M_bg (no arm mask), 0.5 % of the "
+                                 "diagonal wide"),
                         "what": "luminance ratio to the preview on the ring next to the "
                                 "bracelet (1: no shadow); pixels darkened by 10 % or more"},
         "frame_to_frame_abs_diff_in_M": consistency,
