@@ -162,3 +162,13 @@ def test_contact_occlusion_darkens_the_skin_next_to_a_band_on_a_cylinder():
     assert np.all(ao[np.abs(z) > 0.04] > 0.999)   # far from the band: open
     i = np.argsort(np.abs(z))
     assert np.all(np.diff(ao[i][::10]) >= -1e-6)  # darker toward the band
+
+
+def test_contact_occlusion_matches_a_brute_force_nearest_centre():
+    caster = rng.normal(0.0, 0.01, (400, 3))
+    pts = rng.uniform(-0.06, 0.06, (3000, 3))
+    d = np.sqrt(((pts[:, None, :] - caster[None]) ** 2).sum(-1)).min(1)
+    want = 1.0 - 0.4 * np.exp(-(d / 0.008) ** 2)
+    got = contact_occlusion(pts, caster, sigma=0.008, strength=0.4)
+    assert np.abs(got - want).max() < 0.4 * np.exp(-9.0) + 1e-6   # only the cut-off beyond 3 sigma
+    assert (want < 0.99).sum() > 100                                # the test reaches the band

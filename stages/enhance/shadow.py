@@ -88,14 +88,26 @@ def shadow_visibility(points: np.ndarray, caster: np.ndarray, caster_r: np.ndarr
 def contact_occlusion(points: np.ndarray, caster: np.ndarray, *, sigma: float = 0.003,
                       strength: float = 0.5) -> np.ndarray:
     """f32[M] ambient-occlusion factor (1 = open) darkening scene points within a few sigma (m)
-    of the caster: 1 - strength * exp(-(d / sigma)^2), d the distance to the nearest centre."""
+    of the caster: 1 - strength * exp(-(d / sigma)^2), d the distance to the nearest centre.
+    Points farther than REACH sigma (darkening below strength * 1e-4) are 1 without a search,
+    and those outside the caster's box grown by that are not searched at all."""
     from scipy.spatial import cKDTree
 
+    out = np.ones(len(points), np.float32)
     if len(points) == 0 or len(caster) == 0:
-        return np.ones(len(points), np.float32)
-    d, _ = cKDTree(caster).query(points, k=1, distance_upper_bound=6 * sigma)
-    d = np.where(np.isfinite(d), d, np.inf)
-    return (1.0 - strength * np.exp(-(d / sigma) ** 2)).astype(np.float32)
+        return out
+    reach = REACH * sigma
+    p = np.asarray(points, np.float64)
+    lo, hi = caster.min(axis=0) - reach, caster.max(axis=0) + reach
+    near = np.flatnonzero(np.all((p >= lo) & (p <= hi), axis=1))
+    if len(near):
+        d, _ = cKDTree(caster).query(p[near], k=1, distance_upper_bound=reach)
+        d = np.where(np.isfinite(d), d, np.inf)
+        out[near] = 1.0 - strength * np.exp(-(d / sigma) ** 2)
+    return out
+
+
+REACH = 3.0   # contact_occlusion searches this many sigma (exp(-9) ~ 1e-4 beyond)
 
 
 def apply_shadow(shading: np.ndarray, surround: np.ndarray, visibility: np.ndarray,
