@@ -27,6 +27,7 @@ import numpy as np  # noqa: E402
 
 import dag  # noqa: E402
 import executor  # noqa: E402
+from _tables import print_stages  # noqa: E402
 
 
 def _arr(p, stage, name):
@@ -58,14 +59,8 @@ def main() -> None:
             p = dag.plan(c, until=a.until, store=tmp)
             res = executor.run(p, quiet=True, workers=a.workers)
             wall = time.perf_counter() - t0
-            st = res.manifest["stages"]
             print(f"-- {label}")
-            print(f"{'stage':<16} {'status':<8} {'s':>7} {'ms/frame':>9}")
-            for name in res.manifest["order"]:
-                r = st[name]
-                if r["status"] != "cached":
-                    print(f"{name:<16} {r['status']:<8} {r['seconds']:7.2f} "
-                          f"{1000 * r['seconds'] / a.frames:9.1f}")
+            print_stages(res.manifest, a.frames, width=16, skip_cached=True)
             fps[label] = a.frames / wall
             print(f"decompose -> {a.until}: {fps[label]:.2f} frames/s")
         if len(fps) == 2:

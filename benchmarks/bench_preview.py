@@ -20,6 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import dag  # noqa: E402
 import executor  # noqa: E402
+from _tables import print_stages  # noqa: E402
 
 
 def main() -> None:
@@ -37,12 +38,8 @@ def main() -> None:
         t0 = time.perf_counter()
         res = executor.run(dag.plan(cfg, until="preview", store=tmp), quiet=True, workers=a.workers)
         wall = time.perf_counter() - t0
-    st = res.manifest["stages"]
     print(f"demo preview path, {a.frames} frames, depth={a.depth}, workers={a.workers}")
-    print(f"{'stage':<10} {'status':<8} {'s':>7} {'ms/frame':>9}")
-    for name in res.manifest["order"]:
-        r = st[name]
-        print(f"{name:<10} {r['status']:<8} {r['seconds']:7.2f} {1000 * r['seconds'] / a.frames:9.1f}")
+    print_stages(res.manifest, a.frames)
     print(f"{'total':<10} {'':<8} {wall:7.2f} {1000 * wall / a.frames:9.1f}")
     print(f"decode -> preview: {a.frames / wall:.1f} frames/s (scene generation excluded)")
 

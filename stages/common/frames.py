@@ -16,6 +16,17 @@ def mask_box(mask: np.ndarray, margin: int = 0):
             slice(max(0, xs.min() - margin), min(W, xs.max() + margin + 1)))
 
 
+def grow_mask(mask: np.ndarray, px: int) -> np.ndarray:
+    """bool[H,W] the True pixels of `mask` grown by `px` px (a disc; px <= 0: the mask as is)."""
+    import cv2
+
+    m = np.asarray(mask).astype(np.uint8)
+    if px <= 0:
+        return m > 0
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
+    return cv2.dilate(m, k) > 0
+
+
 def work_box(background: np.ndarray, margin: int):
     """(rows, cols) slices of the box enhancement works in for one frame: everything outside
     M_bg (bool[H,W], regions' background) grown by `margin` px of context; None when the whole

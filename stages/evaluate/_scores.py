@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 
+from stages.common.frames import grow_mask
+
 
 def warping_error(frames, source, region=None, *, occ_px: float = 1.0) -> np.ndarray:
     """f64[T-1] per frame pair: mean squared difference (sRGB 0..1) between frame t+1 and frame
@@ -75,16 +77,6 @@ def region_scores(a, b, region) -> tuple[float, float]:
     return psnr, float(smap[m].mean())
 
 
-def _grown(mask: np.ndarray, px: int) -> np.ndarray:
-    import cv2
-
-    m = np.asarray(mask).astype(np.uint8)
-    if px <= 0:
-        return m > 0
-    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
-    return cv2.dilate(m, k) > 0
-
-
 GHOST_LEVEL = 40   # u8 levels: a smoothed pixel this far from the refined frame is a ghost
 GHOST_GROW = 3     # px around the bracelet mask where the re-rendered bracelet may differ
 
@@ -98,40 +90,54 @@ def ghost_pixels(final, refined, bracelet, *, level: int = GHOST_LEVEL,
     out = np.zeros(len(final), np.int64)
     for t in range(len(final)):
         d = np.abs(np.asarray(final[t], np.int16) - np.asarray(refined[t], np.int16)).max(2)
-        out[t] = int(((d > level) & ~_grown(np.asarray(bracelet[t]) > 0.01, grow)).sum())
+        out[t] = int(((d > level) & ~grow_mask(np.asarray(bracelet[t]) > 0.01, grow)).sum())
     return out
 
 
-def ring_darkening(enhanced, preview, bracelet, background=None, *, arm=None,
-                   ring_px=None, dark: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
-    """(f64[T] median luminance ratio enhanced / preview on the ring next to the bracelet (NaN
-    where the bracelet is not drawn), i64[T] ring pixels darkened to `dark` or less).
-
-    The ring: pixels within `ring_px` (an int, or f[T] per frame, e.g. a share of the wrist's
-    width so that it is the same stretch of skin at every size; NaN or None: 0.5 % of the image
-    diagonal; at least 2) of the
-    bracelet mask (> 0.5), outside the mask (> 0.01) grown by 1 px, outside the background
-    mask and, given `arm` (bool[T,H,W], e.g. the landmark stage's arm mask), on it: the skin,
-    not the floor behind a bangle wider than the wrist. Ratios of linear luminance. A contact
-    shadow shows as a median below 1."""
-    from stages.common.colour import LUMA, to_linear
-
+def skin_rings(bracelet, background=None, *, arm=None, ring_px=None) -> list:
+    """Per frame the ring next to the bracelet (bool[H,W]), None where the bracelet is not drawn
+    or the ring is empty: pixels within `ring_px` (an int, or f[T] per frame, e.g. a share of
+    the wrist's width so that it is the same stretch of skin at every size; NaN or None: 0.5 %
+    of the image diagonal; at least 2) of the bracelet mask (> 0.5), outside the mask (> 0.01)
+    grown by 1 px, outside the background mask and, given `arm` (bool[T,H,W], e.g. the
+    landmark stage's arm mask), on it: the skin, not the floor behind a bangle wider than the
+    wrist."""
     T = len(bracelet)
     H, W = np.asarray(bracelet[0]).shape[:2] if T else (0, 0)
     r0 = max(2, int(round(0.005 * math.hypot(H, W))))
     rs = np.broadcast_to(np.asarray(np.nan if ring_px is None else ring_px, np.float64), (T,))
-    med, n_dark = np.full(T, np.nan), np.zeros(T, np.int64)
+    out = []
     for t in range(T):
         r = max(2, int(round(rs[t]))) if np.isfinite(rs[t]) else r0
         m = np.asarray(bracelet[t], np.float32)
         if not (m > 0.5).any():
+            out.append(None)
             continue
-        ring = _grown(m > 0.5, r) & ~_grown(m > 0.01, 1)
+        ring = grow_mask(m > 0.5, r) & ~grow_mask(m > 0.01, 1)
         if background is not None:
             ring &= ~np.asarray(background[t]).astype(bool)
         if arm is not None:
             ring &= np.asarray(arm[t]).astype(bool)
-        if not ring.any():
+        out.append(ring if ring.any() else None)
+    return out
+
+
+def ring_darkening(enhanced, preview, bracelet, background=None, *, arm=None,
+                   ring_px=None, dark: float = 0.9, rings=None) -> tuple[np.ndarray, np.ndarray]:
+    """(f64[T] median luminance ratio enhanced / preview on the ring next to the bracelet (NaN
+    where the bracelet is not drawn), i64[T] ring pixels darkened to `dark` or less).
+
+    The ring: skin_rings(bracelet, background, arm=, ring_px=), or `rings` as it returned them
+    (to score several videos on the same rings). Ratios of linear luminance. A contact shadow
+    shows as a median below 1."""
+    from stages.common.colour import LUMA, to_linear
+
+    if rings is None:
+        rings = skin_rings(bracelet, background, arm=arm, ring_px=ring_px)
+    T = len(rings)
+    med, n_dark = np.full(T, np.nan), np.zeros(T, np.int64)
+    for t, ring in enumerate(rings):
+        if ring is None:
             continue
         a = to_linear(np.asarray(enhanced[t])[ring]) @ LUMA
         b = to_linear(np.asarray(preview[t])[ring]) @ LUMA

@@ -83,10 +83,12 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
     import numpy as np
 
     from stages.evaluate._scores import (ghost_pixels, region_scores, ring_darkening,
-                                         warping_errors)
+                                         skin_rings, warping_errors)
 
     src = camera["frames"][:]
-    M = np.asarray(regions["bracelet"][:], np.float32) > 0.5
+    soft = np.asarray(regions["bracelet"][:], np.float32)
+    bg = np.asarray(regions["background"][:], bool)
+    M = soft > 0.5
     vids = {"preview": preview["frames"][:], "enhanced": srgb["frames"][:],
             "final": blend["frames"][:]}
     warp = warping_errors(vids, src, M)
@@ -96,8 +98,6 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
                              for t in range(len(v) - 1)]) for k, v in vids.items()}
     fidelity = np.array([region_scores(vids["final"][t], vids["preview"][t], M[t])
                          for t in range(len(src))])
-    soft = np.asarray(regions["bracelet"][:], np.float32)
-    bg = np.asarray(regions["background"][:], bool)
     ghosts = ghost_pixels(vids["final"], vids["enhanced"], soft)
     arm = None           # the skin ring: the observed arm, where the landmark stage saw one
     if landmarks is not None and "mask" in landmarks:
@@ -108,10 +108,9 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
         w = np.asarray(landmarks["width_px"][:], np.float64)
         if np.isfinite(w).any():
             ring_px = RING_WIDTHS * np.where(np.isfinite(w), w, np.nanmedian(w))
-    ring, ring_dark = ring_darkening(vids["enhanced"], vids["preview"], soft, bg, arm=arm,
-                                     ring_px=ring_px)
-    ring_f, ring_dark_f = ring_darkening(vids["final"], vids["preview"], soft, bg, arm=arm,
-                                         ring_px=ring_px)
+    rings = skin_rings(soft, bg, arm=arm, ring_px=ring_px)
+    ring, ring_dark = ring_darkening(vids["enhanced"], vids["preview"], soft, rings=rings)
+    ring_f, ring_dark_f = ring_darkening(vids["final"], vids["preview"], soft, rings=rings)
     drawn = np.isfinite(ring)
     report = {
         "frames": int(len(src)),
@@ -160,7 +159,7 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
         report["annotations"] = score_run(cfg.annotations, pose, decode, camera, landmarks)
     if oracle is not None:
         orc = oracle["frames"][:]
-        region = ~np.asarray(regions["background"][:], bool)
+        region = ~bg
         report["vs_oracle_in_M_and_M_surr"] = {}
         for k, v in vids.items():
             sc = np.array([region_scores(v[t], orc[t], region[t]) for t in range(len(v))])

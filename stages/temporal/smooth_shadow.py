@@ -16,6 +16,7 @@ from __future__ import annotations
 from pydantic import Field
 
 from dag import StageConfig, stage
+from stages.common.frames import grow_mask
 from stages.temporal.smooth_bracelet import NoSmoothCfg
 
 
@@ -26,19 +27,10 @@ class FlowCfg(StageConfig):
                                                  "may land from itself (plus 5 % of the flow)")
     max_change: float = Field(0.15, ge=0, le=1, description="most the carried ratio may differ "
                                                             "from the frame's own")
-    bracelet_grow: int = Field(2, ge=0, description="px around M kept as refined")
+    bracelet_grow: int = Field(2, ge=0, description="px around M where the frame's own shadow "
+                                                    "is kept (a keyframe's M is grown as much)")
     support_grow: int = Field(4, ge=0, description="px around the frame's own shadow a carried "
                                                    "shadow may reach")
-
-
-def _grow(mask, px: int):
-    import cv2
-    import numpy as np
-
-    if px <= 0:
-        return mask.astype(bool)
-    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
-    return cv2.dilate(mask.astype(np.uint8), k) > 0
 
 
 def shadow_ratio(enh, src, bg, m, eps: float, grow: int):
@@ -50,7 +42,7 @@ def shadow_ratio(enh, src, bg, m, eps: float, grow: int):
     from stages.common.colour import to_linear
 
     r = np.minimum((to_linear(enh) + eps) / (to_linear(src) + eps), 1.0)
-    r[bg.astype(bool) | _grow(m > 0.01, grow)] = 1.0
+    r[bg.astype(bool) | grow_mask(m > 0.01, grow)] = 1.0
     return r.astype(np.float32)
 
 
@@ -65,11 +57,11 @@ def carried_frame(src, enh, bg, m, r_carried, r_own, cfg: FlowCfg):
 
     from stages.common.colour import to_linear, to_srgb, to_u8
 
-    support = _grow((r_own < 1.0 - 1e-3).any(axis=2), cfg.support_grow)
+    support = grow_mask((r_own < 1.0 - 1e-3).any(axis=2), cfg.support_grow)
     r = np.clip(r_carried, r_own - cfg.max_change, r_own + cfg.max_change)
     r = np.where(support[..., None], np.minimum(r, 1.0), 1.0)
     on = m > 0.01
-    near = _grow(on, cfg.bracelet_grow) & ~on
+    near = grow_mask(on, cfg.bracelet_grow) & ~on
     r[near] = r_own[near]
     r[on] = 1.0
     frame = to_u8(to_srgb((to_linear(src) + cfg.eps) * r - cfg.eps))
