@@ -9,7 +9,7 @@ whole frame (decompose, normals and relight margins of 100000 px: what the cost 
 the stages worked on the bracelet's region), side by side in the same process.
 
     python benchmarks/bench_enhance.py [--frames 48] [--size 1920x1080] [--until blend]
-                                       [--full] [--workers N] [--oracle]
+                                       [--full] [--workers N] [--oracle] [--set K=V ...]
 """
 
 from __future__ import annotations
@@ -42,9 +42,11 @@ def main() -> None:
     ap.add_argument("--size", default="640x480", help="frame size WxH of the demo scene")
     ap.add_argument("--until", default="enhance", choices=("enhance", "blend"))
     ap.add_argument("--full", action="store_true", help="also the whole-frame work boxes")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a config override, e.g. splat.kind=silver_bangle (repeatable)")
     a = ap.parse_args()
     w, h = (int(v) for v in a.size.lower().split("x"))
-    base = [f"scene.frames={a.frames}", f"scene.width={w}", f"scene.height={h}"]
+    base = [f"scene.frames={a.frames}", f"scene.width={w}", f"scene.height={h}"] + a.set
     full = [f"{s}.margin=100000" for s in ("decompose", "normals", "relight")]
     cfg = dag.load_config(None, base)
     with tempfile.TemporaryDirectory() as tmp:

@@ -96,7 +96,7 @@ def _rep(g):
                "regions": "regions", "pose": "pose", "place": "place", "camera": "camera"},
        dims_from="camera",
        external=lambda c: {"checkpoint": c.checkpoint}, nokey=("device",),
-       available=_missing, version=1)
+       available=_missing, version=2)
 def relight_diffusion(decompose, normals, render, regions, pose, place, camera, *,
                       cfg: DiffusionCfg, t: slice) -> dict:
     """S_relit = f_br(M·S, M_bg·S, N) in the bracelet; the SH irradiance and light direction
@@ -114,7 +114,7 @@ def relight_diffusion(decompose, normals, render, regions, pose, place, camera, 
     M = np.asarray(regions["bracelet"][t], np.float32)
     BG = np.asarray(regions["background"][t], np.float32)
     # the physical fit's light, for the shadow stage (its shading is replaced in M below)
-    _, sh, ld = relight_frames(S, Ns, Nb, M, np.asarray(camera["K"][:], np.float64),
+    _, _, sh, ld = relight_frames(S, Ns, Nb, M, np.asarray(camera["K"][:], np.float64),
                                pose["poses"][t], place.attrs["proxy"], RelightCfg())
     n, H, W = M.shape
     out = S.copy()
@@ -129,7 +129,9 @@ def relight_diffusion(decompose, normals, render, regions, pose, place, camera, 
         y = run_net(net, [m * _rep(grayscale(S[i][c])), BG[i][c][..., None] * S[i][c], N01],
                     size, cfg.device)
         out[i][c] = m * y + (1 - m) * S[i][c]
-    return {"shading": _f16(out), "sh": sh, "light_dir": ld}
+    # the network relights the bracelet's appearance as a whole: no separate specular term
+    return {"shading": _f16(out), "specular": np.zeros(S.shape, np.float16), "sh": sh,
+            "light_dir": ld}
 
 
 @stage("shadow", impl="diffusion", config=DiffusionCfg, kind="per_frame",

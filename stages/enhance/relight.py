@@ -129,7 +129,9 @@ def relight(shading: np.ndarray, scene_normals: np.ndarray, bracelet_normals: np
     return out, coef, dominant_direction(coef)
 
 
-RELIGHT_OUT = {"shading": "f16[T,H,W,3] linear, bracelet relit",
+RELIGHT_OUT = {"shading": "f16[T,H,W,3] linear, bracelet relit (its diffuse part)",
+               "specular": "f16[T,H,W,3] linear GGX specular of a scene-lit material, times "
+                           "the bracelet's alpha (0: baked appearance)",
                "sh": "f32[T,9,3] order-2 SH irradiance (camera frame)",
                "light_dir": "f32[T,3] unit camera-frame, toward the dominant light"}
 
@@ -142,47 +144,107 @@ class RelightCfg(StageConfig):
     step: int = Field(3, ge=1, description="fit on every n-th pixel")
     margin: int = Field(96, ge=0, description="px of context around the region enhancement "
                                               "changes (M and M_surr) the fit reads")
+    normal_sigma: float = Field(1.5, ge=0, description="px: the bracelet's rendered normals "
+                                                        "are smoothed this much before the "
+                                                        "specular (0: off)")
+    env_distance: float = Field(0.5, gt=0, description="m: the frame is the environment on a "
+                                                       "sphere this far around the bracelet "
+                                                       "(scene-lit materials' reflections)")
+
+
+def _prepare(cfg, camera, splat, **_):
+    """T, H, W of the camera frames; attrs["material"]: the splat's material (dict or None),
+    which srgb reads to know the bracelet is scene-lit."""
+    from dag import frames_dims
+
+    return {"dims": frames_dims(camera), "attrs": {"material": splat.attrs.get("material")}}
 
 
 @stage("relight", impl="physical", config=RelightCfg, kind="per_frame",
        outputs=RELIGHT_OUT,
        inputs={"decompose": "decompose", "normals": "normals", "render": "render",
-               "regions": "regions", "pose": "pose", "place": "place", "camera": "camera"},
-       dims_from="camera",
-       default=True, version=2)
-def relight_physical(decompose, normals, render, regions, pose, place, camera, *,
+               "regions": "regions", "pose": "pose", "place": "place", "camera": "camera",
+               "splat": "splat"},
+       prepare=_prepare, default=True, version=3)
+def relight_physical(decompose, normals, render, regions, pose, place, camera, splat, *,
                      cfg: RelightCfg, t: slice) -> dict:
     """SH irradiance fitted to the shading of the forearm around the bracelet (outside M, where
     the forearm proxy projects: one surface, one albedo; weighted toward the bracelet),
-    evaluated at the bracelet's normals."""
+    evaluated at the bracelet's normals. A bracelet with a material (the splat's) also gets
+    GGX specular light from that irradiance and the frame (stages/enhance/_pbr.py); its
+    diffuse shading is scaled by 1 - metallic."""
     import numpy as np
 
-    shading, sh, ld = relight_frames(
+    from stages.splat._material import from_dict
+
+    m = splat.attrs.get("material")
+    lit = None if m is None else {
+        "material": from_dict(m), "rgb": np.asarray(render["rgb"][t]),
+        "depth": np.asarray(render["depth"][t]), "frames": np.asarray(camera["frames"][t])}
+    shading, spec, sh, ld = relight_frames(
         np.asarray(decompose["shading"][t], np.float32),
         np.asarray(normals["normals"][t], np.float32),
         np.asarray(render["normals"][t], np.float32),
         np.asarray(regions["bracelet"][t], np.float32),
         np.asarray(camera["K"][:], np.float64), pose["poses"][t], place.attrs["proxy"], cfg,
-        background=np.asarray(regions["background"][t]).astype(bool))
-    return {"shading": _f16(shading), "sh": sh, "light_dir": ld}
+        background=np.asarray(regions["background"][t]).astype(bool), scene_lit=lit)
+    return {"shading": _f16(shading), "specular": _f16(spec), "sh": sh, "light_dir": ld}
 
 
-def relight_frames(S, Ns, Nb, M, K, poses, proxy: dict, cfg: RelightCfg, background=None):
-    """(shading f32[n,H,W,3], sh f32[n,9,3], light_dir f32[n,3]): the physical relight of n
-    frames of shading S, scene normals Ns, bracelet normals Nb and bracelet mask M at poses
-    [n,4,4] with the place stage's forearm proxy (also the light the `diffusion` relight hands
-    to the shadow stage). background: bool[n,H,W] M_bg or None: each frame is worked on in
-    the box around the rest (frames.work_box, cfg.margin px of context); outside it the
-    shading is S."""
+def _specular(i, b, M, Nb, coef, K, lit: dict, cfg: RelightCfg):
+    """f32[h,w,3] the scene-lit specular radiance times the bracelet alpha in box b of frame i
+    (zero where the bracelet has no depth)."""
+    import cv2
+
+    from stages.common.colour import to_linear
+    from stages.enhance._pbr import FrameEnv, scene_specular
+
+    mat = lit["material"]
+    m = M[i][b]
+    z = np.asarray(lit["depth"][i][b], np.float64)
+    sel = (m > 0.01) & (z > 0)
+    out = np.zeros(m.shape + (3,), np.float32)
+    if not sel.any():
+        return out
+    ys, xs = np.nonzero(sel)
+    u, v = xs + b[1].start, ys + b[0].start
+    p = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(len(u))], 1)
+    p *= z[sel][:, None]
+    # the splatted normals are noisy pixel to pixel (and differently in every frame); a mirror
+    # lobe turns that into sparkle: smoothed within the bracelet (alpha-weighted) first
+    nb = np.asarray(Nb[i][b], np.float32) * m[..., None]
+    sm = cv2.GaussianBlur(m, (0, 0), cfg.normal_sigma) if cfg.normal_sigma > 0 else m
+    nb = cv2.GaussianBlur(nb, (0, 0), cfg.normal_sigma) if cfg.normal_sigma > 0 else nb
+    n = (nb / np.maximum(sm, 1e-6)[..., None])[sel].astype(np.float64)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    base = (np.asarray(mat.base) if mat.base is not None
+            else to_linear(np.asarray(lit["rgb"][i][b][sel], np.float32)).astype(np.float64))
+    env = FrameEnv(to_linear(lit["frames"][i]), K, cfg.env_distance)
+    spec = scene_specular(coef, points=p, normals=n, base_lin=base, metallic=mat.metallic,
+                          roughness=mat.roughness, env=env)
+    out[sel] = (spec * m[sel][:, None]).astype(np.float32)
+    return out
+
+
+def relight_frames(S, Ns, Nb, M, K, poses, proxy: dict, cfg: RelightCfg, background=None,
+                   scene_lit: dict | None = None):
+    """(shading f32[n,H,W,3], specular f32[n,H,W,3], sh f32[n,9,3], light_dir f32[n,3]): the
+    physical relight of n frames of shading S, scene normals Ns, bracelet normals Nb and
+    bracelet mask M at poses [n,4,4] with the place stage's forearm proxy (also the light the
+    `diffusion` relight hands to the shadow stage). background: bool[n,H,W] M_bg or None: each
+    frame is worked on in the box around the rest (frames.work_box, cfg.margin px of context);
+    outside it the shading is S. scene_lit: None (baked appearance: specular 0) or {material,
+    rgb u8/f[n,H,W,3] the render's sRGB colour, depth f[n,H,W] its z-depth, frames u8[n,H,W,3]
+    the camera frames}: the diffuse shading in M is scaled by 1 - metallic and the specular is
+    the material's GGX light (_specular)."""
     import numpy as np
 
-    from stages.common.proxy import cylinder_depth
-    pass
-
     from stages.common.frames import work_box
+    from stages.common.proxy import cylinder_depth
 
     H, W = M.shape[1:]
     out, sh, ld = [], [], []
+    spec = np.zeros(np.shape(S), np.float32)
     for i in range(len(S)):
         b = (slice(0, H), slice(0, W)) if background is None else work_box(
             background[i], cfg.margin)
@@ -197,9 +259,15 @@ def relight_frames(S, Ns, Nb, M, K, poses, proxy: dict, cfg: RelightCfg, backgro
         ctx = arm & (M[i][b] <= 0.01) & (np.asarray(S[i][b]).max(-1) > 0)  # decomposed there
         s, c, d = relight(S[i][b], Ns[i][b], Nb[i][b], M[i][b], ctx, beta=cfg.beta,
                           near_px=cfg.near_px, step=cfg.step)
+        if scene_lit is not None and np.abs(c).sum() > 0:
+            metal = scene_lit["material"].metallic
+            S0 = np.asarray(S[i][b], np.float32)
+            s = s - metal * (s - (1.0 - M[i][b][..., None]) * S0)   # diffuse x (1 - metallic)
+            spec[i][b] = _specular(i, b, M, Nb, c, K, scene_lit, cfg)
         full = np.array(S[i], np.float32)
         full[b] = s
         out.append(full)
         sh.append(c)
         ld.append(d)
-    return np.stack(out), np.stack(sh).astype(np.float32), np.stack(ld).astype(np.float32)
+    return (np.stack(out), spec, np.stack(sh).astype(np.float32),
+            np.stack(ld).astype(np.float32))

@@ -1,5 +1,7 @@
 """The `srgb` stage (paper Sec. 3.2.1): I_refined = A x S_enhanced + R, back to sRGB u8, with
-highlights following the new shading; M_bg keeps the input's bytes exactly. It is the last step
+highlights following the new shading; M_bg keeps the input's bytes exactly. A scene-lit
+material (relight's `specular`) replaces the baked highlights inside the bracelet: its
+specular is added and the residual there is dropped. It is the last step
 of enhancement, so `flow run --until enhance` stops here (the stage declares the alias)."""
 
 from __future__ import annotations
@@ -11,11 +13,15 @@ from dag import StageConfig, stage
 from stages.common.colour import to_srgb, to_u8
 
 
-def recombine(albedo, shading, residual, frame_u8, background, *, gain=None) -> np.ndarray:
-    """u8[H,W,3] sRGB frame: albedo * shading + gain * residual, back through gamma 1/2.2;
-    background pixels (bool[H,W]) are the input's bytes exactly."""
+def recombine(albedo, shading, residual, frame_u8, background, *, gain=None,
+              specular=None) -> np.ndarray:
+    """u8[H,W,3] sRGB frame: albedo * shading + gain * residual (+ specular), back through
+    gamma 1/2.2; background pixels (bool[H,W]) are the input's bytes exactly."""
     r = residual if gain is None else residual * gain[..., None]
-    out = to_u8(to_srgb(albedo * shading + r))
+    lin = albedo * shading + r
+    if specular is not None:
+        lin = lin + specular
+    out = to_u8(to_srgb(lin))
     bg = background.astype(bool)
     out[bg] = frame_u8[bg]
     return out
@@ -32,12 +38,13 @@ class SrgbCfg(StageConfig):
 
 @stage("srgb", impl="physical", config=SrgbCfg, kind="per_frame", outputs=SRGB_OUT,
        inputs={"decompose": "decompose", "shadow": "shadow", "regions": "regions",
-               "preview": "preview"},
+               "preview": "preview", "relight": "relight"},
        dims_from="preview", default=True,
-       aliases=("enhance",), version=2)
-def srgb_physical(decompose, shadow, regions, preview, *, cfg: SrgbCfg, t: slice) -> dict:
-    """A * S_enhanced + R back to sRGB; the bracelet's highlights follow its new shading;
-    background pixels are the input's bytes."""
+       aliases=("enhance",), version=3)
+def srgb_physical(decompose, shadow, regions, preview, relight, *, cfg: SrgbCfg,
+                  t: slice) -> dict:
+    """A * S_enhanced + R back to sRGB; the bracelet's highlights follow its new shading, or
+    for a scene-lit material are its GGX specular; background pixels are the input's bytes."""
     import numpy as np
 
     from stages.common.colour import LUMA
@@ -50,6 +57,8 @@ def srgb_physical(decompose, shadow, regions, preview, *, cfg: SrgbCfg, t: slice
     # whole chunks read once (as stored), each frame converted only in its box
     As, S0s, Rs = (np.asarray(decompose[k][t]) for k in ("albedo", "shading", "residual"))
     Ss, Ms = np.asarray(shadow["shading"][t]), np.asarray(regions["bracelet"][t])
+    lit = relight.attrs.get("material") is not None
+    Ps = np.asarray(relight["specular"][t]) if lit else None
     for i in range(len(F)):
         b = mask_box(~BG[i])      # only what is not M_bg changes; the rest keeps F's bytes
         if b is None:
@@ -57,5 +66,9 @@ def srgb_physical(decompose, shadow, regions, preview, *, cfg: SrgbCfg, t: slice
         A, S0, R, S, M = (np.asarray(x[i][b], np.float32) for x in (As, S0s, Rs, Ss, Ms))
         gain = np.clip((S @ LUMA) / np.maximum(S0 @ LUMA, 1e-6), lo, hi)
         gain = 1.0 + M * (gain - 1.0)
-        out[i][b] = recombine(A, S, R, F[i][b], BG[i][b], gain=gain)
+        spec = None
+        if lit:                   # the material's specular replaces the baked highlights
+            gain = gain * (1.0 - M)
+            spec = np.asarray(Ps[i][b], np.float32)
+        out[i][b] = recombine(A, S, R, F[i][b], BG[i][b], gain=gain, specular=spec)
     return {"frames": out}

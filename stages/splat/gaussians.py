@@ -262,6 +262,20 @@ def _unit_factor(units: str, scale: float) -> float:
     return UNIT_TO_METRES[units] * scale
 
 
+def ply_comments(path) -> list[str]:
+    """The header comment lines of a PLY file (``comment`` removed); its data is not read."""
+    path = Path(path)
+    out = []
+    with open(path, "rb") as f:
+        for _ in range(10000):            # a header is a few dozen lines
+            line = f.readline()
+            if not line or line.strip() == b"end_header":
+                break
+            if line.startswith(b"comment "):
+                out.append(line[8:].decode("utf-8", "replace").rstrip("\r\n"))
+    return out
+
+
 def _read_vertex_element(path: Path):
     """plyfile 'vertex' element of a PLY file, SplatError on any read problem."""
     import plyfile
@@ -365,9 +379,10 @@ def _ply_columns(g: Gaussians) -> dict[str, np.ndarray]:
     return cols
 
 
-def write_ply(g: Gaussians, path) -> None:
+def write_ply(g: Gaussians, path, comments=()) -> None:
     """Write binary little-endian PLY in INRIA layout (normals only if present, f_rest only
-    if degree > 0). Atomic: written to ``<path>.tmp`` then renamed."""
+    if degree > 0), with header comment lines ``comments``. Atomic: written to ``<path>.tmp``
+    then renamed."""
     import plyfile
 
     g.validate()
@@ -379,7 +394,8 @@ def write_ply(g: Gaussians, path) -> None:
         arr[nm] = cols[nm]
     element = plyfile.PlyElement.describe(arr, "vertex")
     tmp = path.with_name(path.name + ".tmp")
-    plyfile.PlyData([element], text=False, byte_order="<").write(str(tmp))
+    plyfile.PlyData([element], text=False, byte_order="<",
+                    comments=list(comments)).write(str(tmp))
     os.replace(tmp, path)
 
 

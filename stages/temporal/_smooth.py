@@ -86,7 +86,7 @@ class _Frame:
 
 def optimise_sh(sh0: np.ndarray, frames: list, window: int = 5, *, steps: int = 10,
                 lr_dc: float = 1e-2, lr_rest: float = 1e-4, sigma: float | None = None,
-                progress=None) -> list:
+                warmup: int = 0, progress=None) -> list:
     """Per-frame optimised SH coefficients, a list of f32[N,K,3] (None where nothing to fit).
 
     sh0: f32[N,K,3] the bracelet's coefficients; frames: per frame t a tuple
@@ -96,6 +96,9 @@ def optimise_sh(sh0: np.ndarray, frames: list, window: int = 5, *, steps: int = 
 
     The loss is quadratic in the (clamped) colours, so its gradient is two sparse products per
     window frame, written out; torch's Adam takes the steps (tests compare with autograd).
+    warmup: extra steps on the first fitted frame's window, so that the warm start of the
+    frames after it is the refined look and not the splat's stored colours (a scene-lit
+    material can be far from them).
     """
     import torch
 
@@ -127,7 +130,8 @@ def optimise_sh(sh0: np.ndarray, frames: list, window: int = 5, *, steps: int = 
             out.append(None)
         else:
             norm = sum(wk for wk, _ in win)
-            for _ in range(steps):
+            n_steps, warmup = steps + warmup, 0
+            for _ in range(n_steps):
                 dc.grad.zero_()
                 rest.grad.zero_()
                 for wk, f in win:

@@ -23,6 +23,8 @@ class ShWindowCfg(StageConfig):
     lr_dc: float = Field(8.5e-3, gt=0, description="Adam step of the DC colours (see "
                                                   "tests/test_smooth_demo.py)")
     lr_rest: float = Field(1e-4, gt=0)
+    warmup: int = Field(0, ge=0, le=1000, description="extra Adam steps on the first frame's "
+                                                      "window (the start from the refined look)")
 
     @field_validator("window")
     @classmethod
@@ -68,7 +70,8 @@ def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindow
         mask = np.asarray(BR[t][y0:y1, x0:x1], np.float32)
         frames.append((wt, sh_basis(wt.dirs, g.degree), target, mask))
     shs = optimise_sh(g.sh, frames, cfg.window, steps=cfg.steps, lr_dc=cfg.lr_dc,
-                      lr_rest=cfg.lr_rest, sigma=cfg.sigma, progress=progress(T, "SH"))
+                      lr_rest=cfg.lr_rest, sigma=cfg.sigma, warmup=cfg.warmup,
+                      progress=progress(T, "SH"))
     rgb = np.zeros((T, H, W, 3), np.float16)
     change = []
     for t, (fr, sh) in enumerate(zip(frames, shs)):
