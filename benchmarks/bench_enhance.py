@@ -2,11 +2,12 @@
 --until blend the smoothing and the blend) on the built-in demo, in frames per second; also
 preview vs enhanced against the oracle.
 
-Everything up to the preview is computed first in a separate run, so the table times only
-the enhancement stages. Prints seconds per stage, the path's frames per second and the
-process's peak memory. --full also runs the path with every stage's work box grown to the
-whole frame (decompose, normals and relight margins of 100000 px: what the cost was before
-the stages worked on the bracelet's region), side by side in the same process.
+Everything up to the preview is computed first, in a child process, so the table times only
+the enhancement stages and the peak memory printed is the enhancement path's alone. Prints
+seconds per stage, the path's frames per second and the peak memory. --full also runs the
+path with every stage's work box grown to the whole frame (decompose, normals and relight
+margins of 100000 px: what the cost was before the stages worked on the bracelet's region),
+side by side in the same process.
 
     python benchmarks/bench_enhance.py [--frames 48] [--size 1920x1080] [--until blend]
                                        [--full] [--workers N] [--oracle] [--set K=V ...]
@@ -34,6 +35,12 @@ def _arr(p, stage, name):
     return np.asarray(p.store.artifact(stage, p.nodes[stage].key).group()[name][...])
 
 
+def _preview(overrides: list[str], store: str, workers: int) -> None:
+    """The path up to the preview (in a child process: its memory is not the path's)."""
+    executor.run(dag.plan(dag.load_config(None, overrides), until="preview", store=store),
+                 quiet=True, workers=workers)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=48)
@@ -50,7 +57,14 @@ def main() -> None:
     full = [f"{s}.margin=100000" for s in ("decompose", "normals", "relight")]
     cfg = dag.load_config(None, base)
     with tempfile.TemporaryDirectory() as tmp:
-        executor.run(dag.plan(cfg, until="preview", store=tmp), quiet=True, workers=a.workers)
+        import multiprocessing
+
+        child = multiprocessing.get_context("spawn").Process(target=_preview,
+                                                             args=(base, tmp, a.workers))
+        child.start()
+        child.join()
+        if child.exitcode != 0:
+            raise SystemExit(f"the preview path failed (exit code {child.exitcode})")
         print(f"demo enhancement path -> {a.until}, {a.frames} frames at {w}x{h}, "
               f"workers={a.workers}")
         runs = [("bracelet box", cfg)] + ([("whole frame", dag.load_config(None, base + full))]
@@ -69,7 +83,7 @@ def main() -> None:
             print(f"speed-up of the bracelet box: {fps['bracelet box'] / fps['whole frame']:.2f}x")
         import resource
 
-        print(f"peak memory (this process): "
+        print(f"peak memory (this process, the enhancement path): "
               f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
         p = dag.plan(cfg, until=a.until, store=tmp)
         if a.oracle:

@@ -37,7 +37,9 @@ def normals_from_depth(D: np.ndarray, K: np.ndarray, *, smooth: float = 1.0,
     Ds = np.stack([cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST) for d in D])
     Ks = scale_intrinsics(K, (W, H), (w, h))    # K at the lower resolution (pixel centres)
     Kt = torch.as_tensor(Ks, dtype=torch.float32)[None].expand(n_, 3, 3)
-    with torch.no_grad():
+    from stages.common.frames import one_torch_thread
+
+    with torch.no_grad(), one_torch_thread():   # a work box: one thread is faster
         ns = depth_to_normals(torch.from_numpy(Ds)[:, None], Kt).permute(0, 2, 3, 1).numpy()
     n = np.stack([cv2.resize(x, (W, H), interpolation=cv2.INTER_LINEAR) for x in ns])
     n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-9)

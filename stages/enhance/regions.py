@@ -20,15 +20,27 @@ def region_masks(M: np.ndarray, expand: float, margin: float) -> tuple[np.ndarra
     px, and the surround between it and M."""
     H, W = M.shape
     bg = np.ones((H, W), np.uint8)
-    ys, xs = np.nonzero(M > 0.01)
-    if len(xs):
-        cx, cy = (xs.min() + xs.max()) / 2, (ys.min() + ys.max()) / 2
-        hw = (xs.max() - xs.min() + 1) / 2 * expand + margin
-        hh = (ys.max() - ys.min() + 1) / 2 * expand + margin
-        x0, x1 = int(max(0, np.floor(cx - hw))), int(min(W, np.ceil(cx + hw) + 1))
-        y0, y1 = int(max(0, np.floor(cy - hh))), int(min(H, np.ceil(cy + hh) + 1))
-        bg[y0:y1, x0:x1] = 0
+    b = region_box(M, expand, margin)
+    if b is not None:
+        bg[b] = 0
     return bg, np.clip(1.0 - bg - M, 0.0, 1.0)
+
+
+def region_box(M: np.ndarray, expand: float, margin: float):
+    """(rows, cols) slices of the box outside M_bg for a bracelet mask M f[H,W] (that of
+    M > 0.01 scaled by `expand` about its centre plus `margin` px, clipped); None when M is
+    empty."""
+    H, W = M.shape
+    on = np.asarray(M) > np.float32(0.01)      # float32's 0.01 whatever M's float type
+    ys, xs = np.flatnonzero(on.any(axis=1)), np.flatnonzero(on.any(axis=0))
+    if not len(xs):
+        return None
+    cx, cy = (xs[0] + xs[-1]) / 2, (ys[0] + ys[-1]) / 2
+    hw = (xs[-1] - xs[0] + 1) / 2 * expand + margin
+    hh = (ys[-1] - ys[0] + 1) / 2 * expand + margin
+    x0, x1 = int(max(0, np.floor(cx - hw))), int(min(W, np.ceil(cx + hw) + 1))
+    y0, y1 = int(max(0, np.floor(cy - hh))), int(min(H, np.ceil(cy + hh) + 1))
+    return slice(y0, y1), slice(x0, x1)
 
 
 # ----------------------------------------------------------------------------- regions
@@ -46,9 +58,17 @@ def regions(occlude, camera, *, cfg: RegionsCfg, t: slice) -> dict:
     """The paper's three regions: bracelet M, background M_bg, surrounding M_surr."""
     import numpy as np
 
-    pass
+    M = np.asarray(occlude["mask"][t])          # as stored; converted only in each box
+    n, H, W = M.shape
+    bg, surr = np.ones((n, H, W), np.uint8), np.zeros((n, H, W), np.float16)
+    for i in range(n):
+        if not (M[i] >= 0).all():               # outside the box M_surr = clip(-M) = 0 ...
+            surr[i] = _f16(np.clip(-np.asarray(M[i], np.float32), 0.0, 1.0))  # ... unless M < 0
+        b = region_box(M[i], cfg.expand, cfg.margin)
+        if b is None:
+            continue
+        bg[i][b] = 0
+        surr[i][b] = _f16(np.clip(1.0 - bg[i][b] - np.asarray(M[i][b], np.float32), 0.0, 1.0))
+    return {"bracelet": _f16(M), "surround": surr,
+            "background": bg}
 
-    M = np.asarray(occlude["mask"][t], np.float32)
-    bg, surr = (np.stack(a) for a in zip(*(region_masks(m, cfg.expand, cfg.margin)
-                                            for m in M)))
-    return {"bracelet": _f16(M), "surround": _f16(surr), "background": bg}

@@ -101,7 +101,10 @@ def contact_occlusion(points: np.ndarray, caster: np.ndarray, *, sigma: float = 
     lo, hi = caster.min(axis=0) - reach, caster.max(axis=0) + reach
     near = np.flatnonzero(np.all((p >= lo) & (p <= hi), axis=1))
     if len(near):
-        d, _ = cKDTree(caster).query(p[near], k=1, distance_upper_bound=reach)
+        # a sliding-midpoint tree (not the median-balanced default): the same nearest
+        # distances, ~3x faster to query for skin points a centimetre off a dense band
+        tree = cKDTree(caster, balanced_tree=False, compact_nodes=False)
+        d, _ = tree.query(p[near], k=1, distance_upper_bound=reach)
         d = np.where(np.isfinite(d), d, np.inf)
         out[near] = 1.0 - strength * np.exp(-(d / sigma) ** 2)
     return out
@@ -175,60 +178,70 @@ def shadow_physical(relight, regions, depth, normals, occlude, pose, splat, plac
     from stages.enhance.relight import eval_sh
     from stages.splat.gaussians import from_view
 
+    from stages.common.frames import work_box
+
     K = np.asarray(camera["K"][:], np.float64)
     g = from_view(splat)
     sc = float(place.attrs.get("scale", 1.0))
     keep = 1.0 / (1.0 + np.exp(-g.opacity_logit)) > 0.3
     means = g.means[keep].astype(np.float64) * sc
     radii = 2.0 * np.exp(g.log_scales[keep].astype(np.float64)).max(1) * sc
-    S = np.asarray(relight["shading"][t], np.float32)
+    # whole chunks read once as stored (f16); each frame converted only in the box outside
+    # M_bg (M_surr is 0 beyond it), and only the surround's pixels are written
+    S = np.asarray(relight["shading"][t])
     SH = np.asarray(relight["sh"][t], np.float64)
     L = np.asarray(relight["light_dir"][t], np.float64)
-    SURR = np.asarray(regions["surround"][t], np.float32)
-    D = np.asarray(depth["depth"][t], np.float32)
-    N = np.asarray(normals["normals"][t], np.float32)
+    SURR = np.asarray(regions["surround"][t])
+    BG = np.asarray(regions["background"][t]).astype(bool)
+    D = np.asarray(depth["depth"][t])
+    N = np.asarray(normals["normals"][t])
     scale = np.asarray(occlude["scale"][t], np.float64)
     poses = pose["poses"][t]
     n, H, W = SURR.shape
     px = place.attrs.get("proxy") if cfg.proxy else None
-    out, vis = np.empty_like(S), np.ones((n, H, W), np.float32)
+    out, vis = _f16(S), np.ones((n, H, W), np.float16)
     for i in range(n):
-        region = (SURR[i] > 0) & np.isfinite(D[i]) & (D[i] > 0)
-        if not region.any() or not np.isfinite(L[i]).all():
-            out[i] = S[i]
+        b = work_box(BG[i], 0)
+        if b is None or not np.isfinite(L[i]).all():
+            continue
+        surr, d_i = np.asarray(SURR[i][b], np.float32), np.asarray(D[i][b], np.float32)
+        region = (surr > 0) & np.isfinite(d_i) & (d_i > 0)
+        if not region.any():
             continue
         P = poses[i]
         if px is not None:      # the band's own skin: the proxy, where the ray meets it
-            ys, xs = np.nonzero((SURR[i] > 0) & np.isfinite(D[i]))
+            ys, xs = np.nonzero((surr > 0) & np.isfinite(d_i))
             zp = cylinder_hits(K, P, float(px["radius"]), tuple(px["z_range"]),
-                               np.stack([xs, ys], 1).astype(np.float64))
+                               np.stack([xs + b[1].start, ys + b[0].start], 1).astype(
+                                   np.float64))
             on = np.isfinite(zp) & (zp > 0)
-            keep_px = on | (D[i][ys, xs] > 0)
+            keep_px = on | (d_i[ys, xs] > 0)
             ys, xs, zp, on = ys[keep_px], xs[keep_px], zp[keep_px], on[keep_px]
         else:
             ys, xs = np.nonzero(region)
             zp, on = np.full(len(xs), np.nan), np.zeros(len(xs), bool)
         if not len(xs):
-            out[i] = S[i]
             continue
         s_t = scale[i] if np.isfinite(scale[i]) else 1.0
-        z = np.where(on, zp, s_t * D[i][ys, xs].astype(np.float64))
-        pts = unproject(K, np.stack([xs, ys], 1), z)
+        z = np.where(on, zp, s_t * d_i[ys, xs].astype(np.float64))
+        pts = unproject(K, np.stack([xs + b[1].start, ys + b[0].start], 1), z)
         caster = means @ P[:3, :3].T + P[:3, 3]
         v = shadow_visibility(pts, caster, radii, L[i], cell=cfg.cell, bias=cfg.bias,
                               soft=cfg.soft)
+        s_px = np.asarray(S[i][b][ys, xs], np.float32)
         arm = on if on.sum() >= 16 else np.ones(len(xs), bool)
-        k = contact_strength(S[i][ys[arm], xs[arm]].astype(np.float64) @ LUMA64,
+        k = contact_strength(s_px[arm].astype(np.float64) @ LUMA64,
                              cfg.contact_min, cfg.contact_max)
         ao = contact_occlusion(pts, caster, sigma=cfg.contact_sigma, strength=k)
-        nrm = N[i][ys, xs].astype(np.float64)
+        nrm = np.asarray(N[i][b][ys, xs], np.float32).astype(np.float64)
         nn = np.linalg.norm(nrm, axis=1, keepdims=True)
         nrm = np.where(nn > 0.5, nrm / np.maximum(nn, 1e-9), -L[i][None])
         e = np.maximum(eval_sh(SH[i], nrm) @ LUMA64, 1e-6)
         e_amb = max(float((eval_sh(SH[i], -L[i][None]) @ LUMA64)[0]), 0.0)
         direct = np.clip(1.0 - e_amb / e, 0.0, cfg.max_direct)
         # only the surround's pixels change (apply_shadow's factor is 1 elsewhere)
-        out[i] = S[i]
-        out[i][ys, xs] *= shadow_factor(SURR[i][ys, xs], v, ao, direct)[:, None]
-        vis[i][ys, xs] = v
-    return {"shading": _f16(out), "visibility": _f16(vis)}
+        s_px *= shadow_factor(surr[ys, xs], v, ao, direct)[:, None]
+        out[i][b][ys, xs] = _f16(s_px)
+        vis[i][b][ys, xs] = _f16(v)
+    return {"shading": out, "visibility": vis}
+

@@ -100,6 +100,13 @@ def optimise_sh(sh0: np.ndarray, frames: list, window: int = 5, *, steps: int = 
     frames after it is the refined look and not the splat's stored colours (a scene-lit
     material can be far from them).
     """
+    from stages.common.frames import one_torch_thread
+
+    with one_torch_thread():     # small tensors: one thread is faster, the same bytes
+        return _optimise_sh(sh0, frames, window, steps, lr_dc, lr_rest, sigma, progress)
+
+
+def _optimise_sh(sh0, frames, window, steps, lr_dc, lr_rest, sigma, progress):
     import torch
 
     g = window_weights(window, sigma)

@@ -22,5 +22,5 @@ def blend(bracelet, shadow, regions, *, cfg: BlendCfg, t: slice) -> dict:
     from stages.common.frames import blend_u8
 
     base = np.array(shadow["frames"][t])
-    return {"frames": blend_u8(base, np.asarray(regions["bracelet"][t], np.float32),
-                               bracelet["rgb"][t])}
+    # M as stored (f16): blend_u8 converts each frame's box only
+    return {"frames": blend_u8(base, np.asarray(regions["bracelet"][t]), bracelet["rgb"][t])}

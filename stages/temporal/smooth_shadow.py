@@ -92,15 +92,21 @@ def smooth_flow(srgb, preview, regions, *, cfg: FlowCfg, t: slice) -> dict:
     # whole chunks are read at once (a single frame of a zarr chunk decodes all of it)
     SRC, ENH = np.asarray(preview["frames"][t]), np.asarray(srgb["frames"][t])
     BG = np.asarray(regions["background"][t]).astype(bool)
-    MB = np.asarray(regions["bracelet"][t], np.float32)
+    MB = np.asarray(regions["bracelet"][t])     # as stored (f16); f32 in each box only
     key: dict = {}
 
-    def keyframe(k):
+    def keyframe(k):        # (enh, src, bg, m as stored) of keyframe k
+        if t.start <= k < t.stop:               # in this chunk: no second read of it
+            j = k - t.start
+            return ENH[j], SRC[j], BG[j], MB[j]
         if k not in key:
             key[k] = (np.asarray(srgb["frames"][k]), np.asarray(preview["frames"][k]),
                       np.asarray(regions["background"][k]).astype(bool),
-                      np.asarray(regions["bracelet"][k], np.float32))
+                      np.asarray(regions["bracelet"][k]))
         return key[k]
+
+    def f32(m):
+        return np.asarray(m, np.float32)
 
     out = []
     for i in range(t.start, t.stop):
@@ -111,9 +117,9 @@ def smooth_flow(srgb, preview, regions, *, cfg: FlowCfg, t: slice) -> dict:
             continue
         if i in ks:            # the frame's own shadow, the same I_interp as the others
             c = mask_box(~bg, 0)
-            own = shadow_ratio(enh[c], src[c], bg[c], m[c], cfg.eps, 0)
+            own = shadow_ratio(enh[c], src[c], bg[c], f32(m[c]), cfg.eps, 0)
             frame = enh.copy()
-            frame[c] = carried_frame(src[c], enh[c], bg[c], m[c], own, own, cfg)
+            frame[c] = carried_frame(src[c], enh[c], bg[c], f32(m[c]), own, own, cfg)
             out.append(frame)
             continue
         n = int(np.searchsorted(ks, i))
@@ -121,15 +127,15 @@ def smooth_flow(srgb, preview, regions, *, cfg: FlowCfg, t: slice) -> dict:
         # only the region around the bracelet changes: flows and ratios on its box (the
         # union over this frame and its two keyframes, plus a margin for the motion)
         c = mask_box(~np.logical_and.reduce([bg] + [keyframe(k)[2] for k in near]), 32)
-        own = shadow_ratio(enh[c], src[c], bg[c], m[c], cfg.eps, 0)
+        own = shadow_ratio(enh[c], src[c], bg[c], f32(m[c]), cfg.eps, 0)
         r = interpolate_ratio(
-            i, ks, lambda k: shadow_ratio(*(a[c] for a in keyframe(k)), cfg.eps,
-                                          cfg.bracelet_grow),
+            i, ks, lambda k: shadow_ratio(*(a[c] for a in keyframe(k)[:3]),
+                                          f32(keyframe(k)[3][c]), cfg.eps, cfg.bracelet_grow),
             lambda k: cv2.cvtColor(np.ascontiguousarray(
                 src[c] if k == i else keyframe(k)[1][c]), cv2.COLOR_RGB2GRAY),
             dis, own=own, tol_px=cfg.tol_px)
         frame = enh.copy()
-        frame[c] = carried_frame(src[c], enh[c], bg[c], m[c], r, own, cfg)
+        frame[c] = carried_frame(src[c], enh[c], bg[c], f32(m[c]), r, own, cfg)
         out.append(frame)
     return {"frames": np.stack(out)}
 
