@@ -103,10 +103,10 @@ def optimise_sh(sh0: np.ndarray, frames: list, window: int = 5, *, steps: int = 
     from stages.common.frames import one_torch_thread
 
     with one_torch_thread():     # small tensors: one thread is faster, the same bytes
-        return _optimise_sh(sh0, frames, window, steps, lr_dc, lr_rest, sigma, progress)
+        return _optimise_sh(sh0, frames, window, steps, lr_dc, lr_rest, sigma, warmup, progress)
 
 
-def _optimise_sh(sh0, frames, window, steps, lr_dc, lr_rest, sigma, progress):
+def _optimise_sh(sh0, frames, window, steps, lr_dc, lr_rest, sigma, warmup, progress):
     import torch
 
     g = window_weights(window, sigma)
