@@ -83,6 +83,11 @@ def test_sh_optimisation_converges_to_a_target_colour_and_touches_only_colour(ba
     rest_change = np.abs(out[-1][:, 1:] - bangle.sh[:, 1:]).max()
     dc_change = np.abs(out[-1][:, 0] - bangle.sh[:, 0]).max()
     assert rest_change < dc_change                       # lr 1e-4 vs the DC's
+    # warmup: the extra steps on the first frame's window start it from the target's look
+    cold = optimise_sh(bangle.sh, frames, window=3, steps=2, lr_dc=5e-2)
+    warm = optimise_sh(bangle.sh, frames, window=3, steps=2, lr_dc=5e-2, warmup=60)
+    assert err(warm[0], 0) < 0.5 * err(cold[0], 0)
+    assert err(warm[4], 4) < err(cold[4], 4)
 
 
 def test_flow_interpolation_is_exact_at_keyframes_and_follows_a_translation():
