@@ -100,10 +100,22 @@ def optimise_sh(sh0: np.ndarray, frames: list, window: int = 5, *, steps: int = 
     frames after it is the refined look and not the splat's stored colours (a scene-lit
     material can be far from them).
     """
+    return [sh for _, sh in iter_optimise_sh(sh0, frames, window, steps=steps, lr_dc=lr_dc,
+                                             lr_rest=lr_rest, sigma=sigma, warmup=warmup,
+                                             progress=progress)]
+
+
+def iter_optimise_sh(sh0: np.ndarray, frames, window: int = 5, *, steps: int = 10,
+                     lr_dc: float = 1e-2, lr_rest: float = 1e-4, sigma: float | None = None,
+                     warmup: int = 0, progress=None):
+    """optimise_sh one frame at a time: yields (t, f32[N,K,3] or None) in frame order.
+    `frames` only needs len() and [t] (a lazy sequence that builds a frame's weights when
+    asked: only the window's frames are asked for, from t - W//2 to t + W//2)."""
     from stages.common.frames import one_torch_thread
 
     with one_torch_thread():     # small tensors: one thread is faster, the same bytes
-        return _optimise_sh(sh0, frames, window, steps, lr_dc, lr_rest, sigma, warmup, progress)
+        yield from _optimise_sh(sh0, frames, window, steps, lr_dc, lr_rest, sigma, warmup,
+                                progress)
 
 
 def _optimise_sh(sh0, frames, window, steps, lr_dc, lr_rest, sigma, warmup, progress):
@@ -126,16 +138,14 @@ def _optimise_sh(sh0, frames, window, steps, lr_dc, lr_rest, sigma, warmup, prog
         params.append({"params": [rest], "lr": lr_rest})
     opt = torch.optim.Adam(params, fused=True)    # one kernel: ~50x faster than the loop on CPU
     dc.grad, rest.grad = torch.zeros_like(dc), torch.zeros_like(rest)
-    out = []
     for t in range(T):
         for k in list(cache):
             if k < t - half:
                 del cache[k]
         win = [(g[o + half], get(t + o)) for o in range(-half, half + 1) if 0 <= t + o < T]
         win = [(wk, f) for wk, f in win if f is not None and f.msum > 0]
-        if get(t) is None or not win:
-            out.append(None)
-        else:
+        sh = None
+        if get(t) is not None and win:
             norm = sum(wk for wk, _ in win)
             n_steps, warmup = steps + warmup, 0
             for _ in range(n_steps):
@@ -148,10 +158,10 @@ def _optimise_sh(sh0, frames, window, steps, lr_dc, lr_rest, sigma, warmup, prog
                     dc.grad.index_add_(0, f.used, gf[:, :1])
                     rest.grad.index_add_(0, f.used, gf[:, 1:])
                 opt.step()
-            out.append(torch.cat([dc, rest], dim=1).numpy().copy())
+            sh = torch.cat([dc, rest], dim=1).numpy().copy()
         if progress is not None:
             progress(1)
-    return out
+        yield t, sh
 
 
 def keyframes(T: int, every: int) -> list[int]:

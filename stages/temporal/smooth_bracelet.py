@@ -34,18 +34,40 @@ class ShWindowCfg(StageConfig):
         return v
 
 
+class _Frames:
+    """The fit's frames, built when the optimiser asks for them (it asks for the window around
+    the frame it fits, in frame order) and dropped once behind it: a few frames' weights in
+    memory instead of the clip's. [t]: (weights, SH basis, target, mask) or None."""
+
+    def __init__(self, T: int, build, keep: int):
+        self.T, self.build, self.keep, self.cache = T, build, keep, {}
+
+    def __len__(self) -> int:
+        return self.T
+
+    def __getitem__(self, t: int):
+        if t not in self.cache:
+            for k in [k for k in self.cache if k < t - self.keep]:
+                del self.cache[k]
+            self.cache[t] = self.build(t)
+        return self.cache[t]
+
+
 @stage("smooth-bracelet", impl="sh-window", config=ShWindowCfg, outputs=REBRACELET,
+       kind="streaming",
        inputs={"splat": "splat", "pose": "pose", "place": "place", "camera": "camera",
-               "srgb": "srgb", "regions": "regions"}, default=True, version=1)
+               "srgb": "srgb", "regions": "regions"},
+       dims_from="camera", default=True, version=2)
 def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindowCfg,
-                     progress) -> dict:
-    """Per frame, the bracelet's SH colours fitted (Adam) to the refined frames of a window."""
+                     chunk: int = 8, progress):
+    """Per frame, the bracelet's SH colours fitted (Adam) to the refined frames of a window;
+    each frame re-rendered as soon as its fit is done and written chunk by chunk."""
     import numpy as np
 
     from stages.common.frames import FrameCache
     from stages.splat.gaussians import from_view, sh_basis
     from stages.splat.raster.weights import composite, weights
-    from stages.temporal._smooth import optimise_sh
+    from stages.temporal._smooth import iter_optimise_sh
 
     g = from_view(splat)
     SRGB, BR = FrameCache(srgb["frames"]), FrameCache(regions["bracelet"])
@@ -54,37 +76,37 @@ def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindow
     scale = float(place.attrs.get("scale", 1.0))
     poses = pose["poses"][:]
     shown = np.asarray(pose["shown"][:]) if "shown" in pose else np.ones(T)
-    frames = []
-    tick = progress(T, "raster")
-    for t in range(T):
-        tick()
+
+    def build(t):
         if not shown[t] > 0:                    # hidden by the pose stage: nothing to fit
-            frames.append(None)
-            continue
+            return None
         wt = weights(g, viewmat=poses[t], K=K, width=W, height=H, scale=scale)
         if wt is None:
-            frames.append(None)
-            continue
+            return None
         x0, y0, x1, y1 = wt.box
         target = np.asarray(SRGB[t][y0:y1, x0:x1], np.float32) / 255.0
         mask = np.asarray(BR[t][y0:y1, x0:x1], np.float32)
-        frames.append((wt, sh_basis(wt.dirs, g.degree), target, mask))
-    shs = optimise_sh(g.sh, frames, cfg.window, steps=cfg.steps, lr_dc=cfg.lr_dc,
-                      lr_rest=cfg.lr_rest, sigma=cfg.sigma, warmup=cfg.warmup,
-                      progress=progress(T, "SH"))
-    rgb = np.zeros((T, H, W, 3), np.float16)
-    change = []
-    for t, (fr, sh) in enumerate(zip(frames, shs)):
-        if fr is None or sh is None:
-            continue
-        wt, basis = fr[0], fr[1]                # the weights and basis the fit used
-        col = np.maximum(np.einsum("nk,nkc->nc", basis, sh.astype(np.float64)) + 0.5, 0.0)
-        x0, y0, x1, y1 = wt.box
-        prem = composite(wt, col)
-        alpha = composite(wt, np.ones((len(col), 1)))
-        rgb[t, y0:y1, x0:x1] = np.clip(prem / np.maximum(alpha, 1e-6), 0, 1) * (alpha > 1e-4)
-        change.append(float(np.abs(sh[:, 0] - g.sh[:, 0]).mean()))
-    return {"rgb": rgb, "attrs": {"mean_dc_change": change}}
+        return wt, sh_basis(wt.dirs, g.degree), target, mask
+
+    frames = _Frames(T, build, keep=cfg.window)
+    buf = np.zeros((min(chunk, T), H, W, 3), np.float16)
+    t0 = 0
+    for t, sh in iter_optimise_sh(g.sh, frames, cfg.window, steps=cfg.steps, lr_dc=cfg.lr_dc,
+                                  lr_rest=cfg.lr_rest, sigma=cfg.sigma, warmup=cfg.warmup,
+                                  progress=progress(T, "SH")):
+        fr = frames[t]
+        if fr is not None and sh is not None:
+            wt, basis = fr[0], fr[1]            # the weights and basis the fit used
+            col = np.maximum(np.einsum("nk,nkc->nc", basis, sh.astype(np.float64)) + 0.5, 0.0)
+            x0, y0, x1, y1 = wt.box
+            prem = composite(wt, col)
+            alpha = composite(wt, np.ones((len(col), 1)))
+            buf[t - t0, y0:y1, x0:x1] = (np.clip(prem / np.maximum(alpha, 1e-6), 0, 1)
+                                         * (alpha > 1e-4))
+        if t + 1 - t0 == len(buf) or t + 1 == T:
+            yield t0, t + 1, {"rgb": buf[:t + 1 - t0].copy()}
+            buf[:] = 0
+            t0 = t + 1
 
 
 class NoSmoothCfg(StageConfig):
