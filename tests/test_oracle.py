@@ -46,8 +46,8 @@ def test_shapes(mid):
     assert 0 <= o["mask"].min() and o["mask"].max() <= 1
     assert 0 <= o["shadow"].min() and o["shadow"].max() <= 1 + 1e-6
     assert np.isfinite(o["depth"]).all()
-    with pytest.raises(ValueError, match=r"gold_bangle, silver_bangle\), got 'beaded'"):
-        O.render_oracle(MID, 0, 1, kind="beaded")
+    with pytest.raises(ValueError, match=r"glass_beads, got 'stone_bangle'"):
+        O.render_oracle(MID, 0, 1, kind="stone_bangle")
 
 
 def test_identical_outside_band_and_shadow(mid):
@@ -153,3 +153,25 @@ def test_band_brighter_facing_light(big):
         lit, dark = outer & (ndl > 0.3), outer & (ndl < -0.1)
         assert lit.sum() > 20 and dark.sum() > 20, (lit.sum(), dark.sum())
         assert lum[lit].mean() > 1.3 * lum[dark].mean(), (lum[lit].mean(), lum[dark].mean())
+
+
+def test_jade_beads_match_the_gaussian_bracelet_and_leave_the_rest_alone():
+    """The bead kinds: spheres at the builder's centres. Their silhouette matches the Gaussian
+    bracelet of the same kind and seed (IoU >= 0.8 at 960x720, the cord left out), frames
+    equal the scene away from the beads and their shadow, each bead shows its own green
+    (the per-bead colours) and is lit from the light's side."""
+    r, o = S.render(BIG, 1, 2), O.render_oracle(BIG, 1, 2, kind="jade_beads")
+    g = procedural_bracelet("jade_beads", n=20000)
+    K = S.intrinsics(BIG)
+    fr = _raster.render(g, viewmat=r["bracelet_pose"][0], K=K, width=BIG.width,
+                        height=BIG.height).finished(BIG.height, BIG.width)
+    gm = (fr["alpha"] >= 0.5) & (fr["depth"] <= r["depth"][0])
+    om = o["mask"][0] >= 0.5
+    assert (gm & om).sum() / (gm | om).sum() >= 0.8
+    changed = np.any(o["frames"][0] != r["frames"][0], axis=-1)
+    near = cv2.dilate(((o["mask"][0] > 0) | (o["shadow"][0] < 1)).astype(np.uint8),
+                      np.ones((3, 3), np.uint8)) > 0
+    assert not (changed & ~near).any()
+    px = o["frames"][0][om].astype(float)
+    assert np.median(px[:, 1]) > np.median(px[:, 0]) + 20          # green beads
+    assert px[:, 1].std() > 10                                     # shading and bead variety

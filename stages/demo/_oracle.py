@@ -1,5 +1,6 @@
-"""Ground-truth "oracle" frames: the demo scene (stages/demo/_scene.py) with a built-in metal bangle
-(``ORACLE_KINDS``: gold_bangle, silver_bangle) physically present at ``bracelet_poses(p)[t]``.
+"""Ground-truth "oracle" frames: the demo scene (stages/demo/_scene.py) with a built-in bracelet
+(``ORACLE_KINDS``: the metal bangles gold_bangle, silver_bangle; the bead kinds beaded,
+jade_beads, glass_beads) physically present at ``bracelet_poses(p)[t]``.
 
 Each frame is rendered exactly like ``_scene._render_frame`` (same helpers, same order of
 operations, same seeded sensor noise), then, before the sRGB encoding:
@@ -17,9 +18,11 @@ operations, same seeded sensor noise), then, before the sRGB encoding:
   Lambert + GGX, the scene's hemispherical ambient x a crease occlusion, the arm's shadow via
   ``_scene._vis``, the band's self shadow) and scene subsamples (with the band's shadow).
 
-The metal (F0, albedo) comes from the ``_METALS`` table, one entry per supported bracelet
-kind; the bead kinds (beaded, jade_beads, glass_beads) and stone_bangle would need ray-sphere
-and gem geometry and are not supported (render_oracle raises).
+The metal (F0, albedo) comes from the ``_METALS`` table, one entry per metal kind. The bead
+kinds are ray-cast spheres (``_Beads``) at their builder's bead centres, each a dielectric
+(F0 0.04) whose albedo is the builder's own per-point texture of that bead (same seed), the
+roughness the kind's built-in material's; their thin cord is left out. stone_bangle would
+need gem geometry and is not supported (render_oracle raises).
 
 Pixels outside the band and its shadow keep the scene's linear colour bit for bit, so the
 encoded frames there equal ``_scene.render``'s frames byte for byte (noise included).
@@ -47,7 +50,8 @@ from stages.splat._bracelets import (
 # same metal as the Gaussian bracelet of that kind (stages/splat/_bracelets.py)
 _METALS = {"gold_bangle": (np.array(GOLD_F0), srgb_to_linear(np.array(GOLD.base))),
            "silver_bangle": (np.array(SILVER_F0), srgb_to_linear(np.array(SILVER.base)))}
-ORACLE_KINDS = tuple(_METALS)
+BEAD_KINDS = ("beaded", "jade_beads", "glass_beads")
+ORACLE_KINDS = tuple(_METALS) + BEAD_KINDS
 _EPS = 2e-5                                        # shadow-ray offset from band surfaces (m)
 
 
@@ -89,7 +93,7 @@ class _Band:
         face = np.where(t == t1, 0, np.where(t == t0, 1, np.where(dz < 0, 2, 3))).astype(np.int8)
         return t, face
 
-    def normal(self, face, px, py):
+    def normal(self, face, px, py, pz=None):
         """Outward unit normals (3 x f64[N]) of band points (bracelet-local) on faces face."""
         r = np.sqrt(px * px + py * py) + 1e-30
         s = np.where(face == 0, 1.0, np.where(face == 1, -1.0, 0.0))
@@ -116,6 +120,80 @@ class _Band:
             rmin = qq + sv * (2.0 * qm + sv * mm)
             rmax = np.maximum(qq + s0 * (2.0 * qm + s0 * mm), qq + s1 * (2.0 * qm + s1 * mm))
         return ok & (rmin <= r1 * r1) & (rmax >= r0 * r0)
+
+
+class _Beads:
+    """Spherical beads of one radius in bracelet-local metres (the built-in bead kinds' beads,
+    centres and per-point colours from the same builder; their thin cord is left out), with
+    _Band's interface: hit, normal, blocks, corners, r1, hw. Faces are bead indices."""
+
+    def __init__(self, centres, radius: float, textures):
+        self.c = np.asarray(centres, np.float64)
+        self.rb = float(radius)
+        self.tex = list(textures)
+        self.r1 = float(np.hypot(self.c[:, 0], self.c[:, 1]).max()) + self.rb
+        self.hw = float(np.abs(self.c[:, 2]).max()) + self.rb
+        r, h = self.r1, self.hw
+        self.corners = np.array([[x, y, z] for x in (-r, r) for y in (-r, r) for z in (-h, h)])
+
+    def hit(self, o, dx, dy, dz):
+        """First entry of rays o + t d into any bead: (t f64[...] inf if none, bead i16[...])."""
+        t = np.full(np.shape(dx), np.inf)
+        face = np.zeros(np.shape(dx), np.int16)
+        a = dx * dx + dy * dy + dz * dz
+        for k, (cx, cy, cz) in enumerate(self.c):
+            ox, oy, oz = o[0] - cx, o[1] - cy, o[2] - cz
+            b = ox * dx + oy * dy + oz * dz
+            disc = b * b - a * (ox * ox + oy * oy + oz * oz - self.rb * self.rb)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                tk = np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0.0))) / a, np.inf)
+            tk = np.where(tk > 0, tk, np.inf)
+            closer = tk < t
+            t = np.where(closer, tk, t)
+            face = np.where(closer, k, face).astype(np.int16)
+        return t, face
+
+    def normal(self, face, px, py, pz):
+        c = self.c[np.asarray(face, int)]
+        return ((px - c[:, 0]) / self.rb, (py - c[:, 1]) / self.rb, (pz - c[:, 2]) / self.rb)
+
+    def blocks(self, px, py, pz, lx, ly, lz, grow=0.0):
+        """bool[...]: does the ray p + s l (s >= 0) pass within radius + grow of a centre?"""
+        rr = (self.rb + grow) ** 2
+        ll = np.maximum(lx * lx + ly * ly + lz * lz, 1e-30)
+        out = np.zeros(np.broadcast(px, lx).shape, bool)
+        for cx, cy, cz in self.c:
+            qx, qy, qz = cx - px, cy - py, cz - pz
+            s = np.maximum((qx * lx + qy * ly + qz * lz) / ll, 0.0)
+            ex, ey, ez = qx - s * lx, qy - s * ly, qz - s * lz
+            out |= ex * ex + ey * ey + ez * ez <= rr
+        return out
+
+    def colour(self, face, px, py, pz):
+        """(F0 f64[3], linear albedo f64[N,3]): a dielectric, each bead its own texture."""
+        face = np.asarray(face, int)
+        p = np.stack([px, py, pz], 1)
+        alb = np.zeros((len(face), 3))
+        for k in np.unique(face):
+            sel = face == k
+            alb[sel] = srgb_to_linear(self.tex[k](p[sel]))
+        return np.full(3, 0.04), alb
+
+
+def _beads(kind: str, inner_radius: float, seed: int) -> _Beads:
+    """The beads of built-in kind (its builder's bead parts: centre, radius, texture)."""
+    from stages.splat._bracelets import _BUILDERS
+
+    cs, rs, tex = [], [], []
+    for mesh, finish in _BUILDERS[kind](float(inner_radius), seed=seed):
+        if finish.texture is None:                 # the cord
+            continue
+        v = np.asarray(mesh.vertices, np.float64)
+        c = v.mean(0)                               # an icosphere: its vertices' mean
+        cs.append(c)
+        rs.append(float(np.linalg.norm(v - c, axis=1).max()))
+        tex.append(finish.texture)
+    return _Beads(np.array(cs), float(np.median(rs)), tex)
 
 
 def _disk_dirs(l, n):
@@ -213,7 +291,7 @@ def _shade_band(fr, band, face, px, py, pz, roughness, metal):
     ``_METALS`` entry: linear F0 f64[3], linear albedo f64[3]) Lambert +
     GGX specular under the scene light, hemispherical ambient x crease occlusion, the arm's
     soft shadow (``_scene._vis``) and the band's own shadow."""
-    nx, ny, nz = band.normal(face, px, py)
+    nx, ny, nz = band.normal(face, px, py, pz)
     ax, ay, az = px, py, pz + S._BRACELET_Z                    # arm-local points
     l = fr.l
     vis = np.ones(px.shape)
@@ -234,7 +312,7 @@ def _shade_band(fr, band, face, px, py, pz, roughness, metal):
     k = roughness ** 2 / 2.0
     nl = np.maximum(ndl, 0.0)
     G = (nl / (nl * (1 - k) + k)) * (ndv / (ndv * (1 - k) + k))
-    f0, albedo = metal
+    f0, albedo = metal(face, px, py, pz) if callable(metal) else metal
     F = f0 + (1.0 - f0) * ((1.0 - vdh) ** 5)[:, None]
     # the scene's convention: radiance = albedo x irradiance (no 1/pi), hence pi x BRDF
     spec = (math.pi * Dg * G / (4.0 * ndv) * vis)[:, None] * F
@@ -395,7 +473,7 @@ def _oracle_frame(c, t, band, aa, n_rays, roughness, metal):
 
 def render_oracle(p: S.SceneParams, t0: int, t1: int, *, inner_radius: float = 0.034,
                   kind: str = "gold_bangle", aa: int = 4, shadow_rays: int = 32,
-                  roughness: float = 0.4) -> dict:
+                  roughness: float | None = None, seed: int = 0) -> dict:
     """Frames [t0, t1) of the demo scene with the built-in bangle ``kind`` (one of
     ORACLE_KINDS: gold_bangle, silver_bangle) physically present at ``bracelet_poses(p)[t]``
     (see the module docstring).
@@ -405,20 +483,28 @@ def render_oracle(p: S.SceneParams, t0: int, t1: int, *, inner_radius: float = 0
     shadow f32[n,H,W] oracle / original scene shading at pixel centres (1 = unshadowed, 1 where
     the pixel centre sees the band); depth f32[n,H,W] z-depth (m) with the band.
     aa: band subsamples per pixel side; shadow_rays: rays over the light's disk; roughness:
-    GGX perceptual roughness of the metal (alpha = roughness^2).
+    GGX perceptual roughness (alpha = roughness^2), None: the kind's built-in material's
+    (stages/splat/_material.py: 0.4 for the metals); seed: the bead kinds' colours, as
+    splat.seed. The bead kinds are dielectrics (F0 0.04) with each bead's own texture.
     """
     from concurrent.futures import ThreadPoolExecutor
-    if kind not in _METALS:
-        raise ValueError(f"render_oracle supports the plain metal bangles only "
-                         f"(kind in {', '.join(ORACLE_KINDS)}), got {kind!r}")
-    metal = _METALS[kind]
+
+    from stages.splat._material import BUILTIN
+    if kind not in ORACLE_KINDS:
+        raise ValueError(f"render_oracle supports {', '.join(ORACLE_KINDS)}, got {kind!r}")
+    if roughness is None:
+        roughness = BUILTIN[kind].roughness
     if not 0 <= t0 <= t1 <= p.frames:
         raise ValueError(f"frame range [{t0}, {t1}) outside [0, {p.frames})")
     if not (math.isfinite(inner_radius) and inner_radius > S.wrist_radius()):
         raise ValueError(f"inner_radius must exceed the wrist radius {S.wrist_radius():.4f} m")
     with S._CLIP_LOCK:
         c = S._clip(p)
-    band = _Band(inner_radius)
+    if kind in BEAD_KINDS:
+        band = _beads(kind, inner_radius, int(seed))
+        metal = band.colour
+    else:
+        band, metal = _Band(inner_radius), _METALS[kind]
     n, H, W = t1 - t0, p.height, p.width
     out = {"frames": np.empty((n, H, W, 3), np.uint8), "mask": np.empty((n, H, W), np.float32),
            "shadow": np.empty((n, H, W), np.float32), "depth": np.empty((n, H, W), np.float32)}
