@@ -92,7 +92,8 @@ def relight(shading: np.ndarray, scene_normals: np.ndarray, bracelet_normals: np
     The SH fit uses the `context` pixels (bool[H,W]: outside the bracelet, on the same surface
     as the wrist) with valid scene normals, subsampled every `step` px and weighted toward the
     bracelet (exp(-distance / near_px): the skin around the wrist sees the same light; surfaces
-    of another albedo would read as light from their normal's direction). Inside the bracelet mask M the shading becomes
+    of another albedo would read as light from their normal's direction). Inside the bracelet
+    mask M the shading becomes
     M * ((1 - beta) * E(n_bracelet) + beta * S) + (1 - M) * S: E is the fitted irradiance at the
     bracelet's normals, beta keeps the original (rendered) shading's material detail.
     """
@@ -181,11 +182,10 @@ def relight_physical(decompose, normals, render, regions, pose, place, camera, s
     lit = None if m is None else {
         "material": from_dict(m), "rgb": np.asarray(render["rgb"][t]),
         "depth": np.asarray(render["depth"][t]), "frames": np.asarray(camera["frames"][t])}
+    # whole chunks read once as stored (f16); each frame converted only in its box
     shading, spec, sh, ld = relight_frames(
-        np.asarray(decompose["shading"][t], np.float32),
-        np.asarray(normals["normals"][t], np.float32),
-        np.asarray(render["normals"][t], np.float32),
-        np.asarray(regions["bracelet"][t], np.float32),
+        np.asarray(decompose["shading"][t]), np.asarray(normals["normals"][t]),
+        np.asarray(render["normals"][t]), np.asarray(regions["bracelet"][t]),
         np.asarray(camera["K"][:], np.float64), pose["poses"][t], place.attrs["proxy"], cfg,
         background=np.asarray(regions["background"][t]).astype(bool), scene_lit=lit)
     return {"shading": _f16(shading), "specular": _f16(spec), "sh": sh, "light_dir": ld}
@@ -200,7 +200,7 @@ def _specular(i, b, M, Nb, coef, K, lit: dict, cfg: RelightCfg):
     from stages.enhance._pbr import FrameEnv, scene_specular
 
     mat = lit["material"]
-    m = M[i][b]
+    m = np.asarray(M[i][b], np.float32)
     z = np.asarray(lit["depth"][i][b], np.float64)
     sel = (m > 0.01) & (z > 0)
     out = np.zeros(m.shape + (3,), np.float32)
@@ -228,46 +228,45 @@ def _specular(i, b, M, Nb, coef, K, lit: dict, cfg: RelightCfg):
 
 def relight_frames(S, Ns, Nb, M, K, poses, proxy: dict, cfg: RelightCfg, background=None,
                    scene_lit: dict | None = None):
-    """(shading f32[n,H,W,3], specular f32[n,H,W,3], sh f32[n,9,3], light_dir f32[n,3]): the
-    physical relight of n frames of shading S, scene normals Ns, bracelet normals Nb and
-    bracelet mask M at poses [n,4,4] with the place stage's forearm proxy (also the light the
-    `diffusion` relight hands to the shadow stage). background: bool[n,H,W] M_bg or None: each
-    frame is worked on in the box around the rest (frames.work_box, cfg.margin px of context);
-    outside it the shading is S. scene_lit: None (baked appearance: specular 0) or {material,
-    rgb u8/f[n,H,W,3] the render's sRGB colour, depth f[n,H,W] its z-depth, frames u8[n,H,W,3]
-    the camera frames}: the diffuse shading in M is scaled by 1 - metallic and the specular is
-    the material's GGX light (_specular)."""
+    """(shading [n,H,W,3] in S's dtype, specular f16[n,H,W,3], sh f32[n,9,3], light_dir
+    f32[n,3]): the physical relight of n frames of shading S, scene normals Ns, bracelet
+    normals Nb and bracelet mask M at poses [n,4,4] with the place stage's forearm proxy (also
+    the light the `diffusion` relight hands to the shadow stage).
+
+    background: bool[n,H,W] M_bg or None: each frame is worked on in the box around the rest
+    (frames.work_box, cfg.margin px of context); outside it the shading is S. scene_lit: None
+    (baked appearance: specular 0) or {material, rgb u8/f[n,H,W,3] the render's sRGB colour,
+    depth f[n,H,W] its z-depth, frames u8[n,H,W,3] the camera frames}: the diffuse shading in
+    M is scaled by 1 - metallic and the specular is the material's GGX light (_specular). The
+    arrays may be float16 as stored: each frame is converted to float32 only in its box."""
     import numpy as np
 
     from stages.common.frames import work_box
     from stages.common.proxy import cylinder_depth
 
     H, W = M.shape[1:]
-    out, sh, ld = [], [], []
-    spec = np.zeros(np.shape(S), np.float32)
+    sh, ld = [], []
+    out = np.array(S)                 # a copy in S's dtype; each box is overwritten
+    spec = np.zeros(np.shape(S), np.float16)
     for i in range(len(S)):
         b = (slice(0, H), slice(0, W)) if background is None else work_box(
             background[i], cfg.margin)
         if b is None:                 # nothing drawn: as relight() does with nothing to fit
-            out.append(np.asarray(S[i], np.float32))
             sh.append(np.zeros((SH_K, 3)))
             ld.append(np.array([0.0, 0.0, -1.0]))
             continue
         box = (b[1].start, b[0].start, b[1].stop, b[0].stop)
         arm = np.isfinite(cylinder_depth(K, poses[i], proxy["radius"], tuple(proxy["z_range"]),
                                          H, W, far=np.inf, box=box))[b]
-        ctx = arm & (M[i][b] <= 0.01) & (np.asarray(S[i][b]).max(-1) > 0)  # decomposed there
-        s, c, d = relight(S[i][b], Ns[i][b], Nb[i][b], M[i][b], ctx, beta=cfg.beta,
-                          near_px=cfg.near_px, step=cfg.step)
+        S0, Mi = (np.asarray(x[i][b], np.float32) for x in (S, M))
+        ctx = arm & (Mi <= 0.01) & (S0.max(-1) > 0)       # decomposed there
+        s, c, d = relight(S0, np.asarray(Ns[i][b], np.float32), np.asarray(Nb[i][b], np.float32),
+                          Mi, ctx, beta=cfg.beta, near_px=cfg.near_px, step=cfg.step)
         if scene_lit is not None and np.abs(c).sum() > 0:
             metal = scene_lit["material"].metallic
-            S0 = np.asarray(S[i][b], np.float32)
-            s = s - metal * (s - (1.0 - M[i][b][..., None]) * S0)   # diffuse x (1 - metallic)
-            spec[i][b] = _specular(i, b, M, Nb, c, K, scene_lit, cfg)
-        full = np.array(S[i], np.float32)
-        full[b] = s
-        out.append(full)
+            s = s - metal * (s - (1.0 - Mi[..., None]) * S0)         # diffuse x (1 - metallic)
+            spec[i][b] = _f16(_specular(i, b, M, Nb, c, K, scene_lit, cfg))
+        out[i][b] = _f16(s) if out.dtype == np.float16 else s
         sh.append(c)
         ld.append(d)
-    return (np.stack(out), spec, np.stack(sh).astype(np.float32),
-            np.stack(ld).astype(np.float32))
+    return out, spec, np.stack(sh).astype(np.float32), np.stack(ld).astype(np.float32)
