@@ -148,8 +148,8 @@ def test_oracle_silver_vs_gold(gold_silver):
 
 
 def test_oracle_unsupported_kind_fails_clearly():
-    with pytest.raises(ValueError, match=r"gold_bangle, silver_bangle\), got 'jade_beads'"):
-        O.render_oracle(TINY, 0, 1, kind="jade_beads")
+    with pytest.raises(ValueError, match=r"glass_beads, got 'stone_bangle'"):
+        O.render_oracle(TINY, 0, 1, kind="stone_bangle")
 
 
 def test_oracle_stage_config_kind():
@@ -159,5 +159,6 @@ def test_oracle_stage_config_kind():
 
     assert OracleCfg().kind == "gold_bangle"
     assert OracleCfg(kind="silver_bangle").kind == "silver_bangle"
-    with pytest.raises(ValidationError, match="cannot render bracelet kind 'beaded'"):
-        OracleCfg(kind="beaded")
+    assert OracleCfg(kind="beaded").kind == "beaded"          # the bead kinds: spheres
+    with pytest.raises(ValidationError, match="cannot render bracelet kind 'stone_bangle'"):
+        OracleCfg(kind="stone_bangle")
