@@ -475,7 +475,8 @@ def render_oracle(p: S.SceneParams, t0: int, t1: int, *, inner_radius: float = 0
                   kind: str = "gold_bangle", aa: int = 4, shadow_rays: int = 32,
                   roughness: float | None = None, seed: int = 0) -> dict:
     """Frames [t0, t1) of the demo scene with the built-in bangle ``kind`` (one of
-    ORACLE_KINDS: gold_bangle, silver_bangle) physically present at ``bracelet_poses(p)[t]``
+    ORACLE_KINDS: the metal bangles and the bead kinds) physically present at
+    ``bracelet_poses(p)[t]``
     (see the module docstring).
 
     Returns frames u8[n,H,W,3] sRGB (byte-identical to ``_scene.render`` away from the band and

@@ -1,5 +1,5 @@
-"""The demo's oracle as a stage: the scene's frames with a built-in metal bangle rendered
-physically at its true pose (analytic ray casting, the scene's own light, the bangle's cast
+"""The demo's oracle as a stage: the scene's frames with a built-in bracelet rendered
+physically at its true pose (analytic ray casting, the scene's own light, the bracelet's cast
 shadow on the arm and the arm's shadow on it). What perfect enhancement would produce; it
 shares no code with the enhancement stages. Not part of a normal run (`--until oracle`).
 
