@@ -224,3 +224,12 @@ def test_srgb_recombine_adds_the_specular():
     base = recombine(a, s, r, frame, bg)
     lit = recombine(a, s, r, frame, bg, specular=spec)
     assert lit[1, 1, 0] > base[1, 1, 0] + 40 and np.array_equal(lit[0, 0], base[0, 0])
+
+
+def test_a_bad_material_is_a_config_error_naming_the_field():
+    import dag
+
+    with pytest.raises(dag.ConfigError, match="splat.material.*metallic must be a number"):
+        dag.load_config(None, ["splat.material={metallic: 2, roughness: 0.3}"])
+    cfg = dag.load_config(None, ["splat.material={metallic: 1, roughness: 0.3}"])
+    assert cfg is not None

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from dag import StageConfig, stage
 
@@ -22,6 +22,29 @@ Units = Literal["m", "cm", "mm"]
 # smooth-bracelet's defaults do not yet keep them without flicker (README, "Materials"); a PLY
 # that declares a material gets it.
 MaterialSetting = Literal["auto", "baked"] | dict
+def _check_material(v):
+    """A mapping material is checked when the config is read (SplatError -> ValueError: the
+    config error names the field and what is wrong)."""
+    if isinstance(v, dict):
+        from stages.splat._material import from_dict
+        from stages.splat.gaussians import SplatError
+
+        try:
+            from_dict(v)
+        except SplatError as e:
+            raise ValueError(str(e)) from None
+    return v
+
+
+class _WithMaterial(StageConfig):
+    """Base of the splat configs: their `material` is checked when the config is read."""
+
+    @field_validator("material", check_fields=False)
+    @classmethod
+    def _valid_material(cls, v):
+        return _check_material(v)
+
+
 MATERIAL_HELP = ("'auto' (from the PLY/glTF or built-in kind), 'baked' (keep the stored look) "
                  "or {metallic, roughness, base: linear rgb}: the scene lights it (GGX)")
 
@@ -41,8 +64,9 @@ def _result(g, out_dir, material=None) -> dict:
     return arrays
 
 
-class BuiltinCfg(StageConfig):
-    kind: str = Field("gold_bangle", description="a built-in bracelet: gold_bangle, stone_bangle, ...")
+class BuiltinCfg(_WithMaterial):
+    kind: str = Field("gold_bangle", description="a built-in bracelet: gold_bangle, "
+                                                  "silver_bangle, jade_beads, ...")
     inner_radius: float = Field(0.034, gt=0.005, lt=0.2, description="m")
     n: int = Field(20000, ge=100, le=2_000_000, description="number of Gaussians")
     seed: int = Field(0, ge=0)
@@ -65,7 +89,7 @@ def splat_builtin(*, cfg: BuiltinCfg, out_dir) -> dict:
     return _result(g, out_dir, _material.resolve(cfg.material, _material.BUILTIN.get(cfg.kind)))
 
 
-class PlyCfg(StageConfig):
+class PlyCfg(_WithMaterial):
     path: str = Field(..., description="3DGS PLY (INRIA layout, SH 0-3, or reduced)")
     units: Units = "m"
     scale: float = Field(1.0, gt=0)
@@ -85,7 +109,7 @@ def splat_ply(*, cfg: PlyCfg, out_dir) -> dict:
     return _result(g, out_dir, _material.resolve(cfg.material, found))
 
 
-class MeshCfg(StageConfig):
+class MeshCfg(_WithMaterial):
     path: str = Field(..., description="mesh: obj, glb, gltf, ply, stl")
     n: int = Field(20000, ge=100, le=2_000_000)
     units: Units = "m"
