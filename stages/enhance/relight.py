@@ -179,8 +179,9 @@ def relight_physical(decompose, normals, render, regions, pose, place, camera, s
     from stages.splat._material import from_dict
 
     m = splat.attrs.get("material")
-    lit = None if m is None else {
-        "material": from_dict(m), "rgb": np.asarray(render["rgb"][t]),
+    mat = None if m is None else from_dict(m)
+    lit = None if mat is None else {     # the render's colours only where they are the base
+        "material": mat, "rgb": None if mat.base is not None else np.asarray(render["rgb"][t]),
         "depth": np.asarray(render["depth"][t]), "frames": np.asarray(camera["frames"][t])}
     # whole chunks read once as stored (f16); each frame converted only in its box
     shading, spec, sh, ld = relight_frames(
@@ -212,9 +213,9 @@ def _specular(i, b, M, Nb, coef, K, lit: dict, cfg: RelightCfg):
     p *= z[sel][:, None]
     # the splatted normals are noisy pixel to pixel (and differently in every frame); a mirror
     # lobe turns that into sparkle: smoothed within the bracelet (alpha-weighted) first
-    nb = np.asarray(Nb[i][b], np.float32) * m[..., None]
-    sm = cv2.GaussianBlur(m, (0, 0), cfg.normal_sigma) if cfg.normal_sigma > 0 else m
-    nb = cv2.GaussianBlur(nb, (0, 0), cfg.normal_sigma) if cfg.normal_sigma > 0 else nb
+    nb, sm = np.asarray(Nb[i][b], np.float32) * m[..., None], m
+    if cfg.normal_sigma > 0:
+        nb, sm = (cv2.GaussianBlur(x, (0, 0), cfg.normal_sigma) for x in (nb, m))
     n = (nb / np.maximum(sm, 1e-6)[..., None])[sel].astype(np.float64)
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
     base = (np.asarray(mat.base) if mat.base is not None
@@ -235,10 +236,11 @@ def relight_frames(S, Ns, Nb, M, K, poses, proxy: dict, cfg: RelightCfg, backgro
 
     background: bool[n,H,W] M_bg or None: each frame is worked on in the box around the rest
     (frames.work_box, cfg.margin px of context); outside it the shading is S. scene_lit: None
-    (baked appearance: specular 0) or {material, rgb u8/f[n,H,W,3] the render's sRGB colour,
-    depth f[n,H,W] its z-depth, frames u8[n,H,W,3] the camera frames}: the diffuse shading in
-    M is scaled by 1 - metallic and the specular is the material's GGX light (_specular). The
-    arrays may be float16 as stored: each frame is converted to float32 only in its box."""
+    (baked appearance: specular 0) or {material, rgb u8/f[n,H,W,3] the render's sRGB colour
+    (None when the material gives the base colour), depth f[n,H,W] its z-depth, frames
+    u8[n,H,W,3] the camera frames}: the diffuse shading in M is scaled by 1 - metallic and the
+    specular is the material's GGX light (_specular). The arrays may be float16 as stored:
+    each frame is converted to float32 only in its box."""
     import numpy as np
 
     from stages.common.frames import work_box

@@ -174,11 +174,10 @@ def shadow_physical(relight, regions, depth, normals, occlude, pose, splat, plac
 
     from stages.common.camera import unproject
     from stages.common.colour import LUMA64
+    from stages.common.frames import work_box
     from stages.common.proxy import cylinder_hits
     from stages.enhance.relight import eval_sh
     from stages.splat.gaussians import from_view
-
-    from stages.common.frames import work_box
 
     K = np.asarray(camera["K"][:], np.float64)
     g = from_view(splat)

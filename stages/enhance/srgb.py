@@ -48,7 +48,7 @@ def srgb_physical(decompose, shadow, regions, preview, relight, *, cfg: SrgbCfg,
     import numpy as np
 
     from stages.common.colour import LUMA
-    from stages.common.frames import mask_box
+    from stages.common.frames import work_box
 
     BG = np.asarray(regions["background"][t]).astype(bool)
     F = np.asarray(preview["frames"][t])
@@ -60,7 +60,7 @@ def srgb_physical(decompose, shadow, regions, preview, relight, *, cfg: SrgbCfg,
     lit = relight.attrs.get("material") is not None
     Ps = np.asarray(relight["specular"][t]) if lit else None
     for i in range(len(F)):
-        b = mask_box(~BG[i])      # only what is not M_bg changes; the rest keeps F's bytes
+        b = work_box(BG[i], 0)    # only what is not M_bg changes; the rest keeps F's bytes
         if b is None:
             continue
         A, S0, R, S, M = (np.asarray(x[i][b], np.float32) for x in (As, S0s, Rs, Ss, Ms))

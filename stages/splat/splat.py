@@ -22,27 +22,24 @@ Units = Literal["m", "cm", "mm"]
 # smooth-bracelet's defaults do not yet keep them without flicker (README, "Materials"); a PLY
 # that declares a material gets it.
 MaterialSetting = Literal["auto", "baked"] | dict
-def _check_material(v):
-    """A mapping material is checked when the config is read (SplatError -> ValueError: the
-    config error names the field and what is wrong)."""
-    if isinstance(v, dict):
-        from stages.splat._material import from_dict
-        from stages.splat.gaussians import SplatError
-
-        try:
-            from_dict(v)
-        except SplatError as e:
-            raise ValueError(str(e)) from None
-    return v
 
 
 class _WithMaterial(StageConfig):
-    """Base of the splat configs: their `material` is checked when the config is read."""
+    """Base of the splat configs: a `material` mapping is checked when the config is read (the
+    config error names the field and what is wrong)."""
 
     @field_validator("material", check_fields=False)
     @classmethod
     def _valid_material(cls, v):
-        return _check_material(v)
+        if isinstance(v, dict):
+            from stages.splat._material import from_dict
+            from stages.splat.gaussians import SplatError
+
+            try:
+                from_dict(v)
+            except SplatError as e:
+                raise ValueError(str(e)) from None
+        return v
 
 
 MATERIAL_HELP = ("'auto' (from the PLY/glTF or built-in kind), 'baked' (keep the stored look) "

@@ -83,7 +83,7 @@ def smooth_flow(srgb, preview, regions, *, cfg: FlowCfg, t: slice) -> dict:
     import cv2
     import numpy as np
 
-    from stages.common.frames import mask_box
+    from stages.common.frames import work_box
     from stages.temporal._smooth import interpolate_ratio, keyframes
 
     T = preview["frames"].shape[0]
@@ -116,7 +116,7 @@ def smooth_flow(srgb, preview, regions, *, cfg: FlowCfg, t: slice) -> dict:
             out.append(enh)
             continue
         if i in ks:            # the frame's own shadow, the same I_interp as the others
-            c = mask_box(~bg, 0)
+            c = work_box(bg, 0)
             own = shadow_ratio(enh[c], src[c], bg[c], f32(m[c]), cfg.eps, 0)
             frame = enh.copy()
             frame[c] = carried_frame(src[c], enh[c], bg[c], f32(m[c]), own, own, cfg)
@@ -126,7 +126,7 @@ def smooth_flow(srgb, preview, regions, *, cfg: FlowCfg, t: slice) -> dict:
         near = (ks[n - 1], ks[n])
         # only the region around the bracelet changes: flows and ratios on its box (the
         # union over this frame and its two keyframes, plus a margin for the motion)
-        c = mask_box(~np.logical_and.reduce([bg] + [keyframe(k)[2] for k in near]), 32)
+        c = work_box(np.logical_and.reduce([bg] + [keyframe(k)[2] for k in near]), 32)
         own = shadow_ratio(enh[c], src[c], bg[c], f32(m[c]), cfg.eps, 0)
         r = interpolate_ratio(
             i, ks, lambda k: shadow_ratio(*(a[c] for a in keyframe(k)[:3]),
