@@ -18,7 +18,7 @@ import pytest
 import yaml
 
 from stages.common.camera import CameraError, k_from_fov, scale_intrinsics
-from stages.common.proxy import DepthError, cylinder_depth, cylinder_hits
+from stages.common.proxy import DepthError, cylinder_depth, cylinder_grazes, cylinder_hits
 from stages.geometry._depth import DepthFile, TransformersDepth
 from stages.io._calibration import read_camera_file, read_opencv_dat, undistorter
 
@@ -238,6 +238,30 @@ def test_cylinder_depth_matches_brute_force(scene):
     miss = ref == 5.0
     assert np.all(np.isnan(z[miss]) | (z[miss] >= 5.0))
     np.testing.assert_allclose(z[~miss], ref[~miss], rtol=1e-6)
+
+
+def test_cylinder_grazes_give_the_silhouette_of_a_wider_arm():
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    pose = np.eye(4)
+    pose[:3, :3] = [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]      # object z -> camera x: axis across
+    pose[:3, 3] = [0.0, 0.0, 0.5]
+    ys = np.arange(150.0, 331.0)
+    pts = np.stack([np.full_like(ys, 320.0), ys], 1)        # a column across the arm
+    hit = cylinder_hits(K, pose, R_, ZR, pts)
+    graze = cylinder_grazes(K, pose, R_, ZR, pts, grow=0.3)
+    # each ray's closest approach to the axis (the camera's x axis at z = 0.5)
+    Y = (ys - 240.0) / 500.0                                 # ray direction (0, Y, 1)
+    t = 0.5 / (1.0 + Y * Y)
+    dist = np.hypot(t * Y, t - 0.5)
+    wider = np.isnan(hit) & (dist <= 1.3 * R_)
+    assert wider.sum() > 10 and np.isfinite(hit).sum() > 10
+    np.testing.assert_allclose(graze[wider], t[wider], rtol=1e-9)
+    assert np.all(np.isnan(graze[dist > 1.3 * R_ + 1e-9]))
+    assert np.all(graze[np.isfinite(hit)] >= hit[np.isfinite(hit)] - 1e-12)   # behind the front
+    assert np.isnan(cylinder_grazes(K, pose, R_, ZR, [[320.0, 0.0]], grow=0.3)[0])
+    assert np.isnan(cylinder_grazes(K, pose, R_, ZR, pts[:1], grow=0.0)[0])    # far off: none
+    with pytest.raises(DepthError, match="grow"):
+        cylinder_grazes(K, pose, R_, ZR, pts, grow=-1.0)
 
 
 def test_cylinder_caps_when_looking_down_the_axis():

@@ -84,7 +84,7 @@ def test_shadow_falls_opposite_the_light_and_only_near_the_caster():
     assert len(shadowed) > 50
     assert shadowed[:, 0].mean() < -0.002                           # pushed away from the light
     assert np.abs(shadowed[:, :2]).max() < 0.05                     # near the caster only
-    ao = contact_occlusion(floor, caster, sigma=0.004)    # the floor is 2.5 sigma below it
+    ao = contact_occlusion(floor, caster, height=0.004)   # the floor is 2.5 heights below it
     assert ao.min() < 1.0 and ao[np.linalg.norm(floor[:, :2], axis=1) > 0.04].min() == 1.0
 
 

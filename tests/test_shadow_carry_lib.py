@@ -4,7 +4,7 @@ contact-shadow measure of the metrics stage, and the contact shadow's calibratio
 import cv2
 import numpy as np
 
-from stages.enhance.shadow import contact_occlusion, contact_strength
+from stages.enhance.shadow import REACH, contact_occlusion, contact_strength, wall_falloff
 from stages.evaluate._scores import ghost_pixels, ring_darkening
 from stages.temporal._smooth import flow_consistent, interpolate_ratio, keyframes
 from stages.temporal.smooth_shadow import FlowCfg, carried_frame, shadow_ratio
@@ -157,9 +157,10 @@ def test_contact_occlusion_darkens_the_skin_next_to_a_band_on_a_cylinder():
     caster = np.array([[0.035 * np.cos(a), 0.035 * np.sin(a), z] for a in th for z in zs])
     z = np.linspace(-0.05, 0.05, 201)
     skin = np.stack([np.full_like(z, 0.032), np.zeros_like(z), z], 1)
-    ao = contact_occlusion(skin, caster, sigma=0.008, strength=0.5)
-    assert ao.min() < 0.6 and np.all(ao >= 0.5 - 1e-6)
-    assert np.all(ao[np.abs(z) > 0.04] > 0.999)   # far from the band: open
+    ao = contact_occlusion(skin, caster, height=0.008, strength=0.5)
+    assert ao.min() < 0.75 and np.all(ao >= 0.5 - 1e-6)   # 3 mm under the centres: w 0.64
+    assert np.all(ao[np.abs(z) >= 0.0035 + REACH * 0.008] == 1.0)   # beyond the reach: open
+    assert 0.9 < ao[np.argmin(np.abs(z - 0.016))] < 0.99    # ~2 heights out: a little sky lost
     i = np.argsort(np.abs(z))
     assert np.all(np.diff(ao[i][::10]) >= -1e-6)  # darker toward the band
 
@@ -168,7 +169,26 @@ def test_contact_occlusion_matches_a_brute_force_nearest_centre():
     caster = rng.normal(0.0, 0.01, (400, 3))
     pts = rng.uniform(-0.06, 0.06, (3000, 3))
     d = np.sqrt(((pts[:, None, :] - caster[None]) ** 2).sum(-1)).min(1)
-    want = 1.0 - 0.4 * np.exp(-(d / 0.008) ** 2)
-    got = contact_occlusion(pts, caster, sigma=0.008, strength=0.4)
-    assert np.abs(got - want).max() < 0.4 * np.exp(-9.0) + 1e-6   # only the cut-off beyond 3 sigma
+    want = 1.0 - 0.4 * wall_falloff(d, 0.008)
+    got = contact_occlusion(pts, caster, height=0.008, strength=0.4)
+    assert np.abs(got - want).max() < 1e-6          # the search's cut-off is where w ends at 0
     assert (want < 0.99).sum() > 100                                # the test reaches the band
+
+
+def test_wall_falloff_is_the_view_factor_of_a_wall():
+    # the share of a floor point's cosine-weighted sky that a long wall of height h at distance
+    # d hides, by Monte Carlo over the hemisphere: w(d) is twice it, with the value at the
+    # reach taken off and renormalised
+    h = 0.008
+    r = np.random.default_rng(3)
+    u1, u2 = r.uniform(size=200_000), r.uniform(size=200_000)
+    s, phi = np.sqrt(u1), 2 * np.pi * u2             # cosine-weighted directions about +z
+    dirs = np.stack([s * np.cos(phi), s * np.sin(phi), np.sqrt(1 - u1)], 1)
+    end = 1 - REACH * h / np.hypot(REACH * h, h)
+    for d in (0.002, 0.008, 0.016, 0.03):
+        toward = dirs[:, 0] > 0                      # the wall is the plane x = d, z in [0, h]
+        t = d / np.where(toward, dirs[:, 0], 1.0)
+        blocked = toward & (t * dirs[:, 2] <= h)
+        F = blocked.mean()
+        assert abs(wall_falloff(d, h) * (1 - end) + end - 2 * F) < 0.01, d
+    assert wall_falloff(0.0, h) == 1.0 and wall_falloff(REACH * h, h) == 0.0

@@ -174,3 +174,27 @@ def cylinder_hits(K, pose, radius, z_range, pts) -> np.ndarray:
         out[a: a + len(q)] = _cast(o, d[0], d[1], d[2], r, z0, z1)
     out[~np.isfinite(out)] = np.nan
     return out
+
+
+def cylinder_grazes(K, pose, radius, z_range, pts, *, grow: float) -> np.ndarray:
+    """f64[P] z-depth (m) where the rays of ``pts`` f[P,2] (x, y in pixels) pass closest to the
+    cylinder's axis, for rays that come within ``(1 + grow) * radius`` of it there, in front of
+    the camera and between the caps; NaN for the others. For rays that miss the cylinder, this
+    is the skin at the silhouette of an arm a little wider than the proxy (a real arm's outline
+    is rarely the fitted circle); cylinder_hits gives the rays that meet it."""
+    K, T = check_K(K, error=DepthError), check_pose(pose, error=DepthError)
+    r, z0, z1 = _check_cylinder(radius, z_range)
+    if not (math.isfinite(grow) and grow >= 0):
+        raise DepthError(f"cylinder_grazes: grow must be a share >= 0 of the radius, got {grow!r}")
+    p = np.asarray(pts, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 2:
+        raise DepthError(f"cylinder_grazes: pts must be an array of shape (P, 2), got {p.shape}")
+    M, o = _object_rays(K, T)
+    dx, dy, dz = (M[i, 0] * p[:, 0] + M[i, 1] * p[:, 1] + M[i, 2] for i in range(3))
+    a = dx * dx + dy * dy
+    with np.errstate(all="ignore"):
+        t = -(o[0] * dx + o[1] * dy) / a                 # the closest approach to the axis
+        ex, ey, ez = o[0] + t * dx, o[1] + t * dy, o[2] + t * dz
+    r_out = (1.0 + grow) * r
+    ok = (a > 1e-18) & (t > 0) & (ex * ex + ey * ey <= r_out * r_out) & (ez >= z0) & (ez <= z1)
+    return np.where(ok, t, np.nan)

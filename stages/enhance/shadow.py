@@ -6,13 +6,17 @@ of the shading S in M_surr only (never in M_bg). Output: the enhanced shading S 
 and the shadow's visibility factor (1 = unshadowed).
 
 The skin the band rests on is taken from the forearm proxy (the cylinder `place` fitted, at
-the frame's pose) wherever a pixel's ray meets it, and from the aligned depth elsewhere: on
-real footage the estimated depth lies centimetres off the band, so a contact shadow read from
-it alone never shows. The contact shadow's strength follows the scene: the darkening of the
-arm's own shading from its lit to its shaded side (1 - p10 / p90 of the shading's luminance
-on the proxy's pixels), clipped to [contact_min, contact_max]; an evenly lit arm gets a soft
-contact shadow, a contrasty one a deep one. The contact occlusion takes away only ambient
-light, the shadow map only direct light (the shares from the fitted SH irradiance).
+the frame's pose) wherever a pixel's ray meets it, at the silhouette of a slightly wider arm
+where the ray only grazes it (`graze`), and from the aligned depth elsewhere: on real footage
+the estimated depth lies centimetres off the band, so a contact shadow read from it alone
+never shows. The contact occlusion falls off as the view factor of a wall of the band's
+height (`contact_height`): like (h / d)^2, as occlusion does, so skin one or two band heights
+away still loses some sky (a Gaussian falloff left the skin a low-resolution clip shows next to
+the band untouched). Its strength follows the scene: the darkening of the arm's own shading
+from its lit to its shaded side (1 - p10 / p90 of the shading's luminance on the proxy's
+pixels), clipped to [contact_min, contact_max]; an evenly lit arm gets a soft contact shadow, a
+contrasty one a deeper one. The contact occlusion takes away only ambient light, the shadow
+map only direct light (the shares from the fitted SH irradiance).
 """
 
 from __future__ import annotations
@@ -85,18 +89,23 @@ def shadow_visibility(points: np.ndarray, caster: np.ndarray, caster_r: np.ndarr
     return vis.astype(np.float32)
 
 
-def contact_occlusion(points: np.ndarray, caster: np.ndarray, *, sigma: float = 0.003,
+def contact_occlusion(points: np.ndarray, caster: np.ndarray, *, height: float = 0.008,
                       strength: float = 0.5) -> np.ndarray:
-    """f32[M] ambient-occlusion factor (1 = open) darkening scene points within a few sigma (m)
-    of the caster: 1 - strength * exp(-(d / sigma)^2), d the distance to the nearest centre.
-    Points farther than REACH sigma (darkening below strength * 1e-4) are 1 without a search,
-    and those outside the caster's box grown by that are not searched at all."""
+    """f32[M] ambient-occlusion factor (1 = open) of scene points near the caster:
+    1 - strength * w(d), d the distance (m) to the nearest caster centre.
+
+    w is the view factor of a wall of `height` h at distance d, the share of a point's sky a
+    band standing h above the skin hides, 1 - d / sqrt(d^2 + h^2) (1 at contact, 0.29 at d = h,
+    0.11 at 2 h), with its value at the search reach REACH * h subtracted and renormalised so
+    that it ends at 0 there without a step. It falls off like (h / d)^2 / 2, as occlusion
+    does, not like a Gaussian: skin a band-height or two away still loses some sky. Points
+    outside the caster's box grown by the reach are not searched at all."""
     from scipy.spatial import cKDTree
 
     out = np.ones(len(points), np.float32)
     if len(points) == 0 or len(caster) == 0:
         return out
-    reach = REACH * sigma
+    reach = REACH * height
     p = np.asarray(points, np.float64)
     lo, hi = caster.min(axis=0) - reach, caster.max(axis=0) + reach
     near = np.flatnonzero(np.all((p >= lo) & (p <= hi), axis=1))
@@ -105,12 +114,19 @@ def contact_occlusion(points: np.ndarray, caster: np.ndarray, *, sigma: float = 
         # distances, ~3x faster to query for skin points a centimetre off a dense band
         tree = cKDTree(caster, balanced_tree=False, compact_nodes=False)
         d, _ = tree.query(p[near], k=1, distance_upper_bound=reach)
-        d = np.where(np.isfinite(d), d, np.inf)
-        out[near] = 1.0 - strength * np.exp(-(d / sigma) ** 2)
+        out[near] = 1.0 - strength * wall_falloff(np.where(np.isfinite(d), d, reach), height)
     return out
 
 
-REACH = 3.0   # contact_occlusion searches this many sigma (exp(-9) ~ 1e-4 beyond)
+def wall_falloff(d: np.ndarray, height: float) -> np.ndarray:
+    """contact_occlusion's w(d) in [0, 1] (see there)."""
+    def g(x):
+        return 1.0 - x / np.sqrt(x * x + height * height)
+    end = g(REACH * height)
+    return np.clip((g(np.asarray(d, np.float64)) - end) / (1.0 - end), 0.0, 1.0)
+
+
+REACH = 5.0   # contact_occlusion searches this many heights (w(2 h) 0.09, w(4 h) 0.01)
 
 
 def apply_shadow(shading: np.ndarray, surround: np.ndarray, visibility: np.ndarray,
@@ -139,13 +155,16 @@ class ShadowCfg(StageConfig):
     cell: float = Field(5e-4, gt=0, description="shadow-map cell, m")
     bias: float = Field(1e-3, ge=0, description="shadow-map depth bias, m")
     soft: int = Field(2, ge=0, le=8, description="PCF radius, cells")
-    contact_sigma: float = Field(0.008, gt=0, description="contact-shadow falloff, m")
-    contact_min: float = Field(0.25, ge=0, le=1, description="least contact-shadow strength "
+    contact_height: float = Field(0.008, gt=0, description="the band's height over the skin "
+                                  "that sets how far the contact shadow reaches, m")
+    contact_min: float = Field(0.15, ge=0, le=1, description="least contact-shadow strength "
                                "(share of the light lost where skin touches the band)")
-    contact_max: float = Field(0.4, ge=0, le=1, description="most contact-shadow strength")
+    contact_max: float = Field(0.3, ge=0, le=1, description="most contact-shadow strength")
     max_direct: float = Field(0.9, ge=0, le=1, description="most of the light a shadow removes")
     proxy: bool = Field(True, description="the skin under the band from the forearm proxy where "
                                           "rays meet it (else the aligned depth only)")
+    graze: float = Field(0.3, ge=0, le=1, description="rays that miss the proxy but pass within "
+                         "(1 + graze) radii of its axis take the skin at its silhouette")
 
 
 def contact_strength(shading_luma: np.ndarray, lo: float, hi: float) -> float:
@@ -175,7 +194,7 @@ def shadow_physical(relight, regions, depth, normals, occlude, pose, splat, plac
     from stages.common.camera import unproject
     from stages.common.colour import LUMA64
     from stages.common.frames import work_box
-    from stages.common.proxy import cylinder_hits
+    from stages.common.proxy import cylinder_grazes, cylinder_hits
     from stages.enhance.relight import eval_sh
     from stages.splat.gaussians import from_view
 
@@ -213,12 +232,20 @@ def shadow_physical(relight, regions, depth, normals, occlude, pose, splat, plac
             zp = cylinder_hits(K, P, float(px["radius"]), tuple(px["z_range"]),
                                np.stack([xs + b[1].start, ys + b[0].start], 1).astype(
                                    np.float64))
+            hit = np.isfinite(zp) & (zp > 0)
+            if cfg.graze > 0 and not hit.all():     # and at its silhouette, where rays graze it
+                miss = ~np.isfinite(zp)
+                zp[miss] = cylinder_grazes(K, P, float(px["radius"]), tuple(px["z_range"]),
+                                           np.stack([xs[miss] + b[1].start,
+                                                     ys[miss] + b[0].start], 1).astype(
+                                               np.float64), grow=cfg.graze)
             on = np.isfinite(zp) & (zp > 0)
             keep_px = on | (d_i[ys, xs] > 0)
-            ys, xs, zp, on = ys[keep_px], xs[keep_px], zp[keep_px], on[keep_px]
+            ys, xs, zp, on, hit = (a[keep_px] for a in (ys, xs, zp, on, hit))
         else:
             ys, xs = np.nonzero(region)
             zp, on = np.full(len(xs), np.nan), np.zeros(len(xs), bool)
+            hit = on
         if not len(xs):
             continue
         s_t = scale[i] if np.isfinite(scale[i]) else 1.0
@@ -228,10 +255,10 @@ def shadow_physical(relight, regions, depth, normals, occlude, pose, splat, plac
         v = shadow_visibility(pts, caster, radii, L[i], cell=cfg.cell, bias=cfg.bias,
                               soft=cfg.soft)
         s_px = np.asarray(S[i][b][ys, xs], np.float32)
-        arm = on if on.sum() >= 16 else np.ones(len(xs), bool)
+        arm = hit if hit.sum() >= 16 else np.ones(len(xs), bool)
         k = contact_strength(s_px[arm].astype(np.float64) @ LUMA64,
                              cfg.contact_min, cfg.contact_max)
-        ao = contact_occlusion(pts, caster, sigma=cfg.contact_sigma, strength=k)
+        ao = contact_occlusion(pts, caster, height=cfg.contact_height, strength=k)
         nrm = np.asarray(N[i][b][ys, xs], np.float32).astype(np.float64)
         nn = np.linalg.norm(nrm, axis=1, keepdims=True)
         nrm = np.where(nn > 0.5, nrm / np.maximum(nn, 1e-9), -L[i][None])
