@@ -192,3 +192,17 @@ def test_wall_falloff_is_the_view_factor_of_a_wall():
         F = blocked.mean()
         assert abs(wall_falloff(d, h) * (1 - end) + end - 2 * F) < 0.01, d
     assert wall_falloff(0.0, h) == 1.0 and wall_falloff(REACH * h, h) == 0.0
+
+
+def test_box_fade_ends_the_shadow_smoothly_inside_the_frame_only():
+    from stages.enhance.shadow import box_fade
+
+    box = (slice(10, 50), slice(0, 30))              # touches the frame's left border
+    ys, xs = np.nonzero(np.ones((40, 30), bool))
+    f = box_fade(ys, xs, box, (100, 100), 8).reshape(40, 30)
+    assert f[20, 0] == 1.0                            # the frame's border: no fade
+    assert f[0, 15] < 0.05 and f[39, 15] < 0.05 and f[20, 29] < 0.05   # the box's inner sides
+    assert f[20, 15] == 1.0 and np.all(f[8:32, :21] == 1.0)              # >= 8 px in: whole
+    assert np.all(np.diff(f[:20, 15]) >= 0)                             # rising, no step
+    assert np.abs(np.diff(f[:, 15])).max() < 0.25
+    assert np.all(box_fade(ys, xs, box, (100, 100), 0) == 1.0)

@@ -7,7 +7,7 @@ and the shadow's visibility factor (1 = unshadowed).
 
 The skin the band rests on is taken from the forearm proxy (the cylinder `place` fitted, at
 the frame's pose) wherever a pixel's ray meets it, at the silhouette of a slightly wider arm
-where the ray only grazes it (`graze`), and from the aligned depth elsewhere: on real footage
+where the ray only grazes it and the landmark stage's arm mask says arm (`graze`), and from the aligned depth elsewhere: on real footage
 the estimated depth lies centimetres off the band, so a contact shadow read from it alone
 never shows. The contact occlusion falls off as the view factor of a wall of the band's
 height (`contact_height`): like (h / d)^2, as occlusion does, so skin one or two band heights
@@ -146,6 +146,23 @@ def shadow_factor(surround, visibility, ao, direct):
     return 1.0 - surround * (1.0 - f)
 
 
+def box_fade(ys, xs, box, shape, px: int) -> np.ndarray:
+    """f32[P] weight 0..1 of box pixels (ys, xs relative to the box (rows, cols) slices): a
+    smoothstep from 0 on the box's sides to 1 `px` pixels in; sides on the frame's border do
+    not fade (the shadow goes on past the frame). px 0: all 1."""
+    if px <= 0:
+        return np.ones(len(ys), np.float32)
+    (r, c), (H, W) = box, shape
+    big = np.float64(1e9)
+    d = np.full(len(ys), big)
+    for on, dist in ((r.start > 0, ys), (r.stop < H, r.stop - r.start - 1 - ys),
+                     (c.start > 0, xs), (c.stop < W, c.stop - c.start - 1 - xs)):
+        if on:
+            d = np.minimum(d, dist)
+    x = np.clip((d + 0.5) / px, 0.0, 1.0)
+    return (x * x * (3.0 - 2.0 * x)).astype(np.float32)
+
+
 SHADOW_OUT = {"shading": "f16[T,H,W,3] linear S_enhanced",
               "visibility": "f16[T,H,W] mask: light reaching the scene past the bracelet"}
 
@@ -163,6 +180,8 @@ class ShadowCfg(StageConfig):
     max_direct: float = Field(0.9, ge=0, le=1, description="most of the light a shadow removes")
     proxy: bool = Field(True, description="the skin under the band from the forearm proxy where "
                                           "rays meet it (else the aligned depth only)")
+    edge_fade: int = Field(8, ge=0, description="px over which the shadow fades out toward the "
+                           "edge of M_surr's box (inside the frame), so it never ends in a step")
     graze: float = Field(0.3, ge=0, le=1, description="rays that miss the proxy but pass within "
                          "(1 + graze) radii of its axis take the skin at its silhouette")
 
@@ -183,9 +202,10 @@ def contact_strength(shading_luma: np.ndarray, lo: float, hi: float) -> float:
        outputs=SHADOW_OUT,
        inputs={"relight": "relight", "regions": "regions", "depth": "depth",
                "normals": "normals", "occlude": "occlude", "pose": "pose", "splat": "splat",
-               "place": "place", "camera": "camera"},
+               "place": "place", "camera": "camera", "landmarks": "landmarks"},
        dims_from="camera", default=True, version=3)
-def shadow_physical(relight, regions, depth, normals, occlude, pose, splat, place, camera, *,
+def shadow_physical(relight, regions, depth, normals, occlude, pose, splat, place, camera,
+                    landmarks, *,
                     cfg: ShadowCfg, t: slice) -> dict:
     """A shadow map of the bracelet toward the fitted light, plus contact occlusion; only the
     surrounding region is darkened."""
@@ -217,6 +237,9 @@ def shadow_physical(relight, regions, depth, normals, occlude, pose, splat, plac
     poses = pose["poses"][t]
     n, H, W = SURR.shape
     px = place.attrs.get("proxy") if cfg.proxy else None
+    ARM = np.asarray(landmarks["mask"][t]) if px is not None and cfg.graze > 0 else None
+    if ARM is not None and (ARM.shape != SURR.shape or not ARM.any()):
+        ARM = None                               # no arm seen (e.g. landmarks: none)
     out, vis = _f16(S), np.ones((n, H, W), np.float16)
     for i in range(n):
         b = work_box(BG[i], 0)
@@ -233,12 +256,17 @@ def shadow_physical(relight, regions, depth, normals, occlude, pose, splat, plac
                                np.stack([xs + b[1].start, ys + b[0].start], 1).astype(
                                    np.float64))
             hit = np.isfinite(zp) & (zp > 0)
-            if cfg.graze > 0 and not hit.all():     # and at its silhouette, where rays graze it
-                miss = ~np.isfinite(zp)
-                zp[miss] = cylinder_grazes(K, P, float(px["radius"]), tuple(px["z_range"]),
-                                           np.stack([xs[miss] + b[1].start,
-                                                     ys[miss] + b[0].start], 1).astype(
-                                               np.float64), grow=cfg.graze)
+            if ARM is not None and not hit.all():    # and at its silhouette, where rays graze it
+                miss = np.flatnonzero(~np.isfinite(zp))
+                zg = cylinder_grazes(K, P, float(px["radius"]), tuple(px["z_range"]),
+                                     np.stack([xs[miss] + b[1].start,
+                                               ys[miss] + b[0].start], 1).astype(np.float64),
+                                     grow=cfg.graze)
+                # ... only where the landmark stage saw the arm: past the proxy's outline a
+                # pixel is either a wider arm or the scene behind it, and only the arm mask
+                # tells them apart (no mask, e.g. the synthetic demo: no silhouette skin)
+                on_arm = ARM[i][b][ys[miss], xs[miss]] > 0
+                zp[miss] = np.where(on_arm, zg, np.nan)
             on = np.isfinite(zp) & (zp > 0)
             keep_px = on | (d_i[ys, xs] > 0)
             ys, xs, zp, on, hit = (a[keep_px] for a in (ys, xs, zp, on, hit))
@@ -266,7 +294,8 @@ def shadow_physical(relight, regions, depth, normals, occlude, pose, splat, plac
         e_amb = max(float((eval_sh(SH[i], -L[i][None]) @ LUMA64)[0]), 0.0)
         direct = np.clip(1.0 - e_amb / e, 0.0, cfg.max_direct)
         # only the surround's pixels change (apply_shadow's factor is 1 elsewhere)
-        s_px *= shadow_factor(surr[ys, xs], v, ao, direct)[:, None]
+        fade = box_fade(ys, xs, b, (H, W), cfg.edge_fade)
+        s_px *= shadow_factor(surr[ys, xs] * fade, v, ao, direct)[:, None]
         out[i][b][ys, xs] = _f16(s_px)
         vis[i][b][ys, xs] = _f16(v)
     return {"shading": out, "visibility": vis}

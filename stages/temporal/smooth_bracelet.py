@@ -20,7 +20,7 @@ class ShWindowCfg(StageConfig):
                                                      "fewer = smoother, more = closer to "
                                                      "each refined frame; see "
                                                      "tests/test_smooth_demo.py)")
-    lr_dc: float = Field(8.5e-3, gt=0, description="Adam step of the DC colours (see "
+    lr_dc: float = Field(8e-3, gt=0, description="Adam step of the DC colours (see "
                                                   "tests/test_smooth_demo.py)")
     lr_rest: float = Field(1e-4, gt=0)
     warmup: int = Field(0, ge=0, le=1000, description="extra Adam steps on the first frame's "
