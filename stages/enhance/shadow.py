@@ -7,16 +7,17 @@ and the shadow's visibility factor (1 = unshadowed).
 
 The skin the band rests on is taken from the forearm proxy (the cylinder `place` fitted, at
 the frame's pose) wherever a pixel's ray meets it, at the silhouette of a slightly wider arm
-where the ray only grazes it and the landmark stage's arm mask says arm (`graze`), and from the aligned depth elsewhere: on real footage
-the estimated depth lies centimetres off the band, so a contact shadow read from it alone
-never shows. The contact occlusion falls off as the view factor of a wall of the band's
-height (`contact_height`): like (h / d)^2, as occlusion does, so skin one or two band heights
-away still loses some sky (a Gaussian falloff left the skin a low-resolution clip shows next to
-the band untouched). Its strength follows the scene: the darkening of the arm's own shading
-from its lit to its shaded side (1 - p10 / p90 of the shading's luminance on the proxy's
-pixels), clipped to [contact_min, contact_max]; an evenly lit arm gets a soft contact shadow, a
-contrasty one a deeper one. The contact occlusion takes away only ambient light, the shadow
-map only direct light (the shares from the fitted SH irradiance).
+where the ray only grazes it and the landmark stage's arm mask says arm (`graze`), and from
+the aligned depth elsewhere: on real footage the estimated depth lies centimetres off the
+band, so a contact shadow read from it alone never shows. The contact occlusion falls off as
+the view factor of a wall of the band's height (`contact_height`): like (h / d)^2, as
+occlusion does, so skin one or two band heights away still loses some sky (a Gaussian falloff
+left the skin a low-resolution clip shows next to the band untouched). Its strength follows
+the scene: the darkening of the arm's own shading from its lit to its shaded side (1 - p10 /
+p90 of the shading's luminance on the proxy's pixels), clipped to [contact_min, contact_max];
+an evenly lit arm gets a soft contact shadow, a contrasty one a deeper one. The contact
+occlusion takes away only ambient light, the shadow map only direct light (the shares from the
+fitted SH irradiance).
 """
 
 from __future__ import annotations
@@ -153,8 +154,7 @@ def box_fade(ys, xs, box, shape, px: int) -> np.ndarray:
     if px <= 0:
         return np.ones(len(ys), np.float32)
     (r, c), (H, W) = box, shape
-    big = np.float64(1e9)
-    d = np.full(len(ys), big)
+    d = np.full(len(ys), np.inf)
     for on, dist in ((r.start > 0, ys), (r.stop < H, r.stop - r.start - 1 - ys),
                      (c.start > 0, xs), (c.stop < W, c.stop - c.start - 1 - xs)):
         if on:
@@ -252,33 +252,29 @@ def shadow_physical(relight, regions, depth, normals, occlude, pose, splat, plac
         P = poses[i]
         if px is not None:      # the band's own skin: the proxy, where the ray meets it
             ys, xs = np.nonzero((surr > 0) & np.isfinite(d_i))
-            zp = cylinder_hits(K, P, float(px["radius"]), tuple(px["z_range"]),
-                               np.stack([xs + b[1].start, ys + b[0].start], 1).astype(
-                                   np.float64))
+            pix = np.stack([xs + b[1].start, ys + b[0].start], 1).astype(np.float64)
+            cyl = (K, P, float(px["radius"]), tuple(px["z_range"]))
+            zp = cylinder_hits(*cyl, pix)
             hit = np.isfinite(zp) & (zp > 0)
             if ARM is not None and not hit.all():    # and at its silhouette, where rays graze it
-                miss = np.flatnonzero(~np.isfinite(zp))
-                zg = cylinder_grazes(K, P, float(px["radius"]), tuple(px["z_range"]),
-                                     np.stack([xs[miss] + b[1].start,
-                                               ys[miss] + b[0].start], 1).astype(np.float64),
-                                     grow=cfg.graze)
                 # ... only where the landmark stage saw the arm: past the proxy's outline a
                 # pixel is either a wider arm or the scene behind it, and only the arm mask
                 # tells them apart (no mask, e.g. the synthetic demo: no silhouette skin)
-                on_arm = ARM[i][b][ys[miss], xs[miss]] > 0
-                zp[miss] = np.where(on_arm, zg, np.nan)
+                miss = np.flatnonzero(~np.isfinite(zp) & (ARM[i][b][ys, xs] > 0))
+                zp[miss] = cylinder_grazes(*cyl, pix[miss], grow=cfg.graze)
             on = np.isfinite(zp) & (zp > 0)
             keep_px = on | (d_i[ys, xs] > 0)
-            ys, xs, zp, on, hit = (a[keep_px] for a in (ys, xs, zp, on, hit))
+            ys, xs, pix, zp, on, hit = (a[keep_px] for a in (ys, xs, pix, zp, on, hit))
         else:
             ys, xs = np.nonzero(region)
+            pix = np.stack([xs + b[1].start, ys + b[0].start], 1).astype(np.float64)
             zp, on = np.full(len(xs), np.nan), np.zeros(len(xs), bool)
             hit = on
         if not len(xs):
             continue
         s_t = scale[i] if np.isfinite(scale[i]) else 1.0
         z = np.where(on, zp, s_t * d_i[ys, xs].astype(np.float64))
-        pts = unproject(K, np.stack([xs + b[1].start, ys + b[0].start], 1), z)
+        pts = unproject(K, pix, z)
         caster = means @ P[:3, :3].T + P[:3, 3]
         v = shadow_visibility(pts, caster, radii, L[i], cell=cfg.cell, bias=cfg.bias,
                               soft=cfg.soft)
