@@ -231,8 +231,15 @@ def _occlusion_iou(occlude, splat, scene, truth, idx) -> float:
     H, W = D.shape[1:]
     inter = union = 0
     for t, P in enumerate(truth):
-        f = render(g, viewmat=P, K=K, width=W, height=H).finished(H, W)
-        true_vis = (f["alpha"] >= 0.5) & (f["depth"] <= D[t])
-        inter += int((true_vis & vis[t]).sum())
-        union += int((true_vis | vis[t]).sum())
+        r = render(g, viewmat=P, K=K, width=W, height=H)   # only the bracelet's box
+        n_est = int(vis[t].sum())
+        if r.box is None:
+            union += n_est
+            continue
+        x0, y0, x1, y1 = r.box
+        f = r.finished()
+        true_vis = (f["alpha"] >= 0.5) & (f["depth"] <= D[t, y0:y1, x0:x1])
+        both = int((true_vis & vis[t, y0:y1, x0:x1]).sum())
+        inter += both
+        union += int(true_vis.sum()) + n_est - both
     return inter / union if union else float("nan")

@@ -95,7 +95,8 @@ def optimise_sh(sh0: np.ndarray, frames: list, window: int = 5, *, steps: int = 
     mask f[h,w] bracelet mask over that box), or None when the bracelet is off-screen.
 
     The loss is quadratic in the (clamped) colours, so its gradient is two sparse products per
-    window frame, written out; torch's Adam takes the steps (tests compare with autograd).
+    window frame, written out; `_Adam` takes the steps (tests compare with autograd and
+    torch.optim.Adam).
     warmup: extra steps on the first fitted frame's window, so that the warm start of the
     frames after it is the refined look and not the splat's stored colours (a scene-lit
     material can be far from them).
@@ -136,7 +137,7 @@ def _optimise_sh(sh0, frames, window, steps, lr_dc, lr_rest, sigma, warmup, prog
     params = [{"params": [dc], "lr": lr_dc}]
     if rest.shape[1]:
         params.append({"params": [rest], "lr": lr_rest})
-    opt = torch.optim.Adam(params, fused=True)    # one kernel: ~50x faster than the loop on CPU
+    opt = _Adam(params)
     dc.grad, rest.grad = torch.zeros_like(dc), torch.zeros_like(rest)
     for t in range(T):
         for k in list(cache):
@@ -162,6 +163,36 @@ def _optimise_sh(sh0, frames, window, steps, lr_dc, lr_rest, sigma, warmup, prog
         if progress is not None:
             progress(1)
         yield t, sh
+
+
+class _Adam:
+    """Adam (Kingma & Ba; torch.optim.Adam's defaults: betas 0.9 / 0.999, eps 1e-8, bias
+    correction, no weight decay) over torch parameter groups [{"params": [p], "lr": lr}],
+    stepping each parameter in place from its .grad.
+
+    Not torch.optim.Adam: the first torch.optim optimizer a process builds imports
+    torch._dynamo (~2 s on this machine, 4 % of the whole demo run), which nothing else in
+    the pipeline needs. tests/test_smooth_lib.py compares the optimisation with autograd
+    and torch.optim.Adam."""
+
+    def __init__(self, groups, betas=(0.9, 0.999), eps=1e-8):
+        import torch
+
+        self.groups = [(p, float(g["lr"])) for g in groups for p in g["params"]]
+        self.b1, self.b2, self.eps, self.n = betas[0], betas[1], eps, 0
+        self.m = [torch.zeros_like(p) for p, _ in self.groups]
+        self.v = [torch.zeros_like(p) for p, _ in self.groups]
+
+    def step(self) -> None:
+        import math
+
+        self.n += 1
+        c1, c2 = 1.0 - self.b1 ** self.n, math.sqrt(1.0 - self.b2 ** self.n)
+        for (p, lr), m, v in zip(self.groups, self.m, self.v):
+            g = p.grad
+            m.mul_(self.b1).add_(g, alpha=1.0 - self.b1)
+            v.mul_(self.b2).addcmul_(g, g, value=1.0 - self.b2)
+            p.addcdiv_(m, v.sqrt().div_(c2).add_(self.eps), value=-lr / c1)
 
 
 def keyframes(T: int, every: int) -> list[int]:
