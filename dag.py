@@ -235,6 +235,17 @@ def load_modules(extra: tuple[str, ...] | list[str] = ()) -> None:
 # Symbol-level: a stage is keyed on the code its function reaches (store/fingerprint.py).
 from store.fingerprint import dependencies, fingerprint  # noqa: E402,F401
 
+# The engine code that decides a stored array's bytes whatever the stage computed: the one
+# float cast and the array layout / codec. Their fingerprints enter every key with
+# ENGINE_VERSION, so an edit there recomputes everything; bump ENGINE_VERSION for any other
+# engine change that changes bytes (tests/test_keys.py checks both reach every key).
+ENGINE_CODE = (("store.artifact", "_cast"), ("store.artifact", "create_array"))
+
+
+def engine_fingerprint(path=None) -> str:
+    """ENGINE_VERSION and the fingerprints of ENGINE_CODE (path: see fingerprint)."""
+    return tokenize([ENGINE_VERSION] + [fingerprint(m, e, path=path) for m, e in ENGINE_CODE])
+
 
 # ---------------------------------------------------------------------------------------------
 # configuration
@@ -541,6 +552,7 @@ def plan(cfg: Config, *, until: str | None = None, store: str | os.PathLike | No
     st = Store(store if store is not None else cfg.store)
     fh = FileHashCache(st.root / "filehash.json" if keys else None)
     nodes: dict[str, Node] = {}
+    engine = engine_fingerprint() if keys else ""
     for name in order:
         si, c = cfg.stages[name]
         if name in cfg.deferred:
@@ -551,13 +563,14 @@ def plan(cfg: Config, *, until: str | None = None, store: str | os.PathLike | No
                               f"available: {describe_impls(REGISTRY[name])}")
         node = Node(name, si, c, graph[name])
         if keys:
-            node.key = _node_key(node, nodes, cfg, fh)
+            node.key = _node_key(node, nodes, cfg, fh, engine)
         nodes[name] = node
     fh.save()
     return Plan(cfg, nodes, targets, st)
 
 
-def _node_key(node: Node, done: dict[str, Node], cfg: Config, fh: FileHashCache) -> str:
+def _node_key(node: Node, done: dict[str, Node], cfg: Config, fh: FileHashCache,
+              engine: str) -> str:
     si, c = node.impl, node.cfg
     params = c.model_dump(mode="python")
     for k in si.nokey:
@@ -572,7 +585,7 @@ def _node_key(node: Node, done: dict[str, Node], cfg: Config, fh: FileHashCache)
         params[pname] = {"sha256": node.external_hashes[pname]}
     try:
         return tokenize({
-            "engine": ENGINE_VERSION, "stage": node.name, "impl": si.impl,
+            "engine": engine, "stage": node.name, "impl": si.impl,
             "code": fingerprint(si.module, si.fn.__name__), "version": si.version, "params": params,
             "inputs": {role: done[up].key for role, up in node.inputs.items()},
             "chunk": cfg.chunk if (si.per_frame or si.streaming) else None,

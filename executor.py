@@ -230,6 +230,10 @@ class _Run:
                 return {**base, "status": "cached", "seconds": 0.0}
             if forced:
                 art.reset()
+            elif art.damaged():   # marked done, but arrays or files are gone: from scratch
+                self.log(f"{node.name}: artifact {node.key} is marked done but has lost its "
+                         "data; recomputing it")
+                art.reset()
             t_start = time.perf_counter()
             input_keys = {role: (up, p.nodes[up].key) for role, up in node.inputs.items()}
             views = _open_inputs(p.store, input_keys)
@@ -483,16 +487,41 @@ def run(p: Plan, *, force: str | None = None, workers: int | None = None,
                 "force": force, "workers": r.workers, "scheduler": scheduler or "threads",
                 "order": list(p.nodes), "stages": {}}
     ran, cached = [], []
+    # Registered before any stage runs: the manifest names every key this run will make or
+    # read, and the run's lock says it is live, so gc keeps all of it (also what it finished
+    # before a crash: the manifest is rewritten after each stage).
+    manifest.update(status="running", planned={n: node.key for n, node in p.nodes.items()})
+    live = ArtifactLock(p.store.run_lock_path(r.run_id), r.run_id)
+    try:
+        live.acquire()
+        with p.store.gc_lock(exclusive=False, on_wait=r.log):
+            path = p.store.write_manifest(r.run_id, manifest)
+    except BaseException:
+        live.release()
+        r.close()
+        raise
     try:
         for name, rec in _schedule(p, r, forced):
             manifest["stages"][name] = rec
             (ran if rec["status"] != "cached" else cached).append(name)
             r.export(p.nodes[name])
+            p.store.write_manifest(r.run_id, manifest)
+        manifest["status"] = "finished"
+    except KeyboardInterrupt:
+        manifest["status"] = "interrupted"
+        raise
+    except BaseException:
+        manifest["status"] = "failed"
+        raise
     finally:
         manifest["finished"] = time.time()
         manifest["seconds"] = manifest["finished"] - manifest["started"]
-        path = p.store.write_manifest(r.run_id, manifest)
-        r.close()
+        try:
+            path = p.store.write_manifest(r.run_id, manifest)
+        finally:
+            live.release()
+            p.store.run_lock_path(r.run_id).unlink(missing_ok=True)
+            r.close()
     return RunResult(manifest, ran, cached, path)
 
 

@@ -175,25 +175,79 @@ def graph(config, overrides, dot):
 
 
 @main.command()
+@click.argument("configs", nargs=-1, type=click.Path(exists=True, dir_okay=False))
 @STORE_OPT
 @click.option("--config", "config", type=click.Path(dir_okay=False), default=None,
-              help="Take the store folder from this config.")
+              help="Take the store folder from this config (without keeping its results).")
 @click.option("--keep-runs", type=click.IntRange(0), default=None,
-              help="Keep only the newest N run manifests (default: keep all).")
-@click.option("--dry-run", "-n", is_flag=True, help="Only say what would be removed.")
+              help="Keep only the newest N manifests of ended runs (default: keep all). "
+                   "Live runs and what CONFIGS need are kept whatever N is.")
+@click.option("--dry-run", "-n", is_flag=True, help="Only list what would be removed.")
+@click.option("--yes", "-y", is_flag=True, help="Remove without asking (for scripts).")
 @_user_errors
-def gc(store, config, keep_runs, dry_run):
-    """Remove artifacts that no run manifest refers to, and leftovers of killed runs."""
+def gc(configs, store, config, keep_runs, dry_run, yes):
+    """Remove artifacts that no kept run manifest refers to, and leftovers of killed runs.
+
+    Everything a named config (or sweep file) needs is kept, as is everything a live run made
+    or will read. gc lists what would go and asks before removing anything (--yes: don't
+    ask; --dry-run: only list). It never follows links and refuses a folder that is not a
+    store. Example: `flow gc configs/demo.yaml configs/clips/cotracker_backpack.yaml
+    --keep-runs 5 --dry-run`.
+    """
     import store as st
 
-    root = store or (dag.load_config(config).store if config else dag.GLOBAL_DEFAULTS["store"])
-    rep = st.collect(st.Store(root), keep_runs=keep_runs, dry_run=dry_run)
-    verb = "would remove" if dry_run else "removed"
-    for r in rep.removed:
-        click.echo(f"{verb} {r}")
-    click.echo(f"{verb} {len(rep.removed)} artifact(s), {_fmt_size(rep.bytes_freed)}, "
-               f"{rep.partial_files} partial file(s), {rep.manifests_removed} manifest(s); "
-               f"kept {rep.kept}", err=True)
+    src = config or (configs[0] if configs else None)
+    root = store or (dag.load_config(src).store if src else dag.GLOBAL_DEFAULTS["store"])
+    keep = _config_keys(list(configs), root)
+    log = lambda m: click.echo(f"gc: {m}", err=True)  # noqa: E731
+    try:
+        plan = st.collect(st.Store(root), keep_runs=keep_runs, dry_run=True, keep_keys=keep,
+                          on_wait=log)
+    except st.NotAStore as e:
+        raise dag.FlowError(str(e)) from None
+    if not plan.removed and not (plan.partial_files or plan.tmp_dirs or plan.manifests_removed):
+        click.echo(f"gc: nothing to remove in {root}; kept {plan.kept} artifact(s)"
+                   + (f" ({plan.live_runs} live run(s))" if plan.live_runs else ""), err=True)
+        return
+    for name, size in plan.removed[:30]:
+        click.echo(f"{'would remove' if dry_run or not yes else 'removing'} {name} "
+                   f"({_fmt_size(size)})")
+    if len(plan.removed) > 30:
+        click.echo(f"... and {len(plan.removed) - 30} more")
+    summary = (f"{len(plan.removed)} artifact(s), {_fmt_size(plan.bytes_freed)}, "
+               f"{plan.partial_files} partial file(s), {plan.tmp_dirs} tmp leftover(s), "
+               f"{plan.manifests_removed} manifest(s); keeping {plan.kept} artifact(s)"
+               + (f", {plan.kept_live} of them for {plan.live_runs} live run(s)"
+                  if plan.live_runs else ""))
+    if dry_run:
+        click.echo(f"gc: would remove {summary}", err=True)
+        return
+    if not yes:
+        if not sys.stdin.isatty():
+            raise dag.FlowError(f"gc would remove {summary}; nothing removed: rerun with --yes "
+                                "to remove it (--dry-run lists it)")
+        if not click.confirm(f"Remove {summary}?", default=False, err=True):
+            click.echo("gc: nothing removed", err=True)
+            return
+    try:
+        rep = st.collect(st.Store(root), keep_runs=keep_runs, keep_keys=keep, on_wait=log)
+    except st.NotAStore as e:
+        raise dag.FlowError(str(e)) from None
+    click.echo(f"gc: removed {len(rep.removed)} artifact(s), {_fmt_size(rep.bytes_freed)}, "
+               f"{rep.partial_files} partial file(s), {rep.tmp_dirs} tmp leftover(s), "
+               f"{rep.manifests_removed} manifest(s); kept {rep.kept}", err=True)
+
+
+def _config_keys(paths: list[str], root: str) -> set[tuple[str, str]]:
+    """(stage, key) of every stage the configs (or every point of the sweep files) run."""
+    out = set()
+    for path in paths:
+        sweep, points = executor.config_points(Path(path))
+        cfgs = [dag.load_config(values=v) for _, v in points] if sweep else [dag.load_config(path)]
+        for cfg in cfgs:
+            p = dag.plan(cfg, store=root)
+            out |= {(name, node.key) for name, node in p.nodes.items()}
+    return out
 
 
 @main.command()

@@ -7,11 +7,21 @@ Layout under the store root::
     artifacts/<stage>/<key>/chunks/i.json  completion marker of frame chunk i (hashes, seconds)
     artifacts/<stage>/<key>/done.json    written last: the artifact is complete
     locks/<stage>-<key>.lock             per-artifact lock (store.lock)
-    runs/<time>-<run>.json               run manifests (config, keys, timings)
+    locks/run-<run>.lock                 held by a live run for as long as it runs
+    locks/gc.lock                        held by gc (exclusive) and by a run registering (shared)
+    runs/<time>-<run>.json               run manifests (config, keys, timings), written when a
+                                         run starts (every key it will make or read) and again
+                                         after each stage
+    tmp/                                 whole-clip stages' files being made; gc-* folders
+                                         being deleted
+    store.json                           marks the folder as a store (gc refuses others)
     filehash.json                        content hashes of external files by path/size/mtime
 
 Markers and done.json are written to a temp file and renamed, and only after the data they
-vouch for is on disk, so an artifact that looks complete is complete.
+vouch for is on disk, so an artifact that looks complete is complete. An artifact is deleted
+by renaming its folder into tmp/ first (one atomic step) and removing it there, so a delete
+that is killed midway leaves the artifact either whole or absent; one whose done.json outlived
+its arrays (a store damaged by hand, or by an older gc) reads as not done.
 """
 
 from __future__ import annotations
@@ -85,6 +95,23 @@ class ArraySpec:
     chunk_t: int | None = None  # frames per chunk along axis 0 (T outputs), else one chunk
 
 
+def create_array(g, s: ArraySpec):
+    """The zarr array of one output in group g: its chunking (chunk_t frames along T) and
+    codec. With `_cast` this decides the bytes a store holds, so both enter every stage's key
+    (dag.engine_fingerprint)."""
+    import zarr.codecs
+
+    if s.chunk_t is not None and len(s.shape) > 0:
+        chunks = (max(1, min(s.chunk_t, s.shape[0])),) + tuple(max(1, n) for n in s.shape[1:])
+    else:
+        chunks = tuple(max(1, n) for n in s.shape)
+    a = g.create_array(s.name, shape=s.shape, dtype=s.dtype, chunks=chunks,
+                       compressors=zarr.codecs.ZstdCodec(level=1), fill_value=0,
+                       overwrite=True)
+    a.attrs.update({"dims": list(s.dims), "units": s.units})
+    return a
+
+
 def _dir_size(p: Path) -> int:
     total = 0
     for root, _dirs, files in os.walk(p):
@@ -111,7 +138,23 @@ class Artifact:
         return self.dir / "done.json"
 
     def is_done(self) -> bool:
-        return self.done_path.exists()
+        """done.json is there and so is every array and file it lists."""
+        return self.done_path.exists() and self._intact()
+
+    def damaged(self) -> bool:
+        """done.json is there but an array or file it lists is gone (not done, and not a
+        partial write to resume: it is recomputed from scratch)."""
+        return self.done_path.exists() and not self._intact()
+
+    def _intact(self) -> bool:
+        try:
+            info = self.done_info()
+        except (OSError, ValueError):
+            return False
+        data = self.dir / "data"
+        return ((data / "zarr.json").is_file()
+                and all((data / name / "zarr.json").is_file() for name in info.get("outputs", []))
+                and all((self.dir / "files" / f).is_file() for f in info.get("files", [])))
 
     def done_info(self) -> dict:
         return json.loads(self.done_path.read_text())
@@ -142,8 +185,9 @@ class Artifact:
 
     # -- writing ------------------------------------------------------------------------------
     def reset(self) -> None:
-        if self.dir.exists():
-            shutil.rmtree(self.dir)
+        """Delete the artifact's folder: renamed into the store's tmp/ (one step: from then
+        on the artifact is absent), then removed there (gc removes what a kill left)."""
+        self.store.delete_dir(self.dir)
 
     def prepare(self, specs: list[ArraySpec], attrs: dict, n_chunks: int) -> bool:
         """Create the group and its arrays, or keep them for a resume if they match.
@@ -159,26 +203,14 @@ class Artifact:
         if old == plan and (self.dir / "data" / "zarr.json").exists():
             return True
         self.reset()
+        self.store.mark()
         self.dir.mkdir(parents=True)
         g = zarr.open_group(self.dir / "data", mode="w", zarr_format=3)
         g.attrs.update(attrs)
         for s in specs:
-            self._create_array(g, s)
+            create_array(g, s)
         _atomic_json(self.dir / "plan.json", plan)
         return False
-
-    def _create_array(self, g, s: ArraySpec):
-        import zarr.codecs
-
-        if s.chunk_t is not None and len(s.shape) > 0:
-            chunks = (max(1, min(s.chunk_t, s.shape[0])),) + tuple(max(1, n) for n in s.shape[1:])
-        else:
-            chunks = tuple(max(1, n) for n in s.shape)
-        a = g.create_array(s.name, shape=s.shape, dtype=s.dtype, chunks=chunks,
-                           compressors=zarr.codecs.ZstdCodec(level=1), fill_value=0,
-                           overwrite=True)
-        a.attrs.update({"dims": list(s.dims), "units": s.units})
-        return a
 
     def group(self, mode: str = "r"):
         import zarr
@@ -252,11 +284,45 @@ class Artifact:
         return info
 
 
+MARKER = "store.json"
+
+
 class Store:
     """Root folder of the artifact store."""
 
     def __init__(self, root: str | os.PathLike):
         self.root = Path(root).resolve()
+
+    def mark(self) -> None:
+        """Write store.json once: what tells gc that this folder is a store."""
+        m = self.root / MARKER
+        if not m.exists():
+            _atomic_json(m, {"wristflow_store": SCHEMA})
+
+    def is_store(self) -> bool:
+        """store.json is there, or (a store from before the marker) an artifacts/ folder that
+        is not a link."""
+        a = self.root / "artifacts"
+        return (self.root / MARKER).is_file() or (a.is_dir() and not a.is_symlink())
+
+    def delete_dir(self, d: Path) -> None:
+        """Remove folder d of this store without ever following a link out of it: renamed
+        into tmp/gc-* first (atomic), then removed. A link is unlinked, not followed."""
+        if d.is_symlink():
+            d.unlink()
+            return
+        if not d.exists():
+            return
+        tmp = self.root / "tmp"
+        tmp.mkdir(parents=True, exist_ok=True)
+        aside = tmp / f"gc-{d.parent.name}-{d.name}-{os.getpid()}-{time.monotonic_ns()}"
+        try:
+            os.replace(d, aside)
+        except OSError:          # another file system (a stage folder linked elsewhere)
+            (d / "done.json").unlink(missing_ok=True)   # first: no longer looks done
+            shutil.rmtree(d, ignore_errors=True)
+            return
+        shutil.rmtree(aside, ignore_errors=True)
 
     def artifact(self, stage: str, key: str) -> Artifact:
         return Artifact(self, stage, key)
@@ -269,8 +335,26 @@ class Store:
         d = self.root / "artifacts"
         if not d.exists():
             return []
-        return [Artifact(self, s.name, k.name) for s in sorted(d.iterdir()) if s.is_dir()
-                for k in sorted(s.iterdir()) if k.is_dir()]
+        return [Artifact(self, s.name, k.name)
+                for s in sorted(d.iterdir()) if s.is_dir() and not s.is_symlink()
+                for k in sorted(s.iterdir()) if k.is_dir() and not k.is_symlink()]
+
+    # -- live runs and gc ---------------------------------------------------------------------
+    def run_lock_path(self, run_id: str) -> Path:
+        return self.root / "locks" / f"run-{run_id}.lock"
+
+    def run_is_live(self, run_id: str) -> bool:
+        """Some process holds the run's lock: it is running now."""
+        from .lock import is_locked
+
+        return is_locked(self.run_lock_path(run_id))
+
+    def gc_lock(self, *, exclusive: bool, timeout: float | None = None, on_wait=None):
+        """gc holds it exclusively; a run holds it shared while it writes its first manifest."""
+        from .lock import StoreLock
+
+        return StoreLock(self.root / "locks" / "gc.lock", exclusive=exclusive, timeout=timeout,
+                         on_wait=on_wait, what="flow gc" if not exclusive else "runs registering")
 
     # -- run manifests ------------------------------------------------------------------------
     def write_manifest(self, run_id: str, manifest: dict) -> Path:

@@ -100,3 +100,46 @@ def is_locked(path: Path) -> bool:
         return True
     finally:
         os.close(fd)
+
+
+class StoreLock:
+    """A whole-store flock at `path`: exclusive for gc, shared for a run while it registers
+    (writes its manifest), so that gc never decides what to keep from manifests that are
+    about to change. `timeout` seconds (None: forever) before LockTimeout; `on_wait` is
+    called once if the lock is not free at once."""
+
+    def __init__(self, path: Path, *, exclusive: bool, timeout: float | None = None,
+                 on_wait=None, what: str = "the store"):
+        self.path, self.exclusive, self.timeout = path, exclusive, timeout
+        self.on_wait, self.what = on_wait, what
+        self._fd: int | None = None
+
+    def __enter__(self) -> "StoreLock":
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        mode = (fcntl.LOCK_EX if self.exclusive else fcntl.LOCK_SH) | fcntl.LOCK_NB
+        deadline = None if self.timeout is None else time.monotonic() + self.timeout
+        told = False
+        while True:
+            try:
+                fcntl.flock(fd, mode)
+                break
+            except BlockingIOError:
+                if not told and self.on_wait is not None:
+                    self.on_wait(f"waiting for {self.what}")
+                    told = True
+                if deadline is not None and time.monotonic() > deadline:
+                    os.close(fd)
+                    raise LockTimeout(f"{self.what} stayed busy for {self.timeout:.0f} s; "
+                                      "try again when it is done") from None
+                time.sleep(0.05)
+        self._fd = fd
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._fd is not None:
+            try:
+                fcntl.flock(self._fd, fcntl.LOCK_UN)
+            finally:
+                os.close(self._fd)
+                self._fd = None

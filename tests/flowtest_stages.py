@@ -37,11 +37,14 @@ def t_src(*, cfg, t):
 
 class MapCfg(StageConfig):
     gain: float = 2.0
+    sleep: float = 0.0  # seconds per chunk (a run that reads t_src for a while)
 
 
 @stage("t_map", impl="mul", config=MapCfg, kind="per_frame", auto=False,
        inputs={"src": "t_src"}, outputs={"img": "f32[T,H,W] a.u."})
 def t_map(src, *, cfg, t):
+    if cfg.sleep:
+        time.sleep(cfg.sleep)
     return {"img": np.asarray(src["img"][t]) * cfg.gain}
 
 

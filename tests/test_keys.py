@@ -521,3 +521,25 @@ def test_unknown_entry_or_unparseable_module(tmp_path):
     assert _fp(tmp_path, "pkg.broken", "f") != f0
     # an entry that is not a top-level name (a lambda, a factory): all of its module
     assert ("pkg.impl", "*") in _deps(tmp_path, "pkg.impl", "<lambda>")
+
+
+def test_engine_code_that_decides_stored_bytes_enters_every_key(tmp_path, monkeypatch):
+    """Issue 15 item 9: the float cast and the array layout/codec (dag.ENGINE_CODE) and
+    ENGINE_VERSION are in every stage's key; other engine code (gc, locks) is not."""
+    proj = _copy_project(tmp_path / "proj")
+    before = dag.engine_fingerprint(path=[proj])
+    _insert_statement(proj / "store/artifact.py", "_cast", "_unused = 0")
+    assert dag.engine_fingerprint(path=[proj]) != before
+    shutil.copy2(ROOT / "store/artifact.py", proj / "store/artifact.py")
+    _insert_statement(proj / "store/artifact.py", "create_array", "_unused = 0")
+    assert dag.engine_fingerprint(path=[proj]) != before
+    shutil.copy2(ROOT / "store/artifact.py", proj / "store/artifact.py")
+    assert dag.engine_fingerprint(path=[proj]) == before
+    _insert_statement(proj / "store/gc.py", "collect", "_unused = 0")   # not a byte of data
+    assert dag.engine_fingerprint(path=[proj]) == before
+    # and the fingerprint with the version reaches every stage's key
+    cfg = dag.load_config(None, ["scene.frames=4"])
+    keys = {n: node.key for n, node in dag.plan(cfg, store=tmp_path / "s").nodes.items()}
+    monkeypatch.setattr(dag, "ENGINE_VERSION", dag.ENGINE_VERSION + 1)
+    bumped = {n: node.key for n, node in dag.plan(cfg, store=tmp_path / "s").nodes.items()}
+    assert keys.keys() == bumped.keys() and all(keys[n] != bumped[n] for n in keys)
