@@ -2,7 +2,9 @@
 gui and train live in their own modules of this package).
 
 Logs and progress go to stderr, results to stdout. A user error exits 2 with one line.
-Every option can also come from the environment with the FLOW_ prefix (FLOW_STORE, ...).
+Every option can also come from the environment: the shared ones as FLOW_SET, FLOW_STORE,
+FLOW_WORKERS, FLOW_QUIET, FLOW_UNTIL, FLOW_FORCE, FLOW_SCHEDULER; the others under click's
+automatic names, FLOW_<COMMAND>_<OPTION> (FLOW_GC_YES). `--help` shows each one.
 """
 
 from __future__ import annotations
@@ -18,9 +20,13 @@ import executor
 
 CONFIG_ARG = click.argument("config", required=False, type=click.Path(dir_okay=False))
 SET_OPT = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
-                       help="Override a config key, e.g. --set scene.frames=16 (repeatable).")
+                       envvar="FLOW_SET",
+                       help="Override a config key, e.g. --set scene.frames=16 (repeatable; "
+                            "in $FLOW_SET separated by spaces).")
 STORE_OPT = click.option("--store", envvar="FLOW_STORE", type=click.Path(file_okay=False),
                          help="Artifact store folder (default: the config's `store`, .flow).")
+QUIET_OPT = click.option("--quiet", "-q", is_flag=True, envvar="FLOW_QUIET",
+                         help="No progress bars or logs.")
 
 
 def _user_errors(fn):
@@ -48,9 +54,21 @@ def _table(rows: list[list[str]], header: list[str]) -> str:
     return "\n".join([line(header), line(["-" * w for w in widths])] + [line(r) for r in rows])
 
 
+class _EnvCommand(click.Command):
+    """A verb whose --help shows each option's environment variable."""
+
+    def __init__(self, *a, **k):
+        super().__init__(*a, **k)
+        for p in self.params:
+            if isinstance(p, click.Option) and p.name != "help":
+                p.show_envvar = True
+
+
 class _LazyGroup(click.Group):
     """The verbs that live in their own modules (show, report, gui, train) are imported when a
     command line names them (or `--help` lists them), so `flow run` does not pay for them."""
+
+    command_class = _EnvCommand
 
     LAZY = {"show": "cli.show", "report": "cli.report", "gui": "cli.gui", "train": "cli.train"}
 
@@ -86,14 +104,17 @@ def main():
 
 @main.command()
 @CONFIG_ARG
-@click.option("--until", metavar="STAGE", help="Run STAGE and what it needs, nothing downstream.")
-@click.option("--force", metavar="STAGE", help="Recompute STAGE and everything downstream.")
+@click.option("--until", metavar="STAGE", envvar="FLOW_UNTIL",
+              help="Run STAGE and what it needs, nothing downstream.")
+@click.option("--force", metavar="STAGE", envvar="FLOW_FORCE",
+              help="Recompute STAGE and everything downstream.")
 @SET_OPT
 @STORE_OPT
 @click.option("--workers", type=click.IntRange(1, 256), default=None, envvar="FLOW_WORKERS",
-              help="Threads for per-frame stages (default: $FLOW_WORKERS, else the CPU count).")
-@click.option("--scheduler", metavar="ADDR", help="dask.distributed scheduler, e.g. tcp://host:8786.")
-@click.option("--quiet", "-q", is_flag=True, help="No progress bars or logs.")
+              help="Threads for per-frame stages (default: the CPU count).")
+@click.option("--scheduler", metavar="ADDR", envvar="FLOW_SCHEDULER",
+              help="dask.distributed scheduler, e.g. tcp://host:8786.")
+@QUIET_OPT
 @_user_errors
 def run(config, until, force, overrides, store, workers, scheduler, quiet):
     """Run the pipeline of CONFIG (default: the built-in demo)."""
@@ -137,7 +158,8 @@ def _status_rows(p: dag.Plan) -> list[list[str]]:
 
 @main.command()
 @CONFIG_ARG
-@click.option("--until", metavar="STAGE", help="Only STAGE and what it needs.")
+@click.option("--until", metavar="STAGE", envvar="FLOW_UNTIL",
+              help="Only STAGE and what it needs.")
 @SET_OPT
 @STORE_OPT
 @_user_errors
@@ -255,7 +277,7 @@ def _config_keys(paths: list[str], root: str) -> set[tuple[str, str]]:
 @STORE_OPT
 @click.option("--parallel", type=click.IntRange(1, 64), default=2,
               help="Points run at once (dask threads).")
-@click.option("--quiet", "-q", is_flag=True, help="No progress bars or logs.")
+@QUIET_OPT
 @_user_errors
 def sweep(sweep_file, store, parallel, quiet):
     """Run a grid of configs (SWEEP.yaml) over one store; shared stages run once."""

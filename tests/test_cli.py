@@ -132,3 +132,24 @@ def test_sweep_prints_a_summary_table(cfg_file, tmp_path):
     bad.write_text("grid: {t_map.gain: 3}\n")
     r = CliRunner().invoke(cli.main, ["sweep", str(bad)])
     assert r.exit_code == 2 and "non-empty lists" in r.output
+
+
+def test_options_come_from_the_environment_under_the_readme_names(cfg_file, tmp_path):
+    """FLOW_SET, FLOW_UNTIL, FLOW_QUIET, FLOW_STORE work as the README says, and --help
+    names them (issue 15 item 12)."""
+    import dag
+
+    env = {"FLOW_SET": "t_src.frames=12 t_map.gain=4", "FLOW_UNTIL": "t_map", "FLOW_QUIET": "1",
+           "FLOW_STORE": str(tmp_path / "envstore")}
+    r = CliRunner().invoke(cli.main, ["run", str(cfg_file)], env=env, catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    assert r.output == ""                                  # quiet
+    cfg = dag.load_config(cfg_file, ["t_src.frames=12", "t_map.gain=4"])
+    p = dag.plan(cfg, until="t_map", store=tmp_path / "envstore")
+    art = p.store.artifact("t_map", p.nodes["t_map"].key)
+    assert art.is_done() and art.group()["img"].shape[0] == 12
+    assert not (tmp_path / "envstore" / "artifacts" / "t_sum").exists()   # FLOW_UNTIL
+    assert not (tmp_path / "flowstore").exists()                          # FLOW_STORE
+    helptext = CliRunner().invoke(cli.main, ["run", "--help"]).output
+    for name in ("FLOW_SET", "FLOW_UNTIL", "FLOW_QUIET", "FLOW_STORE", "FLOW_WORKERS"):
+        assert name in helptext
