@@ -319,6 +319,8 @@ class Config:
     stages: dict[str, tuple[StageImpl, Any]] = field(default_factory=dict)  # name -> (impl, cfg)
     deferred: dict[str, ConfigError] = field(default_factory=dict)  # absent sections that need keys
 
+    run_name: str = "run"  # where default exports go: out/{name}/ (see load_config)
+
     @property
     def store(self) -> str:
         return self.values.get("store", GLOBAL_DEFAULTS["store"])
@@ -409,7 +411,7 @@ def load_config(path: str | os.PathLike | None = None, overrides=(), *,
     if values is None:
         p = Path(path) if path is not None else default_config_path()
         values = read_yaml(p, "config")
-        source = str(p)
+        source = path = str(p)
     else:
         values = json.loads(json.dumps(values))
         source = "<dict>"
@@ -433,7 +435,7 @@ def load_config(path: str | os.PathLike | None = None, overrides=(), *,
     for k in values:
         if k not in GLOBAL_KEYS and k not in REGISTRY:
             raise ConfigError(f"config error: {k}: unknown key; valid keys: {', '.join(valid)}")
-    cfg = Config(values=values, source=source)
+    cfg = Config(values=values, source=source, run_name=run_name(values, path, pairs))
     for name, sd in sorted(REGISTRY.items(), key=lambda kv: kv[1].order):
         section = values.get(name) or {}
         if not isinstance(section, dict):
@@ -454,6 +456,21 @@ def load_config(path: str | os.PathLike | None = None, overrides=(), *,
             cfg.stages[name] = (si, None)
             cfg.deferred[name] = err
     return cfg
+
+
+def run_name(values: dict, path, overrides=()) -> str:
+    """The name `{name}` stands for in export paths (out/{name}/video.mp4 ...): the config's
+    `name`, else its file's stem (the demo: "demo"), and for a run with --set overrides a
+    subfolder named after them, so that variants do not overwrite each other's outputs
+    (`flow run --set scene.frames=16`: out/demo/scene.frames=16/)."""
+    base = values.get("name") or (Path(path).stem if path is not None else GLOBAL_DEFAULTS["name"])
+    extra = ",".join(f"{k}={v}" for k, v in overrides if k != "name")
+    if not extra:
+        return str(base)
+    slug = re.sub(r"[^A-Za-z0-9._=,+-]+", "_", extra)
+    if len(slug) > 80:
+        slug = slug[:60] + "-" + tokenize(extra)[:12]
+    return f"{base}/{slug}"
 
 
 def describe_impls(sd: StageDef) -> str:

@@ -164,6 +164,14 @@ def _run_chunk(payload: dict) -> int:
     return t1 - t0
 
 
+def _frames_of(art) -> int | None:
+    """Frames an artifact covers: the length of its first output along T (None: no T)."""
+    for _name, _dtype, shape, dims, _units, _ct in (art.plan_info() or {}).get("arrays", []):
+        if dims[:1] == ["T"]:
+            return int(shape[0])
+    return None
+
+
 @dataclass
 class RunResult:
     manifest: dict
@@ -181,17 +189,32 @@ class _Run:
         self.quiet, self.lock_timeout, self.nested = quiet, lock_timeout, nested
         self.run_id = uuid.uuid4().hex[:8]
         self.client = None
+        # Progress bars only on a terminal; elsewhere (a log file, a pipe, CI) one
+        # timestamped line when a stage starts and one when it ends.
+        self.bars = not quiet and sys.stderr.isatty()
+        self.width = max([len(n) for n in p.nodes] + [10])
+        self.verbose = False
 
     # -- output -------------------------------------------------------------------------------
     def bar(self, name: str, total: int, unit: str = "frame"):
         from tqdm import tqdm
 
-        return tqdm(total=total, desc=f"{name:>10}", unit=unit, file=sys.stderr,
-                    disable=self.quiet, leave=True, dynamic_ncols=True, mininterval=0.2)
+        return tqdm(total=total, desc=f"{name:>{self.width}}", unit=unit, file=sys.stderr,
+                    disable=not self.bars, leave=True, dynamic_ncols=True, mininterval=0.2)
 
     def log(self, msg: str) -> None:
         if not self.quiet:
-            print(msg, file=sys.stderr)
+            print(msg if self.bars else f"{time.strftime('%H:%M:%S')} {msg}", file=sys.stderr)
+
+    def line(self, name: str, what: str) -> None:
+        """`HH:MM:SS stage  what`, stage names aligned (no terminal: every stage's start and
+        end; on a terminal the bars say it)."""
+        if not self.quiet and not self.bars:
+            self.log(f"{name:<{self.width}}  {what}")
+
+    def debug(self, msg: str) -> None:
+        if self.verbose:
+            self.log(f"debug: {msg}")
 
     def _helpers(self, node: Node, attrs: dict) -> dict:
         """`log` and `progress` for a whole-clip or streaming stage that takes them; the log's
@@ -203,7 +226,7 @@ class _Run:
             attrs["log"] = log.lines  # the same list: filled while the stage runs
             out["log"] = log
         if "progress" in wants:
-            out["progress"] = StageProgress(node.name, self.quiet)
+            out["progress"] = StageProgress(node.name, not self.bars)
         return out
 
     def close(self) -> None:
@@ -218,7 +241,9 @@ class _Run:
                 "inputs": {r: p.nodes[u].key for r, u in node.inputs.items()},
                 "external": node.external_hashes}
         if art.is_done() and not forced:
+            self.debug(f"{node.name}: cached {node.key} ({art.dir})")
             return {**base, "status": "cached", "seconds": 0.0}
+        self.debug(f"{node.name}: key {node.key} impl {node.impl.impl} inputs {base['inputs']}")
         lock = ArtifactLock(art.lock_path(), self.run_id, timeout=self.lock_timeout,
                             on_wait=self.log)
         try:
@@ -235,6 +260,7 @@ class _Run:
                          "data; recomputing it")
                 art.reset()
             t_start = time.perf_counter()
+            self.line(node.name, "started")
             input_keys = {role: (up, p.nodes[up].key) for role, up in node.inputs.items()}
             views = _open_inputs(p.store, input_keys)
             si = node.impl
@@ -251,11 +277,14 @@ class _Run:
             except FlowError:
                 raise
             except (ValueError, OSError) as e:  # bad input data: one line, not a traceback
-                if os.environ.get("FLOW_DEBUG"):
+                if os.environ.get("FLOW_DEBUG") or self.verbose:
                     traceback.print_exc()
                 raise FlowError(f"stage {node.name} ({si.impl}): {e}") from e
             seconds = time.perf_counter() - t_start
             art.finalize(attrs, seconds)
+            frames = _frames_of(art)
+            rate = f" ({frames / seconds:.1f} frames/s)" if frames and seconds > 0 else ""
+            self.line(node.name, f"{status} in {seconds:.2f} s{rate}")
         return {**base, "status": "forced" if forced else status, "seconds": seconds,
                 "chunks_run": nrun}
 
@@ -406,7 +435,7 @@ class _Run:
         for fname, dest in exports.items():
             if not dest:
                 continue
-            d = Path(dest)
+            d = export_path(dest, self.p)
             if d.exists() and fh.hash_path(d) == hashes.get(fname):
                 continue
             d.parent.mkdir(parents=True, exist_ok=True)
@@ -414,6 +443,50 @@ class _Run:
             shutil.copyfile(art.dir / "files" / fname, tmp)
             os.replace(tmp, d)
             self.log(f"{node.name}: wrote {d}")
+
+
+def export_path(dest: str, p: Plan) -> Path:
+    """An export destination with `{name}` replaced by the run's name (dag.run_name)."""
+    return Path(str(dest).replace("{name}", p.config.run_name))
+
+
+def exported(p: Plan) -> list[Path]:
+    """Every file this plan's stages export, where it goes (whether copied now or earlier)."""
+    out = []
+    for node in p.nodes.values():
+        for dest in node.impl.exports(node.cfg).values():
+            if dest:
+                out.append(export_path(dest, p))
+    return out
+
+
+def export_stage_video(p: Plan, stage: str, quiet: bool = True) -> Path | None:
+    """`--until STAGE` of a stage whose output is video frames (preview, srgb, blend, ...)
+    in a plan without encode: its frames as out/{name}/<stage>.mp4 (H.264 at the source
+    fps, no audio), written again only when the artifact is newer. None when the stage has
+    no u8 frames output or is not done."""
+    node = p.nodes.get(stage)
+    if node is None or "encode" in p.nodes:
+        return None
+    art = p.store.artifact(stage, node.key)
+    if not art.is_done() or "frames" not in art.done_info().get("outputs", []):
+        return None
+    arr = art.group()["frames"]
+    if arr.dtype != "uint8" or arr.ndim != 4 or arr.shape[-1] != 3:
+        return None
+    dest = export_path(f"out/{{name}}/{stage}.mp4", p)
+    if dest.exists() and dest.stat().st_mtime >= art.done_path.stat().st_mtime:
+        return dest
+    from stages.io._video_out import encode_mp4
+
+    fps = 30.0
+    if "decode" in p.nodes:
+        fps = float(p.store.artifact("decode", p.nodes["decode"].key).group().attrs.get("fps",
+                                                                                        fps))
+    T, step = arr.shape[0], arr.chunks[0]
+    encode_mp4((f for t0 in range(0, T, step) for f in arr[t0:min(T, t0 + step)]), dest,
+               fps=fps)             # written aside and renamed into place
+    return dest
 
 
 def _schedule(p: Plan, r: _Run, forced: set):
@@ -470,7 +543,8 @@ def default_workers() -> int:
 
 def run(p: Plan, *, force: str | None = None, workers: int | None = None,
         scheduler: str | None = None, quiet: bool = False, lock_timeout: float | None = None,
-        argv: list[str] | None = None, nested: bool = False) -> RunResult:
+        argv: list[str] | None = None, nested: bool = False, verbose: bool = False
+        ) -> RunResult:
     """Execute a plan: every needed stage without a complete artifact runs, in graph order.
 
     force: recompute that stage and everything downstream of it. workers: threads for
@@ -482,6 +556,7 @@ def run(p: Plan, *, force: str | None = None, workers: int | None = None,
         raise ConfigError(f"--force {force}: not in this run's stages: {', '.join(p.nodes)}")
     forced = p.downstream(force) if force else set()
     r = _Run(p, workers or default_workers(), scheduler, quiet, lock_timeout, nested)
+    r.verbose = verbose and not quiet
     manifest = {"run": r.run_id, "started": time.time(), "config_source": p.config.source,
                 "config": p.config.resolved(), "argv": argv or [], "targets": p.targets,
                 "force": force, "workers": r.workers, "scheduler": scheduler or "threads",
@@ -540,12 +615,15 @@ def _substitute(obj, mapping: dict[str, str]):
     return obj
 
 
-def sweep_points(spec: dict, base_dir: Path) -> list[tuple[str, dict]]:
+def sweep_points(spec: dict, base_dir: Path, sweep_name: str | None = None
+                 ) -> list[tuple[str, dict]]:
     """Expand a sweep spec into (point name, config values) pairs: the product of `grid` lists.
 
     spec keys: base (config path relative to the sweep file; default the demo), set (fixed
     overrides), grid ({dotted key: [values]}), points ({point name: {dotted key: value}}, what
     `flow gui --point` saves for one point), until, store. Strings may use {point}, {index}.
+    sweep_name: each point's `name` becomes <sweep_name>/<point> (unless `set` names one), so
+    its default exports go to out/<sweep_name>/<point>/.
     """
     import itertools
 
@@ -572,6 +650,8 @@ def sweep_points(spec: dict, base_dir: Path) -> list[tuple[str, dict]]:
         for k, v in (sp.points.get(name) or {}).items():
             _apply_set(values, k, v)
         slug = re.sub(r"[^A-Za-z0-9._=-]+", "_", name.replace(",", "__").replace("=", "-"))
+        if sweep_name and "name" not in sp.set:     # exports: out/<sweep>/<point>/...
+            values["name"] = f"{sweep_name}/{slug}"
         points.append((name, _substitute(values, {"point": slug, "index": str(i)})))
     unknown = set(sp.points) - {n for n, _ in points}
     if unknown:
@@ -585,7 +665,7 @@ def config_points(path: Path) -> tuple[bool, list[tuple[str, dict]]]:
     `grid`) or one config (a single point named "config")."""
     spec = read_yaml(Path(path), "config")
     if isinstance(spec, dict) and "grid" in spec:
-        return True, sweep_points(spec, Path(path).resolve().parent)
+        return True, sweep_points(spec, Path(path).resolve().parent, Path(path).stem)
     return False, [("config", spec)]
 
 
@@ -602,7 +682,7 @@ def run_sweep(path: Path, *, store: str | None = None, parallel: int = 2,
     spec = read_yaml(Path(path), "sweep")
     if not isinstance(spec, dict):
         raise ConfigError(f"sweep error: {path}: the top level must be a mapping")
-    points = sweep_points(spec, Path(path).resolve().parent)
+    points = sweep_points(spec, Path(path).resolve().parent, Path(path).stem)
     configs = [(name, load_config(values=v)) for name, v in points]  # validate all up front
     until = spec.get("until")
     from tqdm import tqdm

@@ -95,7 +95,7 @@ def main():
 
     \b
     Examples:
-      flow run                          # the demo: writes out/demo.mp4
+      flow run                          # the demo: writes out/demo/video.mp4
       flow run my.yaml --until decode   # one stage and what it needs
       flow status my.yaml               # what is done, partial, missing
       flow show my.yaml scene.depth --frame 10 -o depth.png
@@ -115,21 +115,33 @@ def main():
 @click.option("--scheduler", metavar="ADDR", envvar="FLOW_SCHEDULER",
               help="dask.distributed scheduler, e.g. tcp://host:8786.")
 @QUIET_OPT
+@click.option("--verbose", "-v", is_flag=True, envvar="FLOW_VERBOSE",
+              help="Debug lines: each stage's key, inputs and folder; tracebacks of errors.")
 @_user_errors
-def run(config, until, force, overrides, store, workers, scheduler, quiet):
-    """Run the pipeline of CONFIG (default: the built-in demo)."""
+def run(config, until, force, overrides, store, workers, scheduler, quiet, verbose):
+    """Run the pipeline of CONFIG (default: the built-in demo).
+
+    On a terminal each stage shows a progress bar; otherwise (a log file, a pipe) each stage
+    that runs writes one timestamped line when it starts and one when it ends, with its time
+    and frames per second."""
     cfg = dag.load_config(config, list(overrides))
     p = dag.plan(cfg, until=until, store=store)
     res = executor.run(p, force=force, workers=workers, scheduler=scheduler, quiet=quiet,
-                  argv=sys.argv[1:])
+                       argv=sys.argv[1:], verbose=verbose)
     m = res.manifest
     hidden = _hidden_summary(p)
     if hidden and not quiet:
         click.echo(hidden, err=True)
+    outputs = [d for d in executor.exported(p) if d.exists()]
+    if until:
+        video = executor.export_stage_video(p, p.targets[0])
+        outputs += [video] if video is not None else []
     if not quiet:
         click.echo(f"ran {len(res.ran)} stage(s) ({', '.join(res.ran) or 'none'}), "
                    f"{len(res.cached)} cached, in {m['seconds']:.2f} s; manifest "
                    f"{res.manifest_path}", err=True)
+    for d in outputs:           # results on stdout, also when everything was cached
+        click.echo(f"output: {d}")
 
 
 def _hidden_summary(p: dag.Plan) -> str:

@@ -34,11 +34,7 @@ depth:
 
 metrics:
   truth: true           # the demo knows its poses (add `oracle: true` for PSNR/SSIM vs the oracle)
-  output: out/demo_metrics.json
 
 encode:
   input: blend          # the final, temporally smoothed frames (srgb: enhanced, preview: plain)
-  output: out/demo.mp4
-  contact_sheet: out/demo_contact.png
-  sides: [camera, preview]   # out/demo_side_by_side.mp4: input | preview | final
-  side_by_side: out/demo_side_by_side.mp4
+  sides: [camera, preview]   # out/demo/side_by_side.mp4: input | preview | final

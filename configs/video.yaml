@@ -40,11 +40,7 @@ depth:
   impl: proxy
 
 metrics:
-  output: out/handpose3d_cam1_metrics.json
 
 encode:
   input: blend
-  output: out/handpose3d_cam1.mp4
-  contact_sheet: out/handpose3d_cam1_contact.png
   sides: [camera, preview]
-  side_by_side: out/handpose3d_cam1_side_by_side.mp4

@@ -153,3 +153,35 @@ def test_options_come_from_the_environment_under_the_readme_names(cfg_file, tmp_
     helptext = CliRunner().invoke(cli.main, ["run", "--help"]).output
     for name in ("FLOW_SET", "FLOW_UNTIL", "FLOW_QUIET", "FLOW_STORE", "FLOW_WORKERS"):
         assert name in helptext
+
+
+def test_runs_name_their_outputs_and_say_where_they_are(tmp_path, monkeypatch):
+    """Issue 15 item 10: default exports go to out/<name>/ (a --set variant to its own
+    subfolder, a sweep point to out/<sweep>/<point>/), the run prints them on stdout also
+    when everything was cached, and --until preview exports the preview's video."""
+    import dag
+    import executor
+
+    demo = dag.load_config(None)
+    assert demo.run_name == "demo"
+    assert dag.load_config(None, ["scene.frames=16"]).run_name == "demo/scene.frames=16"
+    assert dag.run_name({"name": "demo"}, None, [("splat.path", "/a b/x.ply")]) == \
+        "demo/splat.path=_a_b_x.ply"
+    p = dag.plan(demo, store=tmp_path / "s")
+    dests = {str(d) for d in executor.exported(p)}
+    assert {"out/demo/video.mp4", "out/demo/contact.png", "out/demo/side_by_side.mp4",
+            "out/demo/metrics.json"} <= dests
+    _, points = executor.config_points(Path(cli.__file__).parents[1] / "configs/sweep.yaml")
+    names = [dag.load_config(values=v).run_name for _, v in points]
+    assert len(set(names)) == len(points) and all(n.startswith("sweep/") for n in names)
+
+    monkeypatch.chdir(tmp_path)
+    args = ["run", "--until", "preview", "--store", str(tmp_path / "s"), "-q",
+            "--set", "scene.frames=8", "--set", "scene.width=320", "--set", "scene.height=240"]
+    for _ in range(2):                                    # computed, then all cached
+        r = CliRunner().invoke(cli.main, args, catch_exceptions=False)
+        assert r.exit_code == 0, r.output
+        shown = [ln.split(": ", 1)[1] for ln in r.stdout.splitlines() if ln.startswith("output: ")]
+        assert len(shown) == 1 and shown[0].endswith("preview.mp4")
+        assert (tmp_path / shown[0]).stat().st_size > 0
+        assert shown[0].startswith("out/demo/scene.frames=8,scene.width=320")

@@ -11,8 +11,3 @@ decode:
 
 metrics:
   annotations: tests/data/annotations/cotracker_backpack.json
-  output: out/clips/cotracker_backpack_metrics.json
-
-encode:
-  output: out/clips/cotracker_backpack.mp4
-  contact_sheet: out/clips/cotracker_backpack_contact.png

@@ -15,8 +15,3 @@ landmarks:
 
 metrics:
   annotations: tests/data/annotations/cotracker_pillow.json
-  output: out/clips/cotracker_pillow_metrics.json
-
-encode:
-  output: out/clips/cotracker_pillow.mp4
-  contact_sheet: out/clips/cotracker_pillow_contact.png

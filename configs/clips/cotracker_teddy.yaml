@@ -15,8 +15,3 @@ landmarks:
 
 metrics:
   annotations: tests/data/annotations/cotracker_teddy.json
-  output: out/clips/cotracker_teddy_metrics.json
-
-encode:
-  output: out/clips/cotracker_teddy.mp4
-  contact_sheet: out/clips/cotracker_teddy_contact.png

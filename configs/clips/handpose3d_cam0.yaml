@@ -16,8 +16,3 @@ camera:
 
 metrics:
   annotations: tests/data/annotations/handpose3d_cam0_test.json
-  output: out/clips/handpose3d_cam0_metrics.json
-
-encode:
-  output: out/clips/handpose3d_cam0.mp4
-  contact_sheet: out/clips/handpose3d_cam0_contact.png

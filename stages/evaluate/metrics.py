@@ -24,7 +24,8 @@ class MetricsCfg(StageConfig):
     annotations: str | None = Field(None, description="hand-made annotations of a real clip "
                                     "(tests/data/annotations/*.json): score the bracelet's "
                                     "centre, axis, recall and stability against them")
-    output: str | None = Field("out/metrics.json", description="where metrics.json is copied")
+    output: str | None = Field("out/{name}/metrics.json",
+                               description="where metrics.json is copied ({name}: the run's name)")
 
 
 def _inputs(c: MetricsCfg) -> dict:

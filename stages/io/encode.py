@@ -11,14 +11,17 @@ from dag import StageConfig, stage
 
 class EncodeCfg(StageConfig):
     input: str = Field("decode", description="stage whose `frames` are encoded")
-    output: str | None = Field("out/video.mp4", description="where the mp4 is copied")
-    contact_sheet: str | None = Field("out/contact.png", description="where the sheet is copied")
+    output: str | None = Field("out/{name}/video.mp4",
+                               description="where the mp4 is copied ({name}: the run's name)")
+    contact_sheet: str | None = Field("out/{name}/contact.png",
+                                      description="where the sheet is copied")
     crf: int = Field(18, ge=0, le=51, description="x264 quality (lower is better)")
     audio: bool = Field(True, description="copy the source's audio track when it has one")
     sheet_frames: int = Field(12, ge=1, le=64)
     sides: list[str] = Field([], description="stages whose frames go left of the main video in "
                                              "a side-by-side mp4 (e.g. [camera, preview])")
-    side_by_side: str | None = Field("out/side_by_side.mp4", description="where it is copied")
+    side_by_side: str | None = Field("out/{name}/side_by_side.mp4",
+                                     description="where it is copied")
 
 
 def _encode_inputs(c: EncodeCfg) -> dict:
