@@ -185,3 +185,20 @@ def test_runs_name_their_outputs_and_say_where_they_are(tmp_path, monkeypatch):
         assert len(shown) == 1 and shown[0].endswith("preview.mp4")
         assert (tmp_path / shown[0]).stat().st_size > 0
         assert shown[0].startswith("out/demo/scene.frames=8,scene.width=320")
+
+
+def test_a_log_file_gets_timestamped_stage_lines_and_no_progress_bars(cfg_file, tmp_path):
+    """Issue 15 item 11: stderr not a terminal -> no \\r bars, one line per stage start/end."""
+    import re
+
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")]))
+    r = subprocess.run([sys.executable, "-m", "cli", "run", str(cfg_file), "--until", "t_sum"],
+                       cwd=Path(cli.__file__).parents[1], env=env, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "\r" not in r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if re.match(r"\d\d:\d\d:\d\d t_", ln)]
+    assert [ln.split()[1:3] for ln in lines] == [
+        ["t_src", "started"], ["t_src", "ran"], ["t_map", "started"], ["t_map", "ran"],
+        ["t_sum", "started"], ["t_sum", "ran"]]
+    assert re.search(r"t_src +ran in [\d.]+ s \([\d.]+ frames/s\)", r.stderr)
