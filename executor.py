@@ -438,10 +438,15 @@ class _Run:
             d = export_path(dest, self.p)
             if d.exists() and fh.hash_path(d) == hashes.get(fname):
                 continue
-            d.parent.mkdir(parents=True, exist_ok=True)
             tmp = d.with_name(f".{d.name}.partial")
-            shutil.copyfile(art.dir / "files" / fname, tmp)
-            os.replace(tmp, d)
+            try:
+                d.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(art.dir / "files" / fname, tmp)
+                os.replace(tmp, d)
+            except OSError as e:         # a full disk, no permission, a file where a folder is
+                tmp.unlink(missing_ok=True)
+                raise FlowError(f"{node.name}: cannot write {d}: {e.strerror or e}; the result "
+                                f"is in the store ({art.dir / 'files' / fname})") from None
             self.log(f"{node.name}: wrote {d}")
 
 
@@ -555,8 +560,13 @@ def run(p: Plan, *, force: str | None = None, workers: int | None = None,
     if force is not None and force not in p.nodes:
         raise ConfigError(f"--force {force}: not in this run's stages: {', '.join(p.nodes)}")
     forced = p.downstream(force) if force else set()
+    for d in exported(p):          # before minutes of work, not after
+        if d.is_dir():
+            raise FlowError(f"cannot export to {d}: it is a folder; give a file path")
     r = _Run(p, workers or default_workers(), scheduler, quiet, lock_timeout, nested)
     r.verbose = verbose and not quiet
+    if not p.store.writable():
+        return _read_only(p, r, forced, argv)
     manifest = {"run": r.run_id, "started": time.time(), "config_source": p.config.source,
                 "config": p.config.resolved(), "argv": argv or [], "targets": p.targets,
                 "force": force, "workers": r.workers, "scheduler": scheduler or "threads",
@@ -598,6 +608,24 @@ def run(p: Plan, *, force: str | None = None, workers: int | None = None,
             p.store.run_lock_path(r.run_id).unlink(missing_ok=True)
             r.close()
     return RunResult(manifest, ran, cached, path)
+
+
+def _read_only(p: Plan, r: _Run, forced: set, argv) -> RunResult:
+    """A run on a store it cannot write: fine when every stage is cached (exports are made,
+    no manifest is written), one clear error when something would have to be computed."""
+    todo = [n for n, node in p.nodes.items()
+            if n in forced or not p.store.artifact(n, node.key).is_done()]
+    if todo:
+        more = f" and {len(todo) - 4} more" if len(todo) > 4 else ""
+        raise FlowError(f"the store {p.store.root} is read-only and {len(todo)} stage(s) need "
+                        f"computing ({', '.join(todo[:4])}{more}); give a writable --store")
+    r.log(f"the store {p.store.root} is read-only: every stage is cached, no manifest written")
+    for name in p.nodes:
+        r.export(p.nodes[name])
+    manifest = {"run": r.run_id, "started": time.time(), "argv": argv or [], "status": "finished",
+                "read_only": True, "stages": {n: {"key": node.key, "status": "cached"}
+                                              for n, node in p.nodes.items()}}
+    return RunResult(manifest | {"seconds": 0.0}, [], list(p.nodes), None)
 
 
 # ---------------------------------------------------------------------------------------------

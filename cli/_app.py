@@ -139,7 +139,7 @@ def run(config, until, force, overrides, store, workers, scheduler, quiet, verbo
     if not quiet:
         click.echo(f"ran {len(res.ran)} stage(s) ({', '.join(res.ran) or 'none'}), "
                    f"{len(res.cached)} cached, in {m['seconds']:.2f} s; manifest "
-                   f"{res.manifest_path}", err=True)
+                   f"{res.manifest_path or '(none: read-only store)'}", err=True)
     for d in outputs:           # results on stdout, also when everything was cached
         click.echo(f"output: {d}")
 

@@ -293,6 +293,22 @@ class Store:
     def __init__(self, root: str | os.PathLike):
         self.root = Path(root).resolve()
 
+    def writable(self) -> bool:
+        """Whether runs can write here: the folder (or the first existing one above it, where
+        it would be made) takes a new file."""
+        import tempfile
+
+        d = self.root
+        while not d.exists() and d != d.parent:
+            d = d.parent
+        try:
+            fd, probe = tempfile.mkstemp(prefix=".wf-probe-", dir=d)
+        except OSError:
+            return False
+        os.close(fd)
+        os.unlink(probe)
+        return True
+
     def mark(self) -> None:
         """Write store.json once: what tells gc that this folder is a store."""
         m = self.root / MARKER

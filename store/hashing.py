@@ -145,8 +145,11 @@ class FileHashCache:
         if self.cache_path is None or not self._dirty:
             return
         with self._lock:
-            self.cache_path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = self.cache_path.with_suffix(f".{os.getpid()}.tmp")
-            tmp.write_text(json.dumps(self._memo))
-            os.replace(tmp, self.cache_path)
+            try:
+                self.cache_path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = self.cache_path.with_suffix(f".{os.getpid()}.tmp")
+                tmp.write_text(json.dumps(self._memo))
+                os.replace(tmp, self.cache_path)
+            except OSError:     # a read-only store: the memo is only a cache, hash again
+                return
             self._dirty = False

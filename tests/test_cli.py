@@ -202,3 +202,35 @@ def test_a_log_file_gets_timestamped_stage_lines_and_no_progress_bars(cfg_file, 
         ["t_src", "started"], ["t_src", "ran"], ["t_map", "started"], ["t_map", "ran"],
         ["t_sum", "started"], ["t_sum", "ran"]]
     assert re.search(r"t_src +ran in [\d.]+ s \([\d.]+ frames/s\)", r.stderr)
+
+
+def test_bad_stores_and_destinations_are_one_line_errors(cfg_file, tmp_path, monkeypatch):
+    """Issue 15 item 7: the store is a file; an export path is a folder (refused before any
+    stage runs); a read-only store works when all is cached and says why when it is not."""
+    import store as st
+
+    def one_line_error(args):
+        r = CliRunner().invoke(cli.main, args)
+        assert r.exit_code == 2, r.output
+        lines = r.output.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("flow: error:"), r.output
+        return lines[0]
+
+    f = tmp_path / "afile"
+    f.write_text("x")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(cfg_file.read_text().replace(f"store: {tmp_path / 'flowstore'}", f"store: {f}"))
+    assert "is a file, not a folder" in one_line_error(["run", str(bad), "--until", "t_sum"])
+    folder = tmp_path / "already_a_folder"
+    folder.mkdir()
+    msg = one_line_error(["run", "--store", str(tmp_path / "s2"), "--set",
+                          f"encode.output={folder}"])
+    assert "it is a folder" in msg and not (tmp_path / "s2" / "artifacts").exists()
+    # read-only: cached runs work, a run that must compute says so
+    assert CliRunner().invoke(cli.main, ["run", str(cfg_file), "--until", "t_map", "-q"]
+                              ).exit_code == 0
+    monkeypatch.setattr(st.Store, "writable", lambda self: False)
+    r = CliRunner().invoke(cli.main, ["run", str(cfg_file), "--until", "t_map"])
+    assert r.exit_code == 0 and "read-only" in r.output, r.output
+    assert "is read-only and 1 stage(s) need computing (t_sum)" in one_line_error(
+        ["run", str(cfg_file), "--until", "t_sum"])
