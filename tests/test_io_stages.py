@@ -120,3 +120,15 @@ def test_encode_copies_the_source_audio_and_keeps_fps(tmp_path):
     _run(tmp_path, "encode", decode={"impl": "file", "path": str(src)},
          encode={"output": str(out2), "audio": False})
     assert not _video.probe(out2).has_audio
+
+
+def test_decode_says_when_end_is_past_the_clip(tmp_path):
+    clip = Path(__file__).resolve().parents[1].parent / "shared/data/videos/cotracker_backpack.mp4"
+    if not clip.is_file():
+        pytest.skip("sample video not available")
+    res, p = _run(tmp_path, "decode", decode={"impl": "file", "path": str(clip), "start": 80,
+                                              "end": 500})
+    g = p.store.artifact("decode", p.nodes["decode"].key).group()
+    assert g["frames"].shape[0] == 7                      # 80..86: clamped, and said
+    assert any("end=500 is past the clip's end" in ln and "87 frames" in ln
+               for ln in g.attrs["log"])

@@ -328,3 +328,30 @@ def test_write_png_rgb_and_grey(tmp_path):
     assert np.array_equal(cv2.imread(str(tmp_path / "g.png"), cv2.IMREAD_UNCHANGED), grey)
     with pytest.raises(ValueError, match="uint8"):
         V_out.write_png(np.zeros((4, 4), np.float32), tmp_path / "f.png")
+
+
+# --------------------------------------------------------------------------- damaged files
+BACKPACK = VIDEOS / "cotracker_backpack.mp4"
+
+
+def test_a_file_damaged_inside_its_frames_is_reported_not_cut_short(tmp_path):
+    """Issue 15 item 6: bytes corrupted inside frame data pass the demux scan, and decoding
+    used to stop early and give a short clip with exit 0. Now probe says the file is damaged
+    and from which frame, unless allow_short, and an intact file whose decoder drops an edit
+    list's priming frames (pillow: 149 packets, 147 frames) is not called damaged."""
+    m4 = tmp_path / "m4.mp4"                      # MPEG-4 part 2: the demuxer checks less
+    subprocess.run([V._ffmpeg(), "-hide_banner", "-nostdin", "-loglevel", "error", "-y", "-i",
+                    str(_need(BACKPACK)), "-c:v", "mpeg4", "-q:v", "5", "-an", str(m4)],
+                   check=True)
+    assert V.probe(m4).src_frames == 87
+    data = bytearray(m4.read_bytes())
+    i = int(0.3 * len(data))
+    data[i:i + 20000] = np.random.default_rng(0).integers(0, 256, 20000, np.uint8).tobytes()
+    bad = tmp_path / "bad.mp4"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(V.VideoError, match=r"damaged: decoding fails at frame (\d+) of the 87"):
+        V.probe(bad, start=0, end=60)
+    short = V.probe(bad, allow_short=True)
+    assert 0 < short.src_frames < 80 and "damaged" in short.damage
+    assert V.damage("x", 147, 149) is None and V.damage("x", 11, 30) is not None
+    assert V.probe(_need(PILLOW)).src_frames == 147   # intact: not damaged

@@ -153,10 +153,32 @@ def _error_lines(log: str) -> list[str]:
             for ln in lines if "[error]" in ln or "[fatal]" in ln]
 
 
+def _packets(log: str) -> int | None:
+    """Video packets a demux-only scan copied (its last `frame=` stats line), if it says."""
+    m = re.findall(r"frame=\s*(\d+)", log)
+    return int(m[-1]) if m else None
+
+
+# Decoders may drop a few packets of an intact file (an edit list's priming frames: pillow
+# holds 149 packets and decodes to 147); more missing than this means decoding broke off.
+DAMAGE_SLACK = 4
+
+
+def damage(path, decoded: int, packets: int | None) -> str | None:
+    """A one-line description when `decoded` frames fall short of the file's `packets` by
+    more than DAMAGE_SLACK (and at least 2 %): the file is damaged from frame `decoded` on."""
+    if packets is None or packets - decoded <= max(DAMAGE_SLACK, packets // 50):
+        return None
+    return (f"the file is damaged: decoding fails at frame {decoded} of the {packets} it "
+            f"holds (frames {decoded}..{packets - 1} are lost)")
+
+
 def _scan_file(path: str) -> tuple[bool, str]:
     """Demux every video packet (no decoding) to catch unreadable/truncated files quickly.
 
     Returns (has_audio, full log). Raises VideoError when ffmpeg reports any error.
+    Damage the demuxer cannot see (corrupt bytes inside a frame's data) shows later, when
+    decoding yields fewer frames than the packets counted here (see `damage`).
     """
     rc, log = _run_ffmpeg(["-loglevel", "level+info", "-i", path,
                            "-map", "0:v:0?", "-c", "copy", "-f", "null", "-"], SCAN_TIMEOUT_S)
@@ -270,7 +292,7 @@ def _probe_folder(folder: Path) -> tuple[int, int, int]:
 
 
 def probe(path, *, start: int = 0, end: int | None = None, stride: int = 1,
-          max_side: int | None = None) -> VideoInfo:
+          max_side: int | None = None, allow_short: bool = False) -> VideoInfo:
     """Inspect a video file or a folder of frames and fix the selection and output size.
 
     Args:
@@ -278,6 +300,8 @@ def probe(path, *, start: int = 0, end: int | None = None, stride: int = 1,
             png/jpg/jpeg/bmp/tif images (natural order: frame2 before frame10; same size).
         start, end, stride: select source frames ``range(start, min(end, src_frames), stride)``.
         max_side: if set, the longer output side is at most this many pixels (keeps aspect).
+        allow_short: a file whose decoding breaks off early (`damage`) is read up to the
+            damage (VideoInfo.damage says so) instead of raising VideoError.
 
     The frame count is exact: the file is fully decoded once (grab only; ~0.15 s for
     378 frames of 720x720 MPEG-4) after a fast demux-only FFmpeg scan that rejects truncated or
@@ -291,14 +315,18 @@ def probe(path, *, start: int = 0, end: int | None = None, stride: int = 1,
         raise _err(p, f"max_side={max_side!r} is invalid; use None or an integer >= 2")
     pts = None
     if p.is_dir():
-        kind, has_audio, src_fps = "folder", False, FOLDER_FPS
+        kind, has_audio, src_fps, broken = "folder", False, FOLDER_FPS, None
         n, sw, sh = _probe_folder(p)
     elif p.is_file():
         kind = "file"
         if p.stat().st_size == 0:
             raise _err(p, "file is empty (0 bytes)")
-        has_audio, _ = _scan_file(str(p))
+        has_audio, log = _scan_file(str(p))
         n, sw, sh, src_fps, pts = _count_frames(str(p))
+        broken = damage(p, n, _packets(log))
+        if broken and not allow_short:
+            raise _err(p, f"{broken}; re-encode or re-download it, or set decode.allow_short: "
+                          f"true to use frames 0..{n - 1}")
     else:
         raise _err(p, "is neither a regular file nor a folder")
     indices = _select(p, n, start, end, stride)
@@ -306,6 +334,8 @@ def probe(path, *, start: int = 0, end: int | None = None, stride: int = 1,
     info = VideoInfo(path=str(p), kind=kind, src_frames=n, src_fps=float(src_fps),
                      src_width=sw, src_height=sh, indices=indices, width=w, height=h,
                      fps=float(src_fps) / int(stride), has_audio=has_audio)
+    if kind == "file" and broken:
+        object.__setattr__(info, "damage", broken)   # hidden, like _pts_ms below
     if pts is not None:
         # Hidden (not a dataclass field: not in asdict/repr/eq) but kept by pickle. Lets
         # iter_frames verify a seek landed on the right frame; without it, it decodes from 0.

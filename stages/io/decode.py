@@ -26,6 +26,8 @@ class DecodeFileCfg(StageConfig):
     end: int | None = Field(None, ge=1, description="one past the last source frame")
     stride: int = Field(1, ge=1, description="keep every n-th frame")
     max_side: int | None = Field(None, ge=16, description="downscale so the longer side fits")
+    allow_short: bool = Field(False, description="a damaged file: use the frames before the "
+                                                 "damage instead of failing")
 
     _end_after_start = model_validator(mode="after")(_check_range)
 
@@ -35,15 +37,17 @@ def _probe(cfg: DecodeFileCfg):
 
     st = os.stat(cfg.path) if os.path.exists(cfg.path) else None
     stamp = (st.st_size, st.st_mtime_ns) if st else None
-    return _probe_cached(cfg.path, stamp, cfg.start, cfg.end, cfg.stride, cfg.max_side)
+    return _probe_cached(cfg.path, stamp, cfg.start, cfg.end, cfg.stride, cfg.max_side,
+                         cfg.allow_short)
 
 
 @functools.lru_cache(maxsize=16)
-def _probe_cached(path, _stamp, start, end, stride, max_side):
+def _probe_cached(path, _stamp, start, end, stride, max_side, allow_short):
     """probe() decodes the whole file to count frames: do it once per file version."""
     from stages.io._video import probe
 
-    return probe(path, start=start, end=end, stride=stride, max_side=max_side)
+    return probe(path, start=start, end=end, stride=stride, max_side=max_side,
+                 allow_short=allow_short)
 
 
 def _prepare_file(cfg: DecodeFileCfg) -> dict:
@@ -58,13 +62,18 @@ def _prepare_file(cfg: DecodeFileCfg) -> dict:
 
 @stage("decode", impl="file", config=DecodeFileCfg, outputs=FRAMES, kind="streaming",
        prepare=_prepare_file, external=lambda c: {"path": c.path}, default=True, version=1)
-def decode_file(*, cfg: DecodeFileCfg, chunk: int = 8):
+def decode_file(*, cfg: DecodeFileCfg, log, chunk: int = 8):
     """Decode a video file or a folder of frames into sRGB frames (streamed chunk by chunk)."""
     import numpy as np
 
     from stages.io._video import iter_frames
 
     info = _probe(cfg)
+    if getattr(info, "damage", None):
+        log(f"{cfg.path}: {info.damage}; allow_short: using frames 0..{info.src_frames - 1}")
+    if cfg.end is not None and cfg.end > info.src_frames:
+        log(f"end={cfg.end} is past the clip's end: {cfg.path} has {info.src_frames} frames, "
+            f"so frames {cfg.start}..{info.indices[-1]} are decoded")
     buf, t0 = [], 0
     for frame in iter_frames(info):
         buf.append(frame)
