@@ -194,6 +194,11 @@ class _Run:
         self.bars = not quiet and sys.stderr.isatty()
         self.width = max([len(n) for n in p.nodes] + [10])
         self.verbose = False
+        self.stop_now = False       # a second Ctrl-C: the CLI exits without waiting
+
+    def say(self, msg: str) -> None:
+        """A line the user must see even with --quiet (an interrupt)."""
+        print(msg if self.bars else f"{time.strftime('%H:%M:%S')} {msg}", file=sys.stderr)
 
     # -- output -------------------------------------------------------------------------------
     def bar(self, name: str, total: int, unit: str = "frame"):
@@ -509,16 +514,27 @@ def _schedule(p: Plan, r: _Run, forced: set):
     done: set[str] = set()
     running: dict = {}
     error = None
-    with ThreadPoolExecutor(max_workers=2, thread_name_prefix="flow-stage") as pool:
+    interrupted = False
+    pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="flow-stage")
+    try:
         while True:
-            if error is None:
+            if error is None and not interrupted:
                 for name in order:
                     if (name not in done and name not in running.values() and len(running) < 2
                             and all(u in done for u in p.nodes[name].inputs.values())):
                         running[pool.submit(r.node, p.nodes[name], name in forced)] = name
             if not running:
                 break
-            finished, _ = wait(running, return_when=FIRST_COMPLETED)
+            try:
+                finished, _ = wait(running, return_when=FIRST_COMPLETED)
+            except KeyboardInterrupt:
+                if interrupted:          # the second Ctrl-C: stop now, leave them running
+                    r.stop_now = True
+                    raise
+                interrupted = True
+                r.say(f"interrupted: finishing {', '.join(running.values())} (done chunks are "
+                      "kept either way); Ctrl-C again to stop now")
+                continue
             for fut in finished:
                 name = running.pop(fut)
                 try:
@@ -528,8 +544,12 @@ def _schedule(p: Plan, r: _Run, forced: set):
                     continue
                 done.add(name)
                 yield name, rec
+    finally:
+        pool.shutdown(wait=not r.stop_now, cancel_futures=True)
     if error is not None:
         raise error
+    if interrupted:
+        raise KeyboardInterrupt
 
 
 def default_workers() -> int:
@@ -592,8 +612,10 @@ def run(p: Plan, *, force: str | None = None, workers: int | None = None,
             r.export(p.nodes[name])
             p.store.write_manifest(r.run_id, manifest)
         manifest["status"] = "finished"
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:
         manifest["status"] = "interrupted"
+        e.stop_now = r.stop_now                  # the CLI exits at once when True
+        e.manifest_path = p.store.write_manifest(r.run_id, manifest)
         raise
     except BaseException:
         manifest["status"] = "failed"

@@ -10,6 +10,7 @@ automatic names, FLOW_<COMMAND>_<OPTION> (FLOW_GC_YES). `--help` shows each one.
 from __future__ import annotations
 
 import functools
+import os
 import sys
 from pathlib import Path
 
@@ -126,8 +127,16 @@ def run(config, until, force, overrides, store, workers, scheduler, quiet, verbo
     and frames per second."""
     cfg = dag.load_config(config, list(overrides))
     p = dag.plan(cfg, until=until, store=store)
-    res = executor.run(p, force=force, workers=workers, scheduler=scheduler, quiet=quiet,
-                       argv=sys.argv[1:], verbose=verbose)
+    try:
+        res = executor.run(p, force=force, workers=workers, scheduler=scheduler, quiet=quiet,
+                           argv=sys.argv[1:], verbose=verbose)
+    except KeyboardInterrupt as e:
+        click.echo(f"flow: interrupted; finished stages are kept (manifest "
+                   f"{getattr(e, 'manifest_path', '?')}); run again to resume", err=True)
+        sys.stderr.flush()
+        if getattr(e, "stop_now", False):
+            os._exit(130)        # stages still running in threads: do not wait for them
+        sys.exit(130)
     m = res.manifest
     hidden = _hidden_summary(p)
     if hidden and not quiet:

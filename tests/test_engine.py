@@ -341,3 +341,54 @@ def test_set_overrides_any_key(tmp_path):
     cfg = dag.load_config(base, ["t_map.gain=7", "t_src.frames=9", "chunk=3"])
     assert cfg.stages["t_map"][1].gain == 7.0 and cfg.stages["t_src"][1].frames == 9
     assert cfg.chunk == 3
+
+
+# ---------------------------------------------------------------------------------------------
+# Ctrl-C (issue 15 item 8)
+# ---------------------------------------------------------------------------------------------
+def _interrupted_run(tmp_path, signals: int):
+    store_dir = tmp_path / "s"
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(textwrap.dedent(f"""
+        modules: [flowtest_stages]
+        store: {store_dir}
+        chunk: 4
+        t_src: {{frames: 16, size: 8}}
+        t_map: {{sleep: 1.5}}
+    """))
+    env = dict(os.environ,
+               PYTHONPATH=os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.Popen([sys.executable, "-m", "cli", "run", str(cfg), "--until", "t_sum",
+                             "--workers", "2"], cwd=tmp_path, env=env, stderr=subprocess.PIPE,
+                            text=True)
+    p = dag.plan(dag.load_config(cfg), until="t_sum")
+    src = p.store.artifact("t_src", p.nodes["t_src"].key)
+    deadline = time.time() + 60
+    while not src.is_done() and time.time() < deadline:
+        time.sleep(0.02)
+    time.sleep(0.3)                                        # t_map is sleeping in its chunks
+    t0 = time.time()
+    for _ in range(signals):
+        proc.send_signal(signal.SIGINT)
+        time.sleep(0.2)
+    _, err = proc.communicate(timeout=60)
+    return proc.returncode, err, time.time() - t0, p, store_dir
+
+
+def test_ctrl_c_finishes_the_running_stage_records_it_and_says_so(tmp_path):
+    rc, err, _, p, store_dir = _interrupted_run(tmp_path, 1)
+    assert rc == 130 and "interrupted: finishing t_map" in err and "Aborted!" not in err
+    assert "Traceback" not in err
+    m = _last_manifest(store_dir)
+    assert m["status"] == "interrupted" and m["stages"]["t_map"]["status"] == "ran"
+    assert "t_sum" not in m["stages"]                      # nothing new starts
+    assert p.store.artifact("t_map", p.nodes["t_map"].key).is_done()
+
+
+def test_a_second_ctrl_c_stops_now(tmp_path):
+    rc, err, seconds, p, store_dir = _interrupted_run(tmp_path, 2)
+    assert rc == 130 and "Traceback" not in err
+    assert seconds < 1.5               # t_map needs 2 x 1.5 s more (4 chunks, 2 threads)
+    m = _last_manifest(store_dir)
+    assert m["status"] == "interrupted" and "t_map" not in m["stages"]
+    assert not p.store.artifact("t_map", p.nodes["t_map"].key).is_done()
