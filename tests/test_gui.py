@@ -1,12 +1,20 @@
 """`flow gui`: the HTTP API through a client against the real server (token, 127.0.0.1 only,
-preview against the demo's ground truth, anchors, tracking, saving into a config and a sweep),
-and the page in headless Chromium driven by Playwright (click, drag, slider, anchor, save)."""
+preview against the demo's ground truth, anchors, tracking, saving into a config and a sweep,
+strict JSON with lost tracks, 400 for bad requests, idle connections on a bounded pool), and
+the page in headless Chromium driven by Playwright (click, drag, slider, anchor, save,
+scrubbing across lost tracks)."""
 
 from __future__ import annotations
 
+import base64
+import contextlib
 import json
+import math
+import select
 import shutil
+import socket
 import threading
+import time
 import urllib.error
 import urllib.request
 from pathlib import Path
@@ -145,6 +153,188 @@ def test_track_then_scrub_shows_the_tracked_pose(server):
     assert info["posed_by"] == "placement"
 
 
+def test_json_sent_is_strict_with_null_for_non_finite_numbers():
+    v = {"a": float("nan"), "b": np.float32("inf"), "c": np.array([[1.5, np.nan]], np.float32),
+         "d": [np.int64(3), -math.inf, np.bool_(True), (np.float64(2.5), np.nan)],
+         "e": {"f": np.array([np.inf, 0.25])}, "g": "NaN", "h": None}
+    text = _gui.to_json(v)
+
+    def refuse(c):
+        raise AssertionError(f"{c} in {text}")
+
+    assert json.loads(text, parse_constant=refuse) == {
+        "a": None, "b": None, "c": [[1.5, None]], "d": [3, None, True, [2.5, None]],
+        "e": {"f": [None, 0.25]}, "g": "NaN", "h": None}
+    with pytest.raises(TypeError):                 # what it cannot carry still raises
+        _gui.to_json({"x": object()})
+
+
+def _strict(text: str):
+    """JSON as the page's JSON.parse reads it: no NaN, Infinity."""
+    def refuse(c):
+        raise AssertionError(f"{c} in JSON the server sent: {text[:200]}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+@contextlib.contextmanager
+def _a_lost_track(srv):
+    """The session tracked at its placement (tracking it if needed), with track 0 lost (NaN,
+    not visible) on every frame but the placement frame, as a real clip's lost track is; the
+    session's own tracking is put back afterwards. Yields the placement as the page has it."""
+    s = srv["session"]
+    pl = _gui.Placement.from_dict(s.placement.as_dict(), s.T, s.W, s.H)
+    if s._tracked_for(pl) is None:
+        s.track(pl)
+    saved = s.tracked
+    tr = dict(saved, tracks=saved["tracks"].copy(), visible=saved["visible"].copy())
+    others = np.arange(s.T) != pl.frame
+    tr["tracks"][others, 0] = np.nan
+    tr["visible"][others, 0] = False
+    s.tracked = tr
+    try:
+        yield pl
+    finally:
+        s.tracked = saved
+
+
+def test_preview_of_a_frame_with_a_lost_track_sends_null_not_nan(server):
+    with _a_lost_track(server) as pl:
+        t = (pl.frame + 5) % server["session"].T
+        code, _, hdr = _req(server, "/api/preview", {"placement": pl.as_dict(), "t": t})
+        assert code == 200
+        info = _strict(hdr["X-Preview-Info"])
+        assert info["posed_by"] == "tracking"
+        assert info["tracks"][0] == [None, None] and info["visible"][0] is False
+        assert all(None not in p for p, v in zip(info["tracks"], info["visible"]) if v)
+
+
+def _bad(srv, path, raw: bytes, headers=None):
+    """(code, error) of a POST with this raw body through a plain socket (any header)."""
+    head = {"X-Flow-Token": srv["token"], "Content-Type": "application/json",
+            "Content-Length": str(len(raw)), **(headers or {})}
+    host, port = srv["server"].server_address[:2]
+    with socket.create_connection((host, port), timeout=60) as c:
+        c.sendall(f"POST {path} HTTP/1.0\r\n".encode()
+                  + "".join(f"{k}: {v}\r\n" for k, v in head.items()).encode() + b"\r\n" + raw)
+        resp = b""
+        while chunk := c.recv(65536):
+            resp += chunk
+    status, _, body = resp.partition(b"\r\n\r\n")
+    return int(status.split()[1]), body
+
+
+def test_bad_requests_get_400_with_one_line_of_json(server):
+    s = server["session"]
+    pl = _gui.Placement.from_dict(s.placement.as_dict(), s.T, s.W, s.H).as_dict()
+    before = server["cfg"].read_text()
+    bad = [("/api/preview", {"placement": pl, "t": None}),
+           ("/api/preview", {"placement": pl, "t": "x"}),
+           ("/api/preview", {"placement": pl, "t": 2.5}),
+           ("/api/preview", {"placement": pl, "t": True}),
+           ("/api/preview", {"placement": pl, "t": [1]}),
+           ("/api/preview", {"placement": pl, "t": -1}),
+           ("/api/preview", {"placement": pl, "t": s.T}),
+           ("/api/preview", {"placement": pl, "t": 10 ** 400}),
+           ("/api/preview", {"placement": dict(pl, frame=None)}),
+           ("/api/preview", {"placement": dict(pl, frame=1.5)}),
+           ("/api/preview", {"placement": dict(pl, frame=s.T)}),
+           ("/api/preview", {"placement": dict(pl, center="12")}),
+           ("/api/preview", {"placement": dict(pl, center=[1, 2, 3])}),
+           ("/api/preview", {"placement": dict(pl, width_px="wide")}),
+           ("/api/preview", {"placement": 5}),
+           ("/api/preview", {"placement": "x"}),
+           ("/api/anchors", {"op": "set", "anchors": 5}),
+           ("/api/anchors", {"op": "set", "anchors": [[1, 2], "a"]}),
+           ("/api/anchors", {"op": "add", "point": None}),
+           ("/api/anchors", {"op": "move", "index": True, "point": [1, 1]}),
+           ("/api/anchors", {"op": "delete", "index": "0"}),
+           ("/api/anchors", {"op": "detect", "placement": dict(pl, frame=None)}),
+           ("/api/anchors", {"op": None}),
+           ("/api/track", {"placement": dict(pl, frame="first")}),
+           ("/api/track", {}),
+           ("/api/save", {"placement": dict(pl, scale=None)}),
+           ("/api/save", {"placement": {}})]
+    for path, body in bad:
+        code, raw, _ = _req(server, path, body)
+        err = _strict(raw.decode())["error"]
+        assert code == 400 and "\n" not in err and "Traceback" not in err, (path, body, raw)
+    for raw in (b"{not json", b"[1, 2]", b"\xff\xfe\x00", b"[" * 100_000,
+                b'{"placement": {"frame": 0, "width_px": NaN}}', b"null", b'"x"'):
+        code, body = _bad(server, "/api/preview", raw)
+        err = _strict(body.decode())["error"]
+        assert code == 400 and "\n" not in err, (raw[:40], body)
+    for length in ("-1", "abc", "99999999999"):
+        code, body = _bad(server, "/api/track", b"{}", {"Content-Length": length})
+        assert code == 400 and _strict(body.decode())["error"], (length, body)
+    assert server["cfg"].read_text() == before                 # no bad save wrote anything
+    assert _req(server, "/api/state")[0] == 200                # and the server still serves
+
+
+def test_idle_connections_hold_no_thread_and_are_closed_after_the_timeout(server, monkeypatch):
+    monkeypatch.setattr(_gui, "TIMEOUT_S", 3.0)
+    base = threading.active_count()
+    srv, url = _gui.serve(server["session"])
+    th = threading.Thread(target=srv.serve_forever, daemon=True)
+    th.start()
+    host, port = srv.server_address[:2]
+    try:
+        idle = [socket.create_connection((host, port), timeout=10) for _ in range(50)]
+        stalled = [socket.create_connection((host, port), timeout=10) for _ in range(3)]
+        for c in stalled:                         # a request line, then nothing: holds a worker
+            c.sendall(b"GET /api/state HTTP/1.0\r\n")
+        time.sleep(0.3)
+        assert threading.active_count() <= base + _gui.WORKERS + 2 + 2   # + watcher, serve loop
+        t0 = time.monotonic()
+        r = urllib.request.Request(url.split("/?")[0] + "/api/state",
+                                   headers={"X-Flow-Token": url.split("token=")[1]})
+        with urllib.request.urlopen(r, timeout=10) as resp:
+            assert resp.status == 200 and json.loads(resp.read())["frames"] == 12
+        assert time.monotonic() - t0 < 1.5        # answered while the 53 are still open
+        assert select.select(idle + stalled, [], [], 0)[0] == []
+        for c in idle + stalled:                  # closed by the server after TIMEOUT_S
+            assert c.recv(1) == b""
+        assert time.monotonic() - t0 < 3.0 + 5
+        assert threading.active_count() <= base + _gui.WORKERS + 2 + 2
+    finally:
+        for c in idle + stalled:
+            c.close()
+        srv.shutdown()
+        srv.server_close()
+
+
+def test_detect_track_save_pins_no_detected_anchors_and_keeps_the_tracking(server, tmp_path):
+    """Detected anchors are the place stage's own choice: save leaves them out; the values
+    save writes are those track ran with, so `flow run` finds place, track, pose cached."""
+    cfg = tmp_path / "demo.yaml"
+    shutil.copy(ROOT / "configs" / "demo.yaml", cfg)
+    store = server["tmp"] / "store"
+    s = _gui.Session(cfg, SETS, str(store))
+    d = s.placement.as_dict()                      # digits that a rounding save would change
+    d = dict(d, center=[d["center"][0] + 1 / 3, d["center"][1] - 1 / 7],
+             width_px=d["width_px"] + 1 / 9, roll_deg=d["roll_deg"] + math.pi)
+    pl = _gui.Placement.from_dict(d, s.T, s.W, s.H)
+    n = len(s.edit_anchors({"op": "detect", "placement": pl.as_dict()})["anchors"])
+    assert n >= 8
+    s.track(pl)
+    s.save(pl)
+
+    def cached(path):
+        p = dag.plan(dag.load_config(path, SETS), until="pose", store=store)
+        return [k for k in ("place", "track", "pose")
+                if p.store.artifact(k, p.nodes[k].key).is_done()]
+
+    sec = yaml.safe_load(cfg.read_text())["place"]
+    assert "anchors" not in sec and sec["impl"] == "manual"
+    assert cached(cfg) == ["place", "track", "pose"]
+    s.edit_anchors({"op": "add", "point": [300.123456, 250.987654]})   # now edited: pinned
+    s.track(pl)
+    s.save(pl)
+    sec = yaml.safe_load(cfg.read_text())["place"]
+    assert len(sec["anchors"]) == n + 1 and sec["anchors"][-1] == [300.12, 250.99]
+    assert cached(cfg) == ["place", "track", "pose"]
+
+
 def test_save_writes_the_place_keys_and_only_place_and_below_rerun(server):
     cfg = server["cfg"]
     before = dag.plan(dag.load_config(cfg, SETS), store=server["tmp"] / "store")
@@ -190,11 +380,53 @@ def test_a_sweep_point_is_placed_and_saved_under_points(tmp_path):
     assert vals["splat.kind=gold_bangle"]["place"].get("impl") == "scene"   # untouched
 
 
-def test_the_page_in_headless_chromium(server):
+def _chromium():
+    """(Chromium's path, playwright.sync_api), or the test is skipped."""
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
     if chromium is None:
         pytest.skip("headless Chromium (Debian's chromium package) is not installed here")
-    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright not installed")
+    return chromium, pytest.importorskip("playwright.sync_api",
+                                         reason="playwright not installed")
+
+
+def test_the_page_scrubs_across_frames_with_a_lost_track(server):
+    chromium, sync_api = _chromium()
+    s = server["session"]
+    errors = []
+    with _a_lost_track(server) as pl, sync_api.sync_playwright() as p:
+        t = (pl.frame + 5) % s.T
+        vis = s.tracked["visible"][t] & np.isfinite(s.tracked["tracks"][t]).all(-1)
+        lost = f"{(~vis).sum()} of {len(vis)} tracks lost"
+        browser = p.chromium.launch(executable_path=chromium, headless=True,
+                                    args=["--no-sandbox"])
+        page = browser.new_page(viewport={"width": 1300, "height": 800})
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(server["url"])
+        page.wait_for_selector("canvas[data-ready]", timeout=60_000)
+        page.focus("#frame")
+        for _ in range((t - pl.frame) % s.T):          # scrub frame by frame, as a drag does
+            page.keyboard.press("ArrowRight" if t > pl.frame else "ArrowLeft")
+        page.wait_for_function(f"document.getElementById('info').textContent"
+                               f".includes('tracks lost') && "
+                               f"document.getElementById('frameval').textContent"
+                               f".startsWith('{t} /')", timeout=60_000)
+        page.wait_for_timeout(500)                     # let a queued preview land
+        status = page.locator("#status")
+        assert "err" not in (status.get_attribute("class") or ""), status.inner_text()
+        info = page.locator("#info").inner_text()
+        assert "pose from tracking" in info and lost in info, (info, lost)
+        png = page.evaluate("document.getElementById('view').toDataURL('image/png')")
+        browser.close()
+    assert not errors, errors
+    shown = cv2.cvtColor(cv2.imdecode(np.frombuffer(base64.b64decode(png.split(",")[1]),
+                                                    np.uint8), cv2.IMREAD_COLOR),
+                         cv2.COLOR_BGR2RGB).astype(int)
+    diff = [np.abs(shown - np.asarray(s.frames[i], int)).mean() for i in (t, pl.frame)]
+    assert diff[0] < diff[1], diff                     # the canvas shows frame t, not frame 0
+
+
+def test_the_page_in_headless_chromium(server):
+    chromium, sync_api = _chromium()
     s = server["session"]
     cx, cy = 250.0, 225.0                    # near the demo's wrist
     hx, hy = 320.0, 240.0                    # dragged toward the hand

@@ -16,7 +16,9 @@ small JSON API over a `Session`:
                                     `place: manual` reads), so the next `flow run` re-runs
                                     only what it invalidates
 
-The token goes in the query (`?token=`) or the `X-Flow-Token` header. viser (nerfstudio's
+The token goes in the query (`?token=`) or the `X-Flow-Token` header. Bad input gets 400 with
+`{"error": one line}`; JSON never carries NaN (a lost track's coordinates are null); WORKERS
+threads handle requests and a connection silent for TIMEOUT_S is closed. viser (nerfstudio's
 viewer) was considered: its gizmos and splat view are built in, but its React client draws in
 WebGL, which headless test browsers render poorly, and its widgets are hard to drive from a
 test; a page of plain JavaScript over a small API is tested end to end in Chromium.
@@ -27,7 +29,10 @@ from __future__ import annotations
 import hmac
 import json
 import math
+import queue
 import secrets
+import selectors
+import socket
 import threading
 import time
 from dataclasses import dataclass, field, fields
@@ -38,10 +43,32 @@ from urllib.parse import parse_qs, urlparse
 import numpy as np
 
 PAGE = Path(__file__).with_name("page.html")
+WORKERS = 8             # request threads: at most this many requests are handled at once
+TIMEOUT_S = 10.0        # s a connection may stay silent, before or within its request
 
 
 class GuiError(ValueError):
     """A request or a config the GUI cannot use (one line)."""
+
+
+def _frame_index(v, T: int, what: str) -> int:
+    """A frame index 0 <= i < T from a JSON value: an integer, or a float or string holding
+    one (`5`, `5.0`, `"5"`); anything else (null, 5.5, true, "x") is a GuiError."""
+    try:
+        f = float(v)
+        ok = not isinstance(v, bool) and f.is_integer()
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok:
+        raise GuiError(f"{what}: expected a frame index (an integer), got {v!r}")
+    if not 0 <= f < T:
+        raise GuiError(f"{what}: frame {int(f)} is outside the clip's {T} frames")
+    return int(f)
+
+
+def _rounded(points) -> list:
+    """[[x, y], ...] px rounded to 0.01, the precision the GUI keeps and `save` writes."""
+    return [[round(float(x), 2), round(float(y), 2)] for x, y in np.asarray(points, np.float64)]
 
 
 @dataclass
@@ -65,23 +92,34 @@ class Placement:
     @classmethod
     def from_dict(cls, d: dict, T: int, W: int, H: int) -> "Placement":
         """From a JSON-like dict (numbers may be strings); missing roll_deg, pitch_deg, scale
-        take ManualCfg's defaults."""
+        take ManualCfg's defaults. Points are rounded to 0.01 px and the other numbers to 4
+        decimals, the precision `save` writes: what the GUI previews and tracks is then
+        exactly what the saved config holds (same values, same cache keys)."""
         from pydantic import ValidationError
 
         from stages.geometry.place import ManualCfg
 
         try:
-            v = {"frame": int(d["frame"]), "width_px": float(d["width_px"])}
-            v.update({k: [float(x) for x in d[k]] for k in ("center", "elbow", "hand")})
+            v = {"frame": _frame_index(d["frame"], T, "placement"),
+                 "width_px": float(d["width_px"])}
+            for k in ("center", "elbow", "hand"):
+                if not isinstance(d[k], (list, tuple)):
+                    raise TypeError(f"{k} is not a list")
+                v[k] = [float(x) for x in d[k]]
             v.update({k: float(d[k]) for k in ("roll_deg", "pitch_deg", "scale") if k in d})
-        except (KeyError, TypeError, ValueError) as e:
+        except GuiError:
+            raise
+        except (KeyError, TypeError, ValueError, OverflowError) as e:
             raise GuiError(f"placement: expected keys {', '.join(PLACEMENT_KEYS)} with numbers "
                            f"({type(e).__name__}: {e})") from None
-        if not 0 <= v["frame"] < T:
-            raise GuiError(f"placement: frame {v['frame']} is outside the clip's {T} frames")
         for k in ("center", "elbow", "hand"):
             if len(v[k]) != 2 or not all(math.isfinite(x) for x in v[k]):
                 raise GuiError(f"placement: {k} must be [x, y]")
+            v[k] = [round(x, 2) for x in v[k]]
+        for k in [k for k in ("width_px", "roll_deg", "pitch_deg", "scale") if k in v]:
+            if not math.isfinite(v[k]):
+                raise GuiError(f"placement: {k} must be a finite number, got {v[k]}")
+            v[k] = round(v[k], 4)
         if not (0 <= v["center"][0] < W and 0 <= v["center"][1] < H):
             raise GuiError(f"placement: center {v['center']} is outside the {W}x{H} frame")
         try:
@@ -215,7 +253,8 @@ class Session:
 
     def _tracked_for(self, pl: Placement):
         tr = self.tracked
-        if tr is None or tr["placement"] != pl.as_dict() or tr["anchors"] != self.anchors:
+        if (tr is None or tr["placement"] != pl.as_dict()
+                or tr["anchors"] != self._config_anchors()):
             return None
         return tr
 
@@ -229,8 +268,7 @@ class Session:
         from stages.geometry.place import _Common
         from stages.splat.raster import render
 
-        if not 0 <= t < self.T:
-            raise GuiError(f"preview: frame {t} is outside the clip's {self.T} frames")
+        t = _frame_index(t, self.T, "preview")
         t0 = time.perf_counter()
         P = self.pose_of(pl)
         posed_by = "placement"
@@ -272,7 +310,15 @@ class Session:
         if not (0 <= x < self.W and 0 <= y < self.H):
             raise GuiError(f"anchors: point [{x:.1f}, {y:.1f}] is outside the "
                            f"{self.W}x{self.H} frame")
-        return [x, y]
+        return [round(x, 2), round(y, 2)]         # the precision `save` writes
+
+    def _config_anchors(self) -> list | None:
+        """The anchors the config gets (what `track` runs with and `save` writes): the edited
+        or the config's own list; None (the place stage's own choice) when they are auto or
+        just detected, since detecting shows that choice without pinning it."""
+        if self.anchors is None or self.anchors_source in ("auto", "detected"):
+            return None
+        return [list(a) for a in self.anchors]
 
     def edit_anchors(self, req: dict) -> dict:
         """op add {point} | move {index, point} | delete {index} | set {anchors} | detect
@@ -287,7 +333,10 @@ class Session:
             elif op == "auto":
                 self.anchors, self.anchors_source = None, "auto"
             elif op == "set":
-                self.anchors = [self._check_px(p) for p in req.get("anchors") or []]
+                given = req.get("anchors") or []
+                if not isinstance(given, list):
+                    raise GuiError(f"anchors: expected a list of points [x, y], got {given!r}")
+                self.anchors = [self._check_px(p) for p in given]
                 self.anchors_source = "edited"
             elif op in ("add", "move", "delete"):
                 if self.anchors is None:
@@ -296,7 +345,8 @@ class Session:
                     self.anchors.append(self._check_px(req.get("point")))
                 else:
                     i = req.get("index")
-                    if not isinstance(i, int) or not 0 <= i < len(self.anchors):
+                    if (not isinstance(i, int) or isinstance(i, bool)
+                            or not 0 <= i < len(self.anchors)):
                         raise GuiError(f"anchors: no anchor {i!r} (there are "
                                        f"{len(self.anchors)})")
                     if op == "move":
@@ -331,7 +381,7 @@ class Session:
             self._run(p)
         except dag.FlowError as e:
             raise GuiError(str(e)) from None
-        return np.asarray(self._group(p, "place")["anchors"][:], np.float64).tolist()
+        return _rounded(self._group(p, "place")["anchors"][:])
 
     # -- tracking ---------------------------------------------------------------------------
     def track(self, pl: Placement) -> dict:
@@ -340,7 +390,7 @@ class Session:
         import dag
 
         with self.lock:
-            anchors = None if self.anchors is None else [list(a) for a in self.anchors]
+            anchors = self._config_anchors()
         p = dag.plan(self._config_for(pl, anchors), until="pose", store=self.store)
         t0 = time.perf_counter()
         try:
@@ -358,6 +408,8 @@ class Session:
         with self.lock:
             self.tracked = tr
             self.placement = pl
+            if self.anchors_source == "detected":     # show the ones this placement got
+                self.anchors = _rounded(self._group(p, "place")["anchors"][:])
         shown = np.asarray(g["shown"][:], np.float64) if "shown" in g else np.ones(self.T)
         from stages.geometry._safe import summary
 
@@ -372,7 +424,10 @@ class Session:
     def save(self, pl: Placement) -> dict:
         """Write `place: manual` with this placement (and edited anchors) into the config
         file, keeping its other keys and comments; a sweep point's keys go under the sweep's
-        `points: {name: {...}}`."""
+        `points: {name: {...}}`. The values are written as they are, not rounded here:
+        `Placement.from_dict` and the anchor edits round as they come in, so the saved config
+        is the one `track` ran (its stages stay cached) and just-detected anchors stay
+        unpinned (`_config_anchors`)."""
         from ruamel.yaml import YAML
         from ruamel.yaml.comments import CommentedSeq
 
@@ -381,17 +436,19 @@ class Session:
             seq.fa.set_flow_style()
             return seq
 
-        self._config_for(pl, self.anchors)          # validates before anything is written
+        with self.lock:
+            anchors = self._config_anchors()
+        self._config_for(pl, anchors)               # validates before anything is written
         yaml = YAML()
         yaml.preserve_quotes = True
         doc = yaml.load(self.config_path.read_text()) or {}
         d = pl.as_dict()
-        d["center"], d["elbow"], d["hand"] = (flow_list([round(float(v), 2) for v in d[k]])
+        d["center"], d["elbow"], d["hand"] = (flow_list([float(v) for v in d[k]])
                                               for k in ("center", "elbow", "hand"))
         for k in ("width_px", "roll_deg", "pitch_deg", "scale"):
-            d[k] = round(float(d[k]), 4)
-        anchors = None if self.anchors is None else [
-            flow_list([round(float(x), 2), round(float(y), 2)]) for x, y in self.anchors]
+            d[k] = float(d[k])
+        if anchors is not None:
+            anchors = [flow_list([float(x), float(y)]) for x, y in anchors]
         if self.sweep:
             pts = doc.setdefault("points", {})
             sec = pts.setdefault(self.point, {})
@@ -432,6 +489,28 @@ class Session:
 
 
 # ------------------------------------------------------------------------------- the server
+def _plain(v):
+    """v with numpy arrays and scalars as lists and Python numbers, tuples as lists, and NaN
+    and ±inf as None (a lost track's coordinates): what JSON can carry."""
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, np.ndarray):
+        v = v.tolist()
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, np.generic):
+        v = v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def to_json(obj) -> str:
+    """Strict JSON (what the page's JSON.parse reads): non-finite numbers become null, and
+    anything `_plain` misses raises rather than writing `NaN`."""
+    return json.dumps(_plain(obj), allow_nan=False)
+
+
 def _jpeg(img: np.ndarray, quality: int = 88) -> bytes:
     import cv2
 
@@ -442,9 +521,14 @@ def _jpeg(img: np.ndarray, quality: int = 88) -> bytes:
     return buf.tobytes()
 
 
+def _one_line(e: BaseException) -> str:
+    return (str(e).strip().splitlines() or [repr(e)])[0]
+
+
 def make_handler(session: Session, token: str):
     class Handler(BaseHTTPRequestHandler):
         server_version = "wristflow-gui"
+        timeout = TIMEOUT_S                         # a silent client frees its worker
 
         def log_message(self, fmt, *args):          # quiet: the terminal shows the URL only
             pass
@@ -465,16 +549,28 @@ def make_handler(session: Session, token: str):
             self.wfile.write(body)
 
         def _json(self, code: int, obj) -> None:
-            self._send(code, json.dumps(obj).encode(), "application/json")
+            self._send(code, to_json(obj).encode(), "application/json")
 
         def _body(self) -> dict:
-            n = int(self.headers.get("Content-Length") or 0)
-            if n > 10_000_000:
+            n = self.headers.get("Content-Length") or "0"
+            if not n.isdigit():
+                raise GuiError(f"bad Content-Length {n!r}")
+            if int(n) > 10_000_000:
                 raise GuiError("request too large")
             try:
-                d = json.loads(self.rfile.read(n) or b"{}")
-            except json.JSONDecodeError as e:
-                raise GuiError(f"request body is not JSON ({e})") from None
+                raw = self.rfile.read(int(n))
+            except TimeoutError:
+                raise GuiError(f"request body: nothing for {TIMEOUT_S:g} s") from None
+            if len(raw) < int(n):
+                raise GuiError("request body is shorter than its Content-Length")
+
+            def no_constant(c):
+                raise GuiError(f"request body: {c} is not JSON")
+
+            try:
+                d = json.loads(raw or b"{}", parse_constant=no_constant)
+            except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
+                raise GuiError(f"request body is not JSON ({str(e).splitlines()[0]})") from None
             if not isinstance(d, dict):
                 raise GuiError("request body must be a JSON object")
             return d
@@ -502,9 +598,8 @@ def make_handler(session: Session, token: str):
                 elif method == "POST" and path == "/api/preview":
                     d = self._body()
                     pl = self._placement(d)
-                    img, info = session.preview(pl, int(d.get("t", pl.frame)))
-                    self._send(200, _jpeg(img), "image/jpeg",
-                               {"X-Preview-Info": json.dumps(info)})
+                    img, info = session.preview(pl, d.get("t", pl.frame))
+                    self._send(200, _jpeg(img), "image/jpeg", {"X-Preview-Info": to_json(info)})
                 elif method == "POST" and path == "/api/anchors":
                     self._json(200, session.edit_anchors(self._body()))
                 elif method == "POST" and path == "/api/track":
@@ -513,10 +608,10 @@ def make_handler(session: Session, token: str):
                     self._json(200, session.save(self._placement(self._body())))
                 else:
                     self._json(404, {"error": f"no such endpoint: {method} {path}"})
-            except ValueError as e:                 # GuiError, config and stage errors
-                self._json(400, {"error": str(e).splitlines()[0] if str(e) else repr(e)})
+            except (ValueError, dag.FlowError) as e:     # GuiError, config and stage errors
+                self._json(400, {"error": _one_line(e)})
             except Exception as e:                  # noqa: BLE001 - reported to the page
-                self._json(500, {"error": f"{type(e).__name__}: {e}"})
+                self._json(500, {"error": f"{type(e).__name__}: {_one_line(e)}"})
 
         def do_GET(self):
             self._dispatch("GET")
@@ -527,12 +622,82 @@ def make_handler(session: Session, token: str):
     return Handler
 
 
+class _Server(ThreadingHTTPServer):
+    """A ThreadingHTTPServer with a fixed pool of WORKERS request threads instead of a thread
+    per connection. A connection waits for its first bytes in one watcher thread (a selector,
+    no thread of its own) and is closed after TIMEOUT_S of silence; once it has sent something
+    a worker handles it, and the handler's socket timeout frees the worker from a client that
+    stalls mid-request. The threads are daemons, so Ctrl-C never waits on a request."""
+
+    daemon_threads = True
+    request_queue_size = 64                         # the listen backlog (socketserver: 5)
+
+    def __init__(self, address, handler, workers: int = WORKERS):
+        super().__init__(address, handler)
+        self.idle_s = TIMEOUT_S
+        self._jobs = queue.SimpleQueue()            # (socket, address) | None: stop
+        self._new = queue.SimpleQueue()             # accepted, for the watcher to register
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._closing = False
+        self._pool = [threading.Thread(target=self._work, name=f"flow-gui-{i}", daemon=True)
+                      for i in range(workers)]
+        self._pool.append(threading.Thread(target=self._watch, name="flow-gui-idle",
+                                           daemon=True))
+        for th in self._pool:
+            th.start()
+
+    def process_request(self, request, client_address):
+        self._new.put((request, client_address))
+        self._wake_w.send(b"x")
+
+    def _work(self) -> None:
+        while (job := self._jobs.get()) is not None:
+            self.process_request_thread(*job)       # handles, reports errors, closes
+
+    def _watch(self) -> None:
+        waiting = {}                                # socket -> (address, deadline)
+        with selectors.DefaultSelector() as sel:
+            sel.register(self._wake_r, selectors.EVENT_READ)
+            while not self._closing:
+                now = time.monotonic()
+                first = min((d for _, d in waiting.values()), default=None)
+                ready = sel.select(None if first is None else max(0.0, first - now))
+                for key, _ in ready:
+                    if key.fileobj is self._wake_r:
+                        self._wake_r.recv(4096)
+                    else:                           # it sent something (or hung up)
+                        sel.unregister(key.fileobj)
+                        self._jobs.put((key.fileobj, waiting.pop(key.fileobj)[0]))
+                while not self._new.empty():
+                    sock, addr = self._new.get()
+                    sel.register(sock, selectors.EVENT_READ)
+                    waiting[sock] = (addr, time.monotonic() + self.idle_s)
+                now = time.monotonic()
+                for sock in [k for k, (_, d) in waiting.items() if d <= now]:
+                    sel.unregister(sock)
+                    del waiting[sock]
+                    self.shutdown_request(sock)
+        for sock in waiting:
+            self.shutdown_request(sock)
+
+    def server_close(self):
+        super().server_close()
+        if not self._closing:
+            self._closing = True
+            self._wake_w.send(b"x")
+            for _ in self._pool[:-1]:
+                self._jobs.put(None)
+            self._pool[-1].join(timeout=5)
+            self._wake_r.close()
+            self._wake_w.close()
+
+
 def serve(session: Session, *, port: int = 0, token: str | None = None):
-    """(server, url): a ThreadingHTTPServer on 127.0.0.1 (never another interface) at `port`
-    (0: a free one) requiring `token` (default: a random one). Call serve_forever()."""
+    """(server, url): an HTTP server on 127.0.0.1 (never another interface) at `port` (0: a
+    free one) requiring `token` (default: a random one), handling WORKERS requests at a time
+    and closing connections silent for TIMEOUT_S. Call serve_forever()."""
     token = token or secrets.token_urlsafe(24)
-    server = ThreadingHTTPServer(("127.0.0.1", port), make_handler(session, token))
-    server.daemon_threads = True
+    server = _Server(("127.0.0.1", port), make_handler(session, token))
     host, prt = server.server_address[:2]
     return server, f"http://{host}:{prt}/?token={token}"
 
