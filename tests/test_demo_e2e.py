@@ -4,6 +4,7 @@ rerun computes nothing, and the scene stage's ground truth is self-consistent.""
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import textwrap
@@ -38,7 +39,10 @@ def demo(tmp_path_factory):
 
 def test_flow_run_makes_a_playable_mp4_and_contact_sheet(demo):
     tmp, cfg, r = demo
-    assert "scene" in r.stderr and "frame/s" in r.stderr  # progress bars on stderr
+    # stderr is not a terminal here: timestamped start/end lines per stage, no \r bars
+    assert "\r" not in r.stderr
+    assert re.search(r"\d\d:\d\d:\d\d decode +ran in [\d.]+ s \([\d.]+ frames/s\)", r.stderr)
+    assert "output: " in r.stdout and str(tmp / "out" / "demo.mp4") in r.stdout
     info = _video.probe(tmp / "out" / "demo.mp4")
     assert info.src_frames == 12 and (info.src_width, info.src_height) == (192, 144)
     assert abs(info.src_fps - 30.0) < 0.01

@@ -86,6 +86,8 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
     from stages.evaluate._scores import (ghost_pixels, region_scores, ring_darkening,
                                          skin_rings, warping_errors)
 
+    phases = progress(4 + (scene is not None and pose is not None) + (oracle is not None),
+                      "scores")                   # warping, fidelity, ghosts, rings, ...
     src = camera["frames"][:]
     soft = np.asarray(regions["bracelet"][:], np.float32)
     bg = np.asarray(regions["background"][:], bool)
@@ -93,13 +95,16 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
     vids = {"preview": preview["frames"][:], "enhanced": srgb["frames"][:],
             "final": blend["frames"][:]}
     warp = warping_errors(vids, src, M)
+    phases()
     both = M[1:] & M[:-1]
     consistency = {k: _mean([np.abs(v[t + 1].astype(np.float32) - v[t].astype(np.float32))
                              [both[t]].mean() / 255.0 if both[t].any() else np.nan
                              for t in range(len(v) - 1)]) for k, v in vids.items()}
     fidelity = np.array([region_scores(vids["final"][t], vids["preview"][t], M[t])
                          for t in range(len(src))])
+    phases()
     ghosts = ghost_pixels(vids["final"], vids["enhanced"], soft)
+    phases()
     arm = None           # the skin ring: the observed arm, where the landmark stage saw one
     if landmarks is not None and "mask" in landmarks:
         arm = np.asarray(landmarks["mask"][:]) > 0
@@ -113,6 +118,7 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
     ring, ring_dark = ring_darkening(vids["enhanced"], vids["preview"], soft, rings=rings)
     ring_f, ring_dark_f = ring_darkening(vids["final"], vids["preview"], soft, rings=rings)
     drawn = np.isfinite(ring)
+    phases()
     report = {
         "frames": int(len(src)),
         "warping_error_in_M": {k: _mean(v) for k, v in warp.items()},
@@ -154,6 +160,7 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
                           "max_rotation_deg": float(np.max(rot)),
                           "max_translation_mm": float(1000 * np.max(trans))}
         report["occlusion_iou"] = _occlusion_iou(occlude, splat, scene, truth, idx)
+        phases()
     if cfg.annotations is not None:
         from stages.evaluate.real import score_run
 
@@ -166,6 +173,7 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
             sc = np.array([region_scores(v[t], orc[t], region[t]) for t in range(len(v))])
             report["vs_oracle_in_M_and_M_surr"][k] = {"psnr_db": _mean(sc[:, 0]),
                                                        "ssim": _mean(sc[:, 1])}
+        phases()
     (out_dir / "metrics.json").write_text(json.dumps(report, indent=2))
     return {"warp_preview": warp["preview"], "warp_enhanced": warp["enhanced"],
             "warp_final": warp["final"], "ghost_pixels": ghosts, "ring_ratio": ring,

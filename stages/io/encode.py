@@ -34,7 +34,7 @@ def _encode_inputs(c: EncodeCfg) -> dict:
        nokey=("output", "contact_sheet", "side_by_side"),
        exports=lambda c: {"video.mp4": c.output, "contact.png": c.contact_sheet,
                           "side_by_side.mp4": c.side_by_side if c.sides else None}, version=1)
-def encode(frames, source, *, cfg: EncodeCfg, out_dir, **sides) -> dict:
+def encode(frames, source, *, cfg: EncodeCfg, out_dir, progress, **sides) -> dict:
     """Encode frames as H.264 mp4 at the source fps, with the source audio, and a contact sheet."""
     import numpy as np
 
@@ -45,24 +45,27 @@ def encode(frames, source, *, cfg: EncodeCfg, out_dir, **sides) -> dict:
     sattrs = source.attrs
     fps = float(sattrs.get("fps", 30.0))
     chunk = arr.chunks[0]
+    tick = progress(T * (2 if cfg.sides else 1), "encode")
 
     def gen():
         for t0 in range(0, T, chunk):
-            yield from arr[t0:min(T, t0 + chunk)]
+            part = arr[t0:min(T, t0 + chunk)]
+            yield from part
+            tick(len(part))
 
     audio = sattrs.get("source") if cfg.audio and sattrs.get("has_audio") else None
     encode_mp4(gen(), out_dir / "video.mp4", fps=fps, audio_from=audio,
                audio_start_s=float(sattrs.get("audio_start_s", 0.0)), crf=cfg.crf)
     if cfg.sides:
         _side_by_side([sides[f"side{i}"]["frames"] for i in range(len(cfg.sides))] + [arr],
-                      cfg.sides + [cfg.input], out_dir / "side_by_side.mp4", fps, cfg.crf)
+                      cfg.sides + [cfg.input], out_dir / "side_by_side.mp4", fps, cfg.crf, tick)
     picks = np.unique(np.linspace(0, T - 1, min(cfg.sheet_frames, T)).round().astype(int))
     contact_sheet([arr[int(i)] for i in picks], out_dir / "contact.png",
                   labels=[f"frame {int(i)}" for i in picks])
     return {"attrs": {"fps": fps, "frames": T, "audio": bool(audio)}}
 
 
-def _side_by_side(arrays, labels, path, fps: float, crf: int) -> None:
+def _side_by_side(arrays, labels, path, fps: float, crf: int, tick=lambda n: None) -> None:
     """Panels of several frame arrays (same T, H, W) in one mp4, each labelled."""
     import cv2
     import numpy as np
@@ -83,5 +86,6 @@ def _side_by_side(arrays, labels, path, fps: float, crf: int) -> None:
                                 2, cv2.LINE_AA)
                     panels.append(im)
                 yield np.hstack(panels)
+            tick(parts[0].shape[0])
 
     encode_mp4(gen(), path, fps=fps, crf=crf, preset="veryfast")   # a viewing aid: speed first
