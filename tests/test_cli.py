@@ -234,3 +234,31 @@ def test_bad_stores_and_destinations_are_one_line_errors(cfg_file, tmp_path, mon
     assert r.exit_code == 0 and "read-only" in r.output, r.output
     assert "is read-only and 1 stage(s) need computing (t_sum)" in one_line_error(
         ["run", str(cfg_file), "--until", "t_sum"])
+
+
+def test_an_export_to_a_full_disk_is_one_line_and_leaves_no_partial(tmp_path, monkeypatch):
+    import errno
+    import json
+    import shutil
+
+    import dag
+    import executor
+
+    dest = tmp_path / "out" / "v.mp4"
+    p = dag.plan(dag.load_config(None, [f"encode.output={dest}", "encode.contact_sheet=null"]),
+                 store=tmp_path / "s")
+    node = p.nodes["encode"]
+    art = p.store.artifact("encode", node.key)
+    (art.dir / "files").mkdir(parents=True)
+    (art.dir / "files" / "video.mp4").write_bytes(b"x" * 1000)
+    art.done_path.write_text(json.dumps({"file_hash": {}, "outputs": [], "files": []}))
+
+    def full(src, dst):
+        Path(dst).write_bytes(b"x" * 10)                 # what a full disk leaves half-written
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(shutil, "copyfile", full)
+    r = executor._Run(p, 1, None, True, None, False)
+    with pytest.raises(dag.FlowError, match="cannot write .*v.mp4: No space left on device"):
+        r.export(node)
+    assert not dest.exists() and list(dest.parent.iterdir()) == []
