@@ -1,8 +1,9 @@
 """`flow gui`: the HTTP API through a client against the real server (token, 127.0.0.1 only,
 preview against the demo's ground truth, anchors, tracking, saving into a config and a sweep,
-strict JSON with lost tracks, 400 for bad requests, idle connections on a bounded pool), and
-the page in headless Chromium driven by Playwright (click, drag, slider, anchor, save,
-scrubbing across lost tracks)."""
+strict JSON with lost tracks, 400 for bad requests, idle connections on a bounded pool, the
+hidden frames' marks, the final look, picking the bracelet), and the page in headless Chromium
+driven by Playwright (click, drag, slider, anchor, save, scrubbing across lost tracks, marks,
+play and pause, final look, the bracelet list)."""
 
 from __future__ import annotations
 
@@ -30,22 +31,41 @@ from cli import gui as _gui
 
 ROOT = Path(__file__).resolve().parents[1]
 SETS = ["scene.frames=48", "decode.end=12", "splat.n=3000"]   # 12 frames at 2x the demo speed
+# 8 frames at 2x the demo speed and half its size: the anchors are lost after frame ~4, so
+# the pose stage hides the last frames (what the slider's marks show), and the flow until srgb
+# takes seconds
+TINY = ["scene.frames=48", "decode.end=8", "scene.width=320", "scene.height=240",
+        "splat.n=2000"]
 ARTIFACTS = ROOT / "out" / "test-artifacts"
+
+
+@contextlib.contextmanager
+def _serving(tmp, sets):
+    cfg = tmp / "demo.yaml"
+    shutil.copy(ROOT / "configs" / "demo.yaml", cfg)
+    session = _gui.Session(cfg, sets, str(tmp / "store"))
+    srv, url = _gui.serve(session)
+    th = threading.Thread(target=srv.serve_forever, daemon=True)
+    th.start()
+    try:
+        yield {"session": session, "server": srv, "url": url, "cfg": cfg, "tmp": tmp,
+               "sets": sets, "token": url.split("token=")[1], "base": url.split("/?")[0]}
+    finally:
+        srv.shutdown()
+        srv.server_close()
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("gui")
-    cfg = tmp / "demo.yaml"
-    shutil.copy(ROOT / "configs" / "demo.yaml", cfg)
-    session = _gui.Session(cfg, SETS, str(tmp / "store"))
-    srv, url = _gui.serve(session)
-    th = threading.Thread(target=srv.serve_forever, daemon=True)
-    th.start()
-    yield {"session": session, "server": srv, "url": url, "cfg": cfg, "tmp": tmp,
-           "token": url.split("token=")[1], "base": url.split("/?")[0]}
-    srv.shutdown()
-    srv.server_close()
+    with _serving(tmp_path_factory.mktemp("gui"), SETS) as srv:
+        yield srv
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """A server over the tiny demo (TINY), for the marks, the final look and the bracelet."""
+    with _serving(tmp_path_factory.mktemp("gui-tiny"), TINY) as srv:
+        yield srv
 
 
 def _req(srv, path, body=None, token=True):
@@ -479,3 +499,250 @@ def test_the_page_in_headless_chromium(server):
     assert sec["roll_deg"] == roll
     assert any(np.hypot(x - ax, y - ay) < 1.5 for x, y in sec["anchors"])
     assert (ARTIFACTS / "gui.png").stat().st_size > 20_000
+
+
+def _pose_artifact(srv):
+    """The pose stage's artifact of the config as saved (what `flow run` would read)."""
+    p = dag.plan(dag.load_config(srv["cfg"], srv["sets"]), until="pose", store=srv["tmp"] / "store")
+    art = p.store.artifact("pose", p.nodes["pose"].key)
+    assert art.is_done()                               # track ran this very config
+    return art.group()
+
+
+def test_track_sends_the_hidden_frames_the_pose_artifact_has(tiny):
+    pl = json.loads(_req(tiny, "/api/state")[1])["placement"]
+    assert _strict(_req(tiny, "/api/marks")[1].decode()) == {"tracked": False, "frames": 8,
+                                                             "marks": []}
+    code, body, _ = _req(tiny, "/api/track", {"placement": pl})
+    assert code == 200, body
+    r = _strict(body.decode())
+    assert _req(tiny, "/api/save", {"placement": pl})[0] == 200
+    g = _pose_artifact(tiny)
+    hidden, shown, flag = list(g.attrs["hidden"]), np.asarray(g["shown"][:]), g["flag"][:]
+    assert hidden, "the tiny scene should lose the anchors (see TINY)"
+    assert r["hidden"] == hidden and r["shown"] == [round(float(v), 3) for v in shown]
+    by_t = {m["t"]: m for m in r["marks"]}
+    assert sorted(t for t, m in by_t.items() if m["kind"] == "hidden") == \
+        np.flatnonzero(shown == 0).tolist()
+    for h in hidden:                                    # each hidden frame says why
+        for t in range(h["frames"][0], h["frames"][1] + 1):
+            assert by_t[t]["kind"] == "hidden" and h["why"] in by_t[t]["why"], by_t[t]
+    assert sorted(t for t, m in by_t.items() if m["kind"] == "fading") == \
+        np.flatnonzero((shown > 0) & (shown < 1)).tolist()
+    assert all(flag[t] != 0 for t, m in by_t.items() if m["kind"] == "flagged")
+    assert set(by_t) >= set(np.flatnonzero((flag != 0) | (shown < 1)).tolist())
+    assert _strict(_req(tiny, "/api/marks")[1].decode()) == {"tracked": True, "frames": 8,
+                                                             "marks": r["marks"]}
+    assert _gui.marks([1, 0.5, 0, 1], [{"frames": [2, 2], "why": "x"}], [0, 0, 2, 1]) == [
+        {"t": 1, "kind": "fading", "why": "fading next to hidden frames (opacity 0.50)"},
+        {"t": 2, "kind": "hidden", "why": "hidden: x"},
+        {"t": 3, "kind": "flagged", "why": "pose interpolated (too few PnP inliers)"}]
+
+
+def _bracelet_mask(preview, frame):
+    """bool[H,W]: where the preview's bracelet is (it changed the frame by > 40 levels)."""
+    return np.abs(preview.astype(int) - frame.astype(int)).max(-1) > 40
+
+
+def test_final_look_runs_in_the_background_and_relights_the_bracelet(tiny):
+    s = tiny["session"]
+    pl = json.loads(_req(tiny, "/api/state")[1])["placement"]
+    t = pl["frame"]
+    t0 = time.monotonic()
+    code, body, _ = _req(tiny, "/api/look", {"placement": pl, "t": t})
+    assert code == 202 and time.monotonic() - t0 < 5, (code, body[:200])
+    prog = _strict(body.decode())
+    assert prog["state"] == "running" and prog["stage"] == "srgb" and prog["of"] > prog["done"]
+    t1 = time.monotonic()                              # other requests are served meanwhile
+    assert _req(tiny, "/api/state")[0] == 200 and time.monotonic() - t1 < 1.0
+    deadline = time.monotonic() + 300
+    while code == 202 and time.monotonic() < deadline:
+        time.sleep(0.3)
+        code, body, hdr = _req(tiny, "/api/look", {"placement": pl, "t": t})
+    assert code == 200 and hdr["Content-Type"] == "image/jpeg", body[:200]
+    info = _strict(hdr["X-Look-Info"])
+    assert info["stage"] == "srgb" and info["t"] == t
+    look = _img(body)
+    frame = np.asarray(s.frames[t])
+    prev = _img(_req(tiny, "/api/preview", {"placement": pl, "t": t})[1])
+    m = _bracelet_mask(prev, frame)
+    assert m.sum() > 100, m.sum()
+    inside = np.abs(look.astype(int) - prev.astype(int))[m].mean()
+    ys, xs = np.nonzero(m)
+    far = np.ones(m.shape, bool)                       # M_bg keeps the input's bytes
+    far[max(0, ys.min() - 60):ys.max() + 60, max(0, xs.min() - 60):xs.max() + 60] = False
+    outside = np.abs(look.astype(int) - prev.astype(int))[far].mean()
+    assert inside > 8 and outside < 0.5, (inside, outside)  # the same JPEG blocks far away
+    t2 = time.monotonic()                              # every frame is in the store now
+    for u in range(s.T):
+        code, raw, hdr = _req(tiny, "/api/look", {"placement": pl, "t": u})
+        assert code == 200 and _img(raw).shape == frame.shape
+    assert time.monotonic() - t2 < 0.3 * s.T
+    code = 202                                         # the smoothed look: blend
+    while code == 202 and time.monotonic() < deadline:
+        code, raw, hdr = _req(tiny, "/api/look", {"placement": pl, "t": t, "stage": "blend"})
+        time.sleep(0.3)
+    assert code == 200 and _strict(hdr["X-Look-Info"])["stage"] == "blend"
+    for bad in ({"placement": pl, "t": t, "stage": "decode"}, {"placement": pl, "t": 99},
+                {"placement": pl, "t": None}):
+        code, raw, _ = _req(tiny, "/api/look", bad)
+        assert code == 400 and "\n" not in _strict(raw.decode())["error"], (bad, raw)
+
+
+def test_the_page_marks_hidden_frames_plays_and_shows_the_final_look(tiny):
+    chromium, sync_api = _chromium()
+    s = tiny["session"]
+    errors = []
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=chromium, headless=True,
+                                    args=["--no-sandbox"])
+        page = browser.new_page(viewport={"width": 1300, "height": 800})
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(tiny["url"])
+        page.wait_for_selector("canvas[data-ready]", timeout=60_000)
+        page.click("#track")
+        page.wait_for_function("document.getElementById('status').textContent"
+                               ".startsWith('tracked')", timeout=120_000)
+        ticks = page.eval_on_selector_all(
+            "#marks .tick", "ts => ts.map(e => [+e.dataset.t, e.className, e.title])")
+        shown = np.asarray(_pose_artifact(tiny)["shown"][:])
+        hidden = [t for t, c, _ in ticks if "hidden" in c]
+        assert hidden and hidden == np.flatnonzero(shown == 0).tolist(), ticks
+        assert all(title.startswith(f"frame {t}: hidden: ") for t, c, title in ticks
+                   if "hidden" in c)
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / "gui-marks.png"), full_page=True)
+
+        def samples(seconds):
+            out = []
+            for _ in range(int(seconds / 0.05)):
+                out.append(page.evaluate("[document.getElementById('view').dataset.t, "
+                                         "document.getElementById('frameval').textContent]"))
+                page.wait_for_timeout(50)
+            return out
+
+        page.click("#play")                    # 8 frames at 30 fps, looping
+        seen = samples(1.5)
+        assert page.locator("#play").inner_text() == "pause"
+        drawn = sum(a[0] != b[0] for a, b in zip(seen, seen[1:]))
+        labels = sum(a[1] != b[1] for a, b in zip(seen, seen[1:]))
+        assert drawn >= 4 and labels >= 8, (drawn, labels, seen)
+        page.click("#play")                    # pause
+        page.wait_for_timeout(300)             # a preview in flight lands
+        still = samples(0.6)
+        assert len(set(map(tuple, still))) == 1 and page.locator("#play").inner_text() == "play"
+        t = int(still[0][0])
+        page.click("#look")                    # srgb is in the store (the test before)
+        page.wait_for_selector("canvas[data-look=srgb]", timeout=120_000)
+        assert page.locator("#status").inner_text().startswith("final look (srgb) of frame")
+        page.focus("#frame")
+        page.keyboard.press("ArrowLeft" if t else "ArrowRight")
+        u = t - 1 if t else 1
+        page.wait_for_selector(f"canvas[data-look=srgb][data-t='{u}']", timeout=30_000)
+        page.locator("#s-roll").fill("10")     # a placement edit: back to the preview
+        page.locator("#s-roll").dispatch_event("input")
+        page.wait_for_selector("canvas[data-look='']", timeout=30_000)
+        assert page.locator("#look").inner_text() == "final look"
+        assert "stale" in page.locator("#marks").get_attribute("class")
+        page.select_option("#kind", "silver_bangle")        # the bracelet list
+        page.wait_for_function("document.getElementById('status').textContent"
+                               ".startsWith('bracelet: silver_bangle')", timeout=60_000)
+        assert s.splat_info() == {"impl": "builtin", "kind": "silver_bangle"}
+        page.select_option("#kind", "file")
+        assert page.locator("#path").is_visible()
+        page.fill("#path", str(tiny["tmp"] / "missing.glb"))
+        page.click("#load")
+        page.wait_for_selector("#status.err", timeout=30_000)
+        assert "file not found" in page.locator("#status").inner_text()
+        browser.close()
+    assert not errors, errors
+    assert s.splat_info()["kind"] == "silver_bangle"          # a bad file changed nothing
+
+
+def test_pick_the_bracelet_by_kind_or_file_and_save_it(tiny):
+    s, cfg = tiny["session"], tiny["cfg"]
+    st = _strict(_req(tiny, "/api/state")[1].decode())
+    assert "silver_bangle" in st["kinds"] and "glass_beads" in st["kinds"]
+    pl = st["placement"]
+    t = pl["frame"]
+    frame = np.asarray(s.frames[t])
+
+    def preview():
+        return _img(_req(tiny, "/api/preview", {"placement": pl, "t": t})[1])
+
+    def pick(body):
+        code, raw, _ = _req(tiny, "/api/splat", body)
+        return code, _strict(raw.decode())
+
+    assert pick({"kind": "gold_bangle"})[0] == 200
+    gold = preview()
+    code, r = pick({"kind": "stone_bangle"})
+    assert code == 200 and r["splat"] == {"impl": "builtin", "kind": "stone_bangle"}
+    assert _strict(_req(tiny, "/api/state")[1].decode())["splat"] == r["splat"]
+    stone = preview()
+    m = _bracelet_mask(gold, frame) | _bracelet_mask(stone, frame)
+    assert np.abs(gold.astype(int) - stone.astype(int))[m].mean() > 15   # another look
+    garbage = tiny["tmp"] / "garbage.ply"
+    garbage.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\n"
+                        b"end_header\n1\n")
+    (tiny["tmp"] / "notes.txt").write_text("not a bracelet")
+    for body, says in [({"kind": "tin_bangle"}, "unknown kind"),
+                       ({"path": str(tiny["tmp"] / "missing.ply")}, "file not found"),
+                       ({"path": str(tiny["tmp"])}, "not a file"),
+                       ({"path": str(tiny["tmp"] / "notes.txt")}, "unsupported file type"),
+                       ({"path": str(garbage)}, "splat"),
+                       ({"path": ""}, "expected a file name"),
+                       ({}, "give kind"), ({"kind": "gold_bangle", "path": "x.ply"}, "give kind")]:
+        code, r = pick(body)
+        assert code == 400 and says in r["error"] and "\n" not in r["error"], (body, r)
+    assert s.splat_info() == {"impl": "builtin", "kind": "stone_bangle"}   # unchanged
+    # a file: the splat stage's own PLY of the stone bangle (3DGS), so the look is the same
+    ply = tiny["tmp"] / "stone.ply"
+    ps = dag.plan(s.cfg, until="splat", store=tiny["tmp"] / "store")
+    shutil.copy(ps.store.artifact("splat", ps.nodes["splat"].key).files_dir() / "bracelet.ply",
+                ply)
+    code, r = pick({"path": str(ply)})
+    assert code == 200 and r["splat"] == {"impl": "ply", "path": str(ply)}, r
+    assert np.abs(preview().astype(int) - stone.astype(int))[m].mean() < 3
+    assert _req(tiny, "/api/save", {"placement": pl})[0] == 200
+    assert yaml.safe_load(cfg.read_text())["splat"] == {"impl": "ply", "path": str(ply)}
+    code, r = pick({"kind": "silver_bangle"})
+    assert code == 200
+    assert _req(tiny, "/api/save", {"placement": pl})[0] == 200
+    text = cfg.read_text()
+    assert yaml.safe_load(text)["splat"] == {"impl": "builtin", "kind": "silver_bangle"}
+    assert "# The built-in demo" in text
+    saved = dag.plan(dag.load_config(cfg, TINY), until="splat", store=tiny["tmp"] / "store")
+    ours = dag.plan(s.cfg, until="splat", store=tiny["tmp"] / "store")
+    assert saved.nodes["splat"].key == ours.nodes["splat"].key
+    assert saved.store.artifact("splat", saved.nodes["splat"].key).is_done()
+
+
+def test_a_sweep_point_saves_the_bracelet_under_points(tmp_path):
+    shutil.copy(ROOT / "configs" / "demo.yaml", tmp_path / "demo.yaml")
+    sweep = tmp_path / "sweep.yaml"
+    sweep.write_text("base: demo.yaml\nset:\n  scene.frames: 8\n  splat.n: 2000\n"
+                     "grid:\n  scene.seed: [0, 1]\n")
+    s = _gui.Session(sweep, [], str(tmp_path / "st"), "scene.seed=1")
+    s.set_splat({"kind": "jade_beads"})
+    s.save(s.placement)
+    from executor import sweep_points
+
+    vals = dict(sweep_points(yaml.safe_load(sweep.read_text()), tmp_path))
+    assert vals["scene.seed=1"]["splat"] == {"impl": "builtin", "kind": "jade_beads", "n": 2000}
+    assert vals["scene.seed=0"]["splat"]["kind"] == "gold_bangle"          # untouched
+    ps = dag.plan(s.cfg, until="splat", store=tmp_path / "st")    # another impl: a PLY file
+    ply = tmp_path / "jade.ply"
+    shutil.copy(ps.store.artifact("splat", ps.nodes["splat"].key).files_dir() / "bracelet.ply",
+                ply)
+    s.set_splat({"path": str(ply)})
+    s.save(s.placement)
+    point = yaml.safe_load(sweep.read_text())["points"]["scene.seed=1"]
+    assert point["splat"] == {"impl": "ply", "path": str(ply)}
+    assert not [k for k in point if k.startswith("splat.")]
+    vals = dict(sweep_points(yaml.safe_load(sweep.read_text()), tmp_path))
+    assert vals["scene.seed=1"]["splat"] == {"impl": "ply", "path": str(ply)}   # n: not PLY's
+    again = dag.plan(dag.load_config(values=vals["scene.seed=1"]), until="splat",
+                     store=tmp_path / "st")
+    assert again.nodes["splat"].key == dag.plan(s.cfg, until="splat",
+                                                store=tmp_path / "st").nodes["splat"].key

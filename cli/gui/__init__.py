@@ -1,20 +1,32 @@
 """`flow gui`: place the bracelet in the browser (paper Fig. 3).
 
 A local HTTP server (bound to 127.0.0.1 only, a free port, a random token that every request
-must carry) serves one page of plain JavaScript (stages/_gui_page.html, no build step) and a
+must carry) serves one page of plain JavaScript (cli/gui/page.html, no build step) and a
 small JSON API over a `Session`:
 
     GET  /?token=T                  the page
-    GET  /api/state                 clip size, placement, anchors, whether it is tracked
+    GET  /api/state                 clip size and fps, placement, anchors, the bracelet and the
+                                    built-in kinds, whether it is tracked
     POST /api/preview   {placement, t}     JPEG: frame t with the bracelet rendered at the
                                     placement (t = placement frame) or at the tracked pose,
                                     hidden behind the forearm proxy
     GET  /api/anchors               the anchors and where they come from
     POST /api/anchors   {op: add|move|delete|set|detect, ...}
-    POST /api/track     {placement}        runs the flow until `pose` with this placement
-    POST /api/save      {placement}        writes the placement into the config (the keys
-                                    `place: manual` reads), so the next `flow run` re-runs
-                                    only what it invalidates
+    POST /api/track     {placement}        runs the flow until `pose` with this placement; the
+                                    answer has the frame slider's marks (hidden, fading and
+                                    flagged frames with their reasons)
+    GET  /api/marks                 those marks for the tracked placement (none if untracked)
+    POST /api/look      {placement, t, stage}  the relit look (`srgb`, or `blend`: smoothed)
+                                    of frame t: JPEG once the flow has run until that stage
+                                    for this placement; before that 202 with its progress
+                                    (the first request starts the run in the background; the
+                                    engine runs a stage for the whole clip, so every other
+                                    frame and a second request are then read from the store)
+    POST /api/splat     {kind} | {path}    the bracelet: a built-in kind or a file (3DGS PLY
+                                    or a mesh); previews use it and `save` writes it
+    POST /api/save      {placement}        writes the placement (and the bracelet picked) into
+                                    the config (the keys `place: manual` reads), so the next
+                                    `flow run` re-runs only what it invalidates
 
 The token goes in the query (`?token=`) or the `X-Flow-Token` header. Bad input gets 400 with
 `{"error": one line}`; JSON never carries NaN (a lost track's coordinates are null); WORKERS
@@ -45,6 +57,9 @@ import numpy as np
 PAGE = Path(__file__).with_name("page.html")
 WORKERS = 8             # request threads: at most this many requests are handled at once
 TIMEOUT_S = 10.0        # s a connection may stay silent, before or within its request
+LOOK_STAGES = ("srgb", "blend")     # what /api/look shows: relit (enhanced), or also smoothed
+MESH_EXTS = (".obj", ".glb", ".gltf", ".ply", ".stl")   # MeshCfg's files (a .ply may be 3DGS)
+PICK_KEYS = ("impl", "kind", "path")    # the `splat` keys the page's bracelet pick sets
 
 
 class GuiError(ValueError):
@@ -69,6 +84,101 @@ def _frame_index(v, T: int, what: str) -> int:
 def _rounded(points) -> list:
     """[[x, y], ...] px rounded to 0.01, the precision the GUI keeps and `save` writes."""
     return [[round(float(x), 2), round(float(y), 2)] for x, y in np.asarray(points, np.float64)]
+
+
+def _ply_properties(path: Path) -> list[str]:
+    """The vertex property names in a PLY file's header (its data is not read); GuiError when
+    the file does not start like a PLY."""
+    names, element = [], None
+    with open(path, "rb") as f:
+        if f.readline().strip() != b"ply":
+            raise GuiError(f"splat: {path} is not a PLY file (no 'ply' header)")
+        for _ in range(10000):                      # a header is a few dozen lines
+            words = f.readline().split()
+            if not words or words == [b"end_header"]:
+                break
+            if words[0] == b"element" and len(words) > 1:
+                element = words[1]
+            elif words[0] == b"property" and element == b"vertex":
+                names.append(words[-1].decode("utf-8", "replace"))
+    return names
+
+
+def splat_pick(req: dict) -> dict:
+    """The `splat` keys for the page's pick {kind: a built-in bracelet} or {path: a file}:
+    {impl: builtin, kind} | {impl: ply, path} for a 3DGS PLY (its header has the Gaussians'
+    properties) | {impl: mesh, path} for a mesh (MESH_EXTS). GuiError (one line) for an unknown
+    kind, a missing file, a folder or another file type."""
+    from stages.splat._bracelets import BRACELET_KINDS
+    from stages.splat.gaussians import REQUIRED_FIELDS
+
+    kind, path = req.get("kind"), req.get("path")
+    if (kind is None) == (path is None):
+        raise GuiError("splat: give kind (a built-in bracelet) or path (a file), not both")
+    if kind is not None:
+        if kind not in BRACELET_KINDS:
+            raise GuiError(f"splat: unknown kind {kind!r}; built-in kinds: "
+                           f"{', '.join(BRACELET_KINDS)}")
+        return {"impl": "builtin", "kind": kind}
+    if not isinstance(path, str) or not path.strip():
+        raise GuiError(f"splat: path: expected a file name, got {path!r}")
+    p = Path(path.strip()).expanduser()
+    if not p.exists():
+        raise GuiError(f"splat: file not found: {p}")
+    if not p.is_file():
+        raise GuiError(f"splat: {p} is not a file")
+    ext = p.suffix.lower()
+    if ext not in MESH_EXTS:
+        raise GuiError(f"splat: {p.name}: unsupported file type {ext or '(no extension)'}; "
+                       f"use a 3DGS .ply or a mesh: {', '.join(MESH_EXTS)}")
+    try:
+        gaussian = ext == ".ply" and set(REQUIRED_FIELDS) <= set(_ply_properties(p))
+    except OSError as e:
+        raise GuiError(f"splat: cannot read {p}: {e.strerror or e}") from None
+    return {"impl": "ply" if gaussian else "mesh", "path": str(p)}
+
+
+def marks(shown, hidden: list, flag, confidence=None) -> list[dict]:
+    """The frame slider's marks of a tracking, one per marked frame in order:
+    {t, kind: hidden | fading | flagged, why}. hidden: opacity 0 (shown f[T]), with the reason
+    of its run in the pose stage's `hidden` [{frames: [a, b], why}]; fading: 0 < opacity < 1
+    next to hidden frames; flagged: shown, but PnP could not solve the frame (flag u8[T] 1
+    interpolated, 2 held). confidence f[T] (optional) is added to `why`."""
+    shown, flag = np.asarray(shown, np.float64), np.asarray(flag)
+    why = {}
+    for h in hidden:
+        a, b = h["frames"]
+        why.update({i: h["why"] for i in range(int(a), int(b) + 1)})
+    held = {1: "pose interpolated (too few PnP inliers)",
+            2: "pose held from the nearest solved frame (too few PnP inliers)"}
+    out = []
+    for i in range(len(shown)):
+        if shown[i] <= 0:
+            m = {"t": i, "kind": "hidden", "why": f"hidden: {why.get(i, 'too little support')}"}
+        elif shown[i] < 1:
+            m = {"t": i, "kind": "fading", "why": f"fading next to hidden frames "
+                                                  f"(opacity {shown[i]:.2f})"}
+        elif flag[i] != 0:
+            m = {"t": i, "kind": "flagged", "why": held.get(int(flag[i]), f"flag {flag[i]}")}
+        else:
+            continue
+        if confidence is not None and math.isfinite(float(confidence[i])):
+            m["why"] += f"; confidence {float(confidence[i]):.2f}"
+        out.append(m)
+    return out
+
+
+@dataclass
+class _Look:
+    """A background run of the flow until a look stage for one placement (`Session.look`)."""
+
+    plan: object
+    stage: str
+    started: float = field(default_factory=time.monotonic)
+    finished: float | None = None
+    cached: bool = False
+    error: str | None = None
+    frames: object = None                           # the stage's frames once it is done
 
 
 @dataclass
@@ -151,8 +261,10 @@ class Session:
 
         self.config_path = Path(self.config_path)
         self.lock = threading.RLock()
+        self.splat: dict | None = None      # the page's bracelet pick (PICK_KEYS), if any
+        self.looks: dict[str, _Look] = {}   # final-look runs by what they were asked for
         self._values = self._read_values()
-        self.cfg = dag.load_config(values=self._values, overrides=list(self.overrides))
+        self.cfg = self._config()
         p = dag.plan(self.cfg, until="camera", store=self.store)
         self.plan_store = p.store
         self._run(p)
@@ -160,11 +272,8 @@ class Session:
         self.frames = self.camera["frames"]
         self.T, self.H, self.W = self.frames.shape[:3]
         self.K = np.asarray(self.camera["K"][:], np.float64)
-        ps = dag.plan(self.cfg, until="splat", store=self.store)
-        self._run(ps)
-        from stages.splat.gaussians import from_view
-
-        self.gauss = from_view(self._group(ps, "splat"))
+        self.fps = float(self._group(p, "decode").attrs.get("fps") or 30.0)
+        self.gauss = self._gaussians(self.cfg)
         self.place_cfg = self.cfg.stages["place"][1]
         self.placement = self._initial_placement()
         self.anchors: list | None = (None if getattr(self.place_cfg, "anchors", None) is None
@@ -185,6 +294,65 @@ class Session:
             raise ConfigError(f"gui: {self.config_path} is a sweep; choose a point with "
                               f"--point, one of: {', '.join(points)}")
         return points[self.point]
+
+    def _config(self, values: dict | None = None, pick: dict | None = None):
+        """The config of `values` (default: the file's or the point's) with the bracelet
+        `pick` (default: the page's, if any), then the command line's overrides, less those of
+        `splat` that the pick replaces or that its implementation does not know."""
+        import dag
+
+        values = json.loads(json.dumps(self._values if values is None else values))
+        pick = self.splat if pick is None else pick
+        pairs = dag.parse_set(list(self.overrides))
+        if pick is not None:
+            values["splat"] = self._splat_section(values.get("splat") or {}, pick)
+            known = dag.REGISTRY["splat"].impls[pick["impl"]].config.model_fields
+            pairs = [(k, v) for k, v in pairs if not k.startswith("splat.")
+                     or (k[6:] not in PICK_KEYS and k[6:].split(".")[0] in known)]
+        return dag.load_config(values=values, overrides=pairs)
+
+    @staticmethod
+    def _splat_section(base: dict, pick: dict | None) -> dict:
+        """The `splat` section with the pick: the same implementation keeps the section's
+        other keys, another one starts a section of its own (as `--set splat.impl=` does)."""
+        import dag
+
+        if pick is None:
+            return dict(base)
+        if base.get("impl", dag.REGISTRY["splat"].default) == pick["impl"]:
+            return {**base, **pick}
+        return dict(pick)
+
+    def _gaussians(self, cfg):
+        """The bracelet's Gaussians of this config (runs the splat stage if needed)."""
+        import dag
+        from stages.splat.gaussians import from_view
+
+        ps = dag.plan(cfg, until="splat", store=self.store)
+        try:
+            self._run(ps)
+        except dag.FlowError as e:
+            raise GuiError(str(e)) from None
+        return from_view(self._group(ps, "splat"))
+
+    def splat_info(self) -> dict:
+        """{impl, kind | path} of the bracelet in use."""
+        si, c = self.cfg.stages["splat"]
+        out = {"impl": si.impl}
+        out.update({k: getattr(c, k) for k in ("kind", "path") if hasattr(c, k)})
+        return out
+
+    def set_splat(self, req: dict) -> dict:
+        """Pick the bracelet (`splat_pick`): runs the splat stage for it (a failure leaves the
+        pick as it was); previews, track and look use it from then on, `save` writes it."""
+        pick = splat_pick(req)
+        cfg = self._config(pick=pick)
+        t0 = time.perf_counter()
+        gauss = self._gaussians(cfg)
+        with self.lock:
+            self.splat, self.cfg, self.gauss = pick, cfg, gauss
+        return {"splat": self.splat_info(), "gaussians": int(gauss.n),
+                "seconds": round(time.perf_counter() - t0, 2)}
 
     def _run(self, p) -> None:
         import executor
@@ -233,11 +401,14 @@ class Session:
         return Placement.from_dict(d, self.T, self.W, self.H)     # ManualCfg's roll, pitch, scale
 
     def state(self) -> dict:
+        from stages.splat._bracelets import BRACELET_KINDS
+
         with self.lock:
-            return {"frames": self.T, "width": self.W, "height": self.H,
+            return {"frames": self.T, "width": self.W, "height": self.H, "fps": self.fps,
                     "placement": self.placement.as_dict(), "anchors": self.anchors,
                     "anchors_source": self.anchors_source, "config": str(self.config_path),
-                    "point": self.point, "tracked": self._tracked_for(self.placement) is not None}
+                    "point": self.point, "tracked": self._tracked_for(self.placement) is not None,
+                    "splat": self.splat_info(), "kinds": list(BRACELET_KINDS)}
 
     # -- rendering --------------------------------------------------------------------------
     def pose_of(self, pl: Placement) -> np.ndarray:
@@ -254,9 +425,16 @@ class Session:
     def _tracked_for(self, pl: Placement):
         tr = self.tracked
         if (tr is None or tr["placement"] != pl.as_dict()
-                or tr["anchors"] != self._config_anchors()):
+                or tr["anchors"] != self._config_anchors() or tr["splat"] != self.splat):
             return None
         return tr
+
+    def marks(self) -> dict:
+        """The frame slider's marks (`marks`) of the session placement's tracking."""
+        with self.lock:
+            tr = self._tracked_for(self.placement)
+        return {"tracked": tr is not None, "frames": self.T,
+                "marks": [] if tr is None else tr["marks"]}
 
     def preview(self, pl: Placement, t: int) -> tuple[np.ndarray, dict]:
         """(u8[H,W,3] frame t with the bracelet, info): at the placement frame the bracelet
@@ -359,10 +537,10 @@ class Session:
                                "detect or auto")
             return {"anchors": self.anchors, "anchors_source": self.anchors_source}
 
-    def _config_for(self, pl: Placement, anchors):
+    def _config_for(self, pl: Placement, anchors, pick: dict | None = None):
         """The config with `place: manual` at this placement (the place section's other keys
-        that manual knows are kept), then the command line's overrides."""
-        import dag
+        that manual knows are kept) and the bracelet pick (default: the page's), then the
+        command line's overrides."""
         from stages.geometry.place import ManualCfg
 
         values = json.loads(json.dumps(self._values))
@@ -371,7 +549,7 @@ class Session:
                and k not in ("depth", "anchors")}
         sec.update(impl="manual", depth=None, anchors=anchors, **pl.as_dict())
         values["place"] = sec
-        return dag.load_config(values=values, overrides=list(self.overrides))
+        return self._config(values, pick)
 
     def _detect(self, pl: Placement) -> list:
         import dag
@@ -390,40 +568,110 @@ class Session:
         import dag
 
         with self.lock:
-            anchors = self._config_anchors()
-        p = dag.plan(self._config_for(pl, anchors), until="pose", store=self.store)
+            anchors, pick = self._config_anchors(), self.splat
+        p = dag.plan(self._config_for(pl, anchors, pick), until="pose", store=self.store)
         t0 = time.perf_counter()
         try:
             self._run(p)
         except dag.FlowError as e:
             raise GuiError(str(e)) from None
         g = self._group(p, "pose")
-        tr = {"placement": pl.as_dict(), "anchors": anchors,
+        tr = {"placement": pl.as_dict(), "anchors": anchors, "splat": pick,
               "poses": np.asarray(g["poses"][:], np.float64),
               "tracks": np.asarray(g["tracks"][:], np.float32),
               "visible": np.asarray(g["visible"][:]).astype(bool)}
         if "shown" in g:
             tr["shown"] = np.asarray(g["shown"][:], np.float64)
         flag = np.asarray(g["flag"][:])
+        shown = tr.get("shown", np.ones(self.T))
+        hidden = list(g.attrs.get("hidden") or [])
+        tr["marks"] = marks(shown, hidden, flag,
+                            np.asarray(g["confidence"][:]) if "confidence" in g else None)
         with self.lock:
             self.tracked = tr
             self.placement = pl
             if self.anchors_source == "detected":     # show the ones this placement got
                 self.anchors = _rounded(self._group(p, "place")["anchors"][:])
-        shown = np.asarray(g["shown"][:], np.float64) if "shown" in g else np.ones(self.T)
         from stages.geometry._safe import summary
 
         return {"frames": self.T, "flagged": int((flag != 0).sum()),
                 "median_reproj_px": g.attrs.get("median_reproj_px"),
                 "seconds": round(time.perf_counter() - t0, 2),
                 "shown": [round(float(v), 3) for v in shown],
-                "hidden": list(g.attrs.get("hidden") or []),
-                "hidden_summary": summary(list(g.attrs.get("hidden") or []))}
+                "hidden": hidden, "hidden_summary": summary(hidden), "marks": tr["marks"]}
+
+    # -- the final look ---------------------------------------------------------------------
+    def look(self, pl: Placement, t, stage: str = "srgb") -> tuple[np.ndarray | None, dict]:
+        """(u8[H,W,3] frame t of `stage` for this placement, info), or (None, progress) while
+        the flow runs until that stage in a background thread; the first request for a
+        placement (with the current anchors and bracelet) starts the run. The engine runs
+        each stage for the whole clip, so once it is done every frame is read from the store
+        (and from the store's cache by a later session). A failed run raises its one line
+        once; the next request starts it again."""
+        import dag
+
+        t = _frame_index(t, self.T, "look")
+        if stage not in LOOK_STAGES:
+            raise GuiError(f"look: stage {stage!r}: use {' or '.join(LOOK_STAGES)}")
+        with self.lock:
+            anchors, pick = self._config_anchors(), self.splat
+            ident = to_json({"placement": pl.as_dict(), "anchors": anchors, "splat": pick,
+                             "stage": stage})
+            job = self.looks.get(ident)
+        if job is None:                             # planning hashes code: not under the lock
+            p = dag.plan(self._config_for(pl, anchors, pick), until=stage, store=self.store)
+            with self.lock:
+                job = self.looks.get(ident)
+                if job is None:
+                    job = self.looks[ident] = _Look(p, stage)
+                    if p.store.artifact(stage, p.nodes[stage].key).is_done():
+                        job.finished, job.cached = job.started, True
+                    else:
+                        threading.Thread(target=self._look_run, args=(job,), daemon=True,
+                                         name="flow-gui-look").start()
+        with self.lock:
+            if job.error is not None:
+                self.looks.pop(ident, None)
+                raise GuiError(f"look: {job.error}")
+        if job.finished is None:
+            return None, self._look_progress(job)
+        if job.frames is None:
+            job.frames = self._group(job.plan, stage)["frames"]
+        return np.asarray(job.frames[t]), {
+            "stage": stage, "t": t, "cached": job.cached,
+            "seconds": round(job.finished - job.started, 2)}
+
+    def _look_run(self, job: _Look) -> None:
+        import dag
+
+        try:
+            self._run(job.plan)
+        except (ValueError, dag.FlowError) as e:
+            job.error = _one_line(e)
+        except Exception as e:                      # noqa: BLE001 - reported to the page
+            job.error = f"{type(e).__name__}: {_one_line(e)}"
+        else:
+            job.finished = time.monotonic()
+
+    def _look_progress(self, job: _Look) -> dict:
+        """{state: running, stage, done, of, running: the first stage not done and its
+        chunks, seconds}: how far the look's run is."""
+        import dag
+
+        p = job.plan
+        done = [n for n, node in p.nodes.items()
+                if p.store.artifact(n, node.key).is_done()]
+        now = next((n for n in p.nodes if n not in done), job.stage)
+        st = dag.state_of(p, now)["state"]
+        return {"state": "running", "stage": job.stage, "done": len(done), "of": len(p.nodes),
+                "running": now if not st.startswith("partial") else f"{now} ({st})",
+                "seconds": round(time.monotonic() - job.started, 1), "whole_clip": True}
 
     # -- save -------------------------------------------------------------------------------
     def save(self, pl: Placement) -> dict:
         """Write `place: manual` with this placement (and edited anchors) into the config
-        file, keeping its other keys and comments; a sweep point's keys go under the sweep's
+        file, and the bracelet picked in the page (`_write_splat`), keeping its other keys and
+        comments; a sweep point's keys go under the sweep's
         `points: {name: {...}}`. The values are written as they are, not rounded here:
         `Placement.from_dict` and the anchor edits round as they come in, so the saved config
         is the one `track` ran (its stages stay cached) and just-detected anchors stay
@@ -437,8 +685,8 @@ class Session:
             return seq
 
         with self.lock:
-            anchors = self._config_anchors()
-        self._config_for(pl, anchors)               # validates before anything is written
+            anchors, pick = self._config_anchors(), self.splat
+        self._config_for(pl, anchors, pick)         # validates before anything is written
         yaml = YAML()
         yaml.preserve_quotes = True
         doc = yaml.load(self.config_path.read_text()) or {}
@@ -477,6 +725,8 @@ class Session:
                     del sec["anchors"]
             else:
                 sec["anchors"] = anchors
+        if pick is not None:
+            self._write_splat(doc, pick)
         tmp = self.config_path.with_name(f".{self.config_path.name}.partial")
         with open(tmp, "w") as f:
             yaml.dump(doc, f)
@@ -485,7 +735,37 @@ class Session:
             self.placement = pl
             self._values = self._read_values()
         return {"saved": str(self.config_path), "placement": json.loads(json.dumps(d)),
-                "anchors": json.loads(json.dumps(anchors)), "point": self.point}
+                "anchors": json.loads(json.dumps(anchors)), "point": self.point,
+                "splat": self.splat_info()}
+
+    def _write_splat(self, doc, pick: dict) -> None:
+        """Put the pick into the YAML document `doc` so that it reads back as the section
+        `_splat_section` makes: the same implementation sets the pick's keys (the section's
+        others and their comments stay), another one replaces the section. A sweep point gets
+        `splat.KEY` keys, or one `splat:` mapping in place of the point's `splat.*` keys."""
+        import dag
+
+        base = self._values.get("splat") or {}
+        same = base.get("impl", dag.REGISTRY["splat"].default) == pick["impl"]
+        new = self._splat_section(base, pick)
+        if self.sweep:
+            sec = doc["points"][self.point]
+            if same:
+                for k, v in pick.items():
+                    sec[f"splat.{k}"] = v
+            else:
+                for k in [k for k in sec if k == "splat" or k.startswith("splat.")]:
+                    del sec[k]
+                sec["splat"] = new
+            return
+        sec = doc.get("splat")
+        if sec is None:
+            doc["splat"] = sec = {}
+        for k in [k for k in sec if k not in new]:
+            del sec[k]
+        for k, v in new.items():
+            if sec.get(k) != v:
+                sec[k] = v
 
 
 # ------------------------------------------------------------------------------- the server
@@ -604,6 +884,18 @@ def make_handler(session: Session, token: str):
                     self._json(200, session.edit_anchors(self._body()))
                 elif method == "POST" and path == "/api/track":
                     self._json(200, session.track(self._placement(self._body())))
+                elif method == "GET" and path == "/api/marks":
+                    self._json(200, session.marks())
+                elif method == "POST" and path == "/api/look":
+                    d = self._body()
+                    pl = self._placement(d)
+                    img, info = session.look(pl, d.get("t", pl.frame), d.get("stage", "srgb"))
+                    if img is None:                 # still running: how far it is
+                        self._json(202, info)
+                    else:
+                        self._send(200, _jpeg(img), "image/jpeg", {"X-Look-Info": to_json(info)})
+                elif method == "POST" and path == "/api/splat":
+                    self._json(200, session.set_splat(self._body()))
                 elif method == "POST" and path == "/api/save":
                     self._json(200, session.save(self._placement(self._body())))
                 else:
