@@ -6,6 +6,7 @@ mailed or opened offline. Plots with matplotlib (Agg)."""
 from __future__ import annotations
 
 import base64
+import fnmatch
 import html
 import io
 import json
@@ -76,10 +77,12 @@ def _plots(arrays: dict) -> list[tuple[str, str]]:
         for k, v in warp.items():
             ax.plot(v, label=k.replace("warp_", ""))
         ax.set_xlabel("frame pair")
-        ax.set_ylabel("warping error in M")
+        ax.set_ylabel("warping error in M\n(MSE, lower is better)")
         ax.legend(fontsize=8)
         fig.tight_layout()
-        out.append(("Warping error (Lai et al. 2018) per frame pair", _fig_uri(fig)))
+        out.append(("Warping error (Lai et al. 2018) in M per frame pair: mean squared "
+                    "difference of sRGB 0..1 to the flow-warped next frame (lower is better)",
+                    _fig_uri(fig)))
     return out
 
 
@@ -141,13 +144,15 @@ def build(plan, out_path: Path, *, frames: int = 3) -> Path:
             continue
         T = g[outs[0]].shape[0]
         picks = sorted({int(round(x)) for x in np.linspace(0, T - 1, min(frames, T))})
+        which = None if _viz.is_regions(node.impl) else outs[0]   # regions: M, M_surr, M_bg
         for t in picks:
             png = tmp / f"{name}_{t}.png"
             try:
-                _viz.save_artifact_picture(art, node.impl, outs[0], t, png)
-            except ValueError:
+                _viz.save_artifact_picture(art, node.impl, which, t, png, plan=plan)
+            except (ValueError, dag.FlowError):
                 break
-            pictures.append((f"{name}.{outs[0]}", t, _uri(png.read_bytes(), "image/png")))
+            pictures.append((name if which is None else f"{name}.{which}", t,
+                             _uri(png.read_bytes(), "image/png")))
     if "scene" in plan.nodes and "pose" in plan.nodes and "inliers" in arrays:
         sa = plan.store.artifact("scene", plan.nodes["scene"].key)
         pa = plan.store.artifact("pose", plan.nodes["pose"].key)
@@ -169,14 +174,88 @@ def build(plan, out_path: Path, *, frames: int = 3) -> Path:
     return out_path
 
 
-def _metrics_table(m: dict, prefix: str = "") -> list[tuple[str, str]]:
+# What each number of metrics.json is (stages/evaluate/metrics.py, real.py, clip.py): key path
+# pattern ('*' and '?' as in fnmatch, one pattern per key) -> (what, unit, better): better is
+# "lower", "higher" or "" (neither: a count, a description, a diagnostic to read).
+METRIC_INFO: list[tuple[tuple[str, ...], str, str, str]] = [
+    (("frames",), "frames scored", "frames", ""),
+    (("warping_error_in_M", "*"), "warping error in M (Lai et al. 2018)",
+     "MSE, sRGB 0..1", "lower"),
+    (("ghost_pixels", "frames_with_any"), "frames with ghost pixels", "frames", "lower"),
+    (("ghost_pixels", "max"), "ghost pixels, worst frame", "px", "lower"),
+    (("ghost_pixels", "total"), "ghost pixels, all frames", "px", "lower"),
+    (("shadow_ring", "frames"), "frames with a skin ring", "frames", ""),
+    (("shadow_ring", "median_ratio_*"), "skin ring luminance / preview (1: no shadow)",
+     "ratio", ""),
+    (("shadow_ring", "darkened_px_*"), "skin ring pixels darkened by >= 10 %", "px / frame",
+     ""),
+    (("frame_to_frame_abs_diff_in_M", "*"), "frame-to-frame |difference| in M",
+     "sRGB 0..1", "lower"),
+    (("final_vs_plain_render_in_M", "psnr_db"), "final vs plain render in M: PSNR", "dB",
+     "higher"),
+    (("final_vs_plain_render_in_M", "ssim"), "final vs plain render in M: SSIM", "0..1",
+     "higher"),
+    (("vs_oracle_in_M_and_M_surr", "*", "psnr_db"), "vs the oracle in M and M_surr: PSNR",
+     "dB", "higher"),
+    (("vs_oracle_in_M_and_M_surr", "*", "ssim"), "vs the oracle in M and M_surr: SSIM",
+     "0..1", "higher"),
+    (("pose", "*_rotation_deg"), "pose rotation error vs truth", "deg", "lower"),
+    (("pose", "*_translation_mm"), "pose translation error vs truth", "mm", "lower"),
+    (("occlusion_iou",), "occlusion mask IoU vs truth", "0..1", "higher"),
+    (("clip", "*", "temporal_consistency"), "CLIP temporal consistency", "cosine", "higher"),
+    (("clip", "*", "clip_score"), "CLIP score vs the reference", "cosine", "higher"),
+    (("clip", "*", "per_frame_*"), "CLIP per frame", "cosine", "higher"),
+    (("annotations", "recall"), "shown where the wrist is visible (recall)", "0..1",
+     "higher"),
+    (("annotations", "ok*"), "frames within the centre and axis tolerances", "", "higher"),
+    (("annotations", "center_err*"), "bracelet centre error vs annotation", "wrist widths",
+     "lower"),
+    (("annotations", "along*"), "centre error along the forearm", "wrist widths", "lower"),
+    (("annotations", "perp*"), "centre error across the forearm", "wrist widths", "lower"),
+    (("annotations", "axis_err*"), "bracelet axis error vs annotation", "deg", "lower"),
+    (("annotations", "off_arm*"), "frames shown off the arm", "frames", "lower"),
+    (("annotations", "shown_not_visible"), "shown where the wrist is not visible", "frames",
+     "lower"),
+    (("annotations", "changes", "tilt*"), "frame-to-frame tilt change", "deg", "lower"),
+    (("annotations", "changes", "scale*"), "frame-to-frame scale change", "fraction",
+     "lower"),
+    (("annotations", "*"), "annotations", "frames", ""),
+]
+
+
+def describe_metric(path: tuple[str, ...]) -> tuple[str, str, str]:
+    """(what, unit, better) of a metrics.json key path; ('', '', '') if METRIC_INFO has none."""
+    for pattern, what, unit, better in METRIC_INFO:
+        if len(pattern) == len(path) and all(fnmatch.fnmatchcase(k, p)
+                                             for k, p in zip(path, pattern)):
+            return what, unit, better
+    return "", "", ""
+
+
+def _fmt_value(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.5g}"
+    if isinstance(v, list) and len(v) > 6:
+        nums = [x for x in v if isinstance(x, (int, float))]
+        mean = f", mean {np.mean(nums):.4g}" if nums and len(nums) == len(v) else ""
+        return f"{len(v)} values{mean}"
+    return str(v)
+
+
+def _metrics_table(m: dict, prefix: tuple[str, ...] = ()) -> list[tuple[str, str, str, str,
+                                                                        str]]:
+    """(key, what, value, unit, better) rows of metrics.json, nested keys joined by ' / '."""
     out = []
     for k, v in m.items():
-        key = f"{prefix}{k}"
+        path = prefix + (str(k),)
         if isinstance(v, dict):
-            out += _metrics_table(v, key + " / ")
-        else:
-            out.append((key, f"{v:.5g}" if isinstance(v, float) else str(v)))
+            out += _metrics_table(v, path)
+            continue
+        what, unit, better = describe_metric(path)
+        if isinstance(v, str):                   # a description or a path: no unit, no order
+            unit, better = "", ""
+        out.append((" / ".join(path), what, _fmt_value(v), unit,
+                    f"{better} is better" if better else ""))
     return out
 
 
@@ -194,8 +273,11 @@ def _page(plan, rows, pictures, videos, plots, metrics, timeline) -> str:
         for f, uri in videos:
             parts.append(f"<p>{e(f)}</p><video controls muted loop src='{uri}'></video>")
     if metrics:
-        parts.append("<h2>Metrics</h2><table><tr><th>metric</th><th>value</th></tr>")
-        parts += [f"<tr><td>{e(k)}</td><td>{e(v)}</td></tr>" for k, v in _metrics_table(metrics)]
+        parts.append("<h2>Metrics</h2><table><tr><th>metric</th><th>key</th><th>value</th>"
+                     "<th>unit</th><th>better</th></tr>")
+        parts += [f"<tr><td>{e(what)}</td><td><code>{e(k)}</code></td><td>{e(v)}</td>"
+                  f"<td>{e(unit)}</td><td>{e(better)}</td></tr>"
+                  for k, what, v, unit, better in _metrics_table(metrics)]
         parts.append("</table>")
     if plots:
         parts.append("<h2>Per frame</h2>")
