@@ -5,15 +5,26 @@ AdamW at 3e-5, batches of 16 (gradient accumulation over micro-batches when memo
 the shading networks f_br and f_sh minimise L1 plus the multi-scale gradient loss (Li & Snavely,
 MegaDepth: L1 of the x and y differences at K = 4 scales, each half the last), f_sRGB plain L1;
 `all` trains them in the paper's order, f_br, f_sh, f_srgb. Every `every` steps (and at the end)
-the checkpoint (stages/enhance/_diffusion_net.py's format, which the `diffusion` enhancers load), the
-optimiser state, the loss log (loss.csv) and its plot (loss.png) are written; a run that finds
-them resumes where they stopped.
+the checkpoint (stages/enhance/_diffusion_net.py's format, which the `diffusion` enhancers load),
+the optimiser state, the loss log (loss.csv, also appended to after every step) and its plot
+(loss.png) are written; a run that finds them resumes where they stopped. Interrupted (Ctrl-C,
+SIGINT or SIGTERM), training writes all of them at the last finished step before it stops
+(TrainInterrupted says where they are).
+
+`--tiny` is CPU-sized: the tiny network, trained at 32 px (the samples resized) on batches of
+4, so that the README's `flow train all configs/datagen.yaml --tiny --steps 200` takes about 5
+minutes on two CPU cores (at 64 px on batches of 16 a step took 2.5 to 15 s: half an hour to
+hours).
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
+import os
+import signal
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +33,9 @@ import numpy as np
 
 NETS = {"f_br": "br", "f_sh": "sh", "f_srgb": "srgb"}
 ORDER = ("f_br", "f_sh", "f_srgb")
+TINY_BATCH = 4       # --tiny: batch (and micro-batch) of the CPU-sized training
+TINY_SIZE = 32       # --tiny: training side, px (the tiny net's attention at 64 px costs 3x)
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 @dataclass
@@ -38,6 +52,68 @@ class TrainOpts:
     lambda_grad: float = 0.5
     scales: int = 4
     seed: int = 0
+    size: int | None = None          # train at this side, px (samples resized); None: theirs
+
+
+class TrainInterrupted(Exception):
+    """Training stopped by Ctrl-C / SIGINT / SIGTERM after writing its checkpoint, optimiser
+    state and loss log at the last finished step (resume: run the same command again)."""
+
+    def __init__(self, net: str, step: int, steps: int, out: Path, signum: int | None):
+        self.net, self.step, self.out, self.signum = net, step, out, signum
+        why = signal.Signals(signum).name if signum else "KeyboardInterrupt"
+        super().__init__(f"train {net} interrupted ({why}) at step {step} of {steps}; wrote "
+                         f"checkpoint {out / 'checkpoint'}, loss log {out / 'loss.csv'} "
+                         f"(run the same command again to resume)")
+
+    @property
+    def exit_code(self) -> int:
+        """128 + the signal's number, the shell's convention (130 for Ctrl-C)."""
+        return 128 + int(self.signum or signal.SIGINT)
+
+
+class _StopSignals:
+    """While entered (in the main thread): SIGINT and SIGTERM raise KeyboardInterrupt, and
+    `signum` records which came; inside `held()` they are only recorded and raised when it
+    ends, so that a step's update or a checkpoint is never half done. Restores the previous
+    handlers on exit."""
+
+    def __init__(self):
+        self.signum: int | None = None
+        self._holding = self._pending = False
+        self._old: dict = {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for s in STOP_SIGNALS:
+                self._old[s] = signal.signal(s, self._on)
+        return self
+
+    def __exit__(self, *exc):
+        for s, h in self._old.items():
+            signal.signal(s, h)
+        self._old = {}
+
+    def _on(self, signum, frame):
+        self.signum = signum
+        if self._holding:
+            self._pending = True
+            return
+        raise KeyboardInterrupt
+
+    @contextlib.contextmanager
+    def held(self, *, then_raise: bool = True):
+        """Record SIGINT / SIGTERM in the block; raise KeyboardInterrupt after it if one came
+        (then_raise) or forget it (the final save of an interrupted run)."""
+        was, self._holding = self._holding, True
+        try:
+            yield
+        finally:
+            self._holding = was
+        if self._pending and not was:
+            self._pending = False
+            if then_raise:
+                raise KeyboardInterrupt
 
 
 def load_samples(config: Path, store: str | None, net: str) -> tuple[np.ndarray, np.ndarray]:
@@ -90,6 +166,33 @@ def loss_fn(net: str, pred, target, o: TrainOpts):
     return o.lambda_l1 * l1 + o.lambda_grad * gradient_loss(pred, target, o.scales)
 
 
+def resize_samples(conds: np.ndarray, targets: np.ndarray, size: int
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(conds f16[N,3,size,size,3], targets f16[N,size,size,3]) resized (area averaging) from
+    f[N,3,S,S,3] and f[N,S,S,3]; the arrays as they are when S == size."""
+    import cv2
+
+    S = int(conds.shape[-2])
+    if S == size:
+        return conds, targets
+
+    def rs(a):
+        flat = np.asarray(a, np.float32).reshape(-1, S, S, 3)
+        out = [cv2.resize(x, (size, size), interpolation=cv2.INTER_AREA) for x in flat]
+        return np.stack(out).reshape(*a.shape[:-3], size, size, 3).astype(np.float16)
+    return rs(conds), rs(targets)
+
+
+def _write_log(log: list[dict], path: Path) -> None:
+    """loss.csv (step,loss rows), atomically (temp file + rename)."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["step", "loss"])
+        w.writeheader()
+        w.writerows(log)
+    os.replace(tmp, path)
+
+
 def _to_tensor(a, device):
     """f16[..., S, S, 3] 0..1 -> f32[..., 3, S, S] -1..1."""
     import torch
@@ -119,7 +222,9 @@ def _plot(log: list[dict], path: Path, net: str) -> None:
 def train(net: str, conds: np.ndarray, targets: np.ndarray, out: Path, o: TrainOpts,
           *, progress: bool = True) -> dict:
     """Train one network; returns {"steps", "first_loss", "last_loss", "seconds",
-    "steps_per_s", "checkpoint"}. Resumes from out/ when a checkpoint and state are there."""
+    "steps_per_s", "checkpoint"}. Resumes from out/ when a checkpoint and state are there.
+    Ctrl-C / SIGINT / SIGTERM (in the main thread) stop it after the checkpoint, state and
+    loss log of the last finished step are written: TrainInterrupted."""
     import torch
     from tqdm import tqdm
 
@@ -135,6 +240,10 @@ def train(net: str, conds: np.ndarray, targets: np.ndarray, out: Path, o: TrainO
     if o.batch % o.micro_batch:
         raise ValueError(f"train: batch {o.batch} is not a multiple of micro_batch "
                          f"{o.micro_batch}")
+    if o.size is not None:
+        if o.size < 8 or o.size % 8:
+            raise ValueError(f"train: size {o.size} must be a multiple of 8 (at least 8)")
+        conds, targets = resize_samples(conds, targets, o.size)
     out.mkdir(parents=True, exist_ok=True)
     ck, state_f, log_f = out / "checkpoint", out / "state.pt", out / "loss.csv"
     size = int(conds.shape[-2])
@@ -144,6 +253,9 @@ def train(net: str, conds: np.ndarray, targets: np.ndarray, out: Path, o: TrainO
         model, extra = load_checkpoint(ck, device=o.device)
         if extra.get("net") != net:
             raise ValueError(f"train: {ck} holds {extra.get('net')}, not {net}")
+        if int(extra.get("size") or size) != size:
+            raise ValueError(f"train: {ck} was trained at {extra.get('size')} px, these samples "
+                             f"are {size} px (give --size {extra.get('size')} or another -o)")
         state = torch.load(state_f, map_location=o.device, weights_only=False)
         step = int(state["step"])
         if log_f.is_file():
@@ -173,50 +285,71 @@ def train(net: str, conds: np.ndarray, targets: np.ndarray, out: Path, o: TrainO
     def save():
         save_checkpoint(model, ck, {"net": net, "size": size, "step": step,
                                     "lr": o.lr, "batch": o.batch})
-        torch.save({"opt": opt.state_dict(), "step": step}, state_f)
-        with open(log_f, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=["step", "loss"])
-            w.writeheader()
-            w.writerows(log)
+        tmp = state_f.with_name(f".{state_f.name}.tmp")
+        torch.save({"opt": opt.state_dict(), "step": step}, tmp)
+        os.replace(tmp, state_f)
+        _write_log(log, log_f)
         if log:
             _plot(log, out / "loss.png", net)
 
+    def summary(**more):
+        secs = time.perf_counter() - t0
+        res = {"net": net, "steps": step, "first_loss": first, "last_loss": log[-1]["loss"]
+               if log else None, "seconds": round(secs, 2),
+               "steps_per_s": round((step - start) / secs, 3) if step > start else None,
+               "checkpoint": str(ck), **more}
+        (out / "summary.json").write_text(json.dumps(res, indent=2))
+        return res
+
+    def append_row():                        # the live log: one row per step, as it comes
+        with open(log_f, "a", newline="") as f:
+            f.write(f"{step},{log[-1]['loss']!r}\n")
+
+    _write_log(log, log_f)
     bar = tqdm(total=o.steps, initial=min(step, o.steps), desc=f"train {net}", unit="step",
                disable=not progress)
+    stop = _StopSignals()
     try:
-        while step < o.steps:
-            opt.zero_grad(set_to_none=True)
-            total = 0.0
-            for _ in range(accum):
-                idx = rng.integers(n, size=o.micro_batch)
-                c = _to_tensor(conds[idx], o.device)              # [B,3,3,S,S]
-                y = _to_tensor(targets[idx], o.device)
-                pred = model(c[:, 0], c[:, 1], c[:, 2])
-                loss = loss_fn(net, pred, y, o) / accum
-                loss.backward()
-                total += float(loss.detach())
-            opt.step()
-            step += 1
-            log.append({"step": step, "loss": total})
-            first = total if first is None else first
-            bar.update(1)
-            bar.set_postfix(loss=f"{total:.4f}")
-            if step % o.every == 0 or step == o.steps:
-                save()
+        with stop:
+            try:
+                while step < o.steps:
+                    opt.zero_grad(set_to_none=True)
+                    total = 0.0
+                    for _ in range(accum):
+                        idx = rng.integers(n, size=o.micro_batch)
+                        c = _to_tensor(conds[idx], o.device)              # [B,3,3,S,S]
+                        y = _to_tensor(targets[idx], o.device)
+                        pred = model(c[:, 0], c[:, 1], c[:, 2])
+                        loss = loss_fn(net, pred, y, o) / accum
+                        loss.backward()
+                        total += float(loss.detach())
+                    with stop.held():                 # the update and its count go together
+                        opt.step()
+                        step += 1
+                        log.append({"step": step, "loss": total})
+                        append_row()
+                        first = total if first is None else first
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{total:.4f}")
+                    if step % o.every == 0 or step == o.steps:
+                        with stop.held():
+                            save()
+            except KeyboardInterrupt:
+                with stop.held(then_raise=False):  # a second Ctrl-C does not cut the save
+                    save()
+                    summary(interrupted=signal.Signals(stop.signum).name if stop.signum
+                            else "KeyboardInterrupt")
+                raise TrainInterrupted(net, step, o.steps, out, stop.signum) from None
     finally:
         bar.close()
     if step == start and not (ck / "wristflow_net.json").is_file():
         save()
-    secs = time.perf_counter() - t0
-    res = {"net": net, "steps": step, "first_loss": first, "last_loss": log[-1]["loss"]
-           if log else None, "seconds": round(secs, 2),
-           "steps_per_s": round((step - start) / secs, 3) if step > start else None,
-           "checkpoint": str(ck)}
-    (out / "summary.json").write_text(json.dumps(res, indent=2))
-    return res
+    return summary()
 
 
 # ------------------------------------------------------------------ the `flow train` verb
+import sys  # noqa: E402
+
 import click  # noqa: E402
 
 import dag  # noqa: E402
@@ -231,32 +364,57 @@ from cli._app import STORE_OPT, _user_errors, main  # noqa: E402
                                       "state.pt, loss.csv, loss.png).")
 @click.option("--base", type=click.Path(exists=True, file_okay=False), default=None,
               help="Local Stable Diffusion folder (diffusers layout: unet/, vae/) to start from.")
-@click.option("--tiny", is_flag=True, help="The tiny test network instead (CPU-sized).")
+@click.option("--tiny", is_flag=True, help=f"The tiny test network instead, CPU-sized: trained "
+              f"at {TINY_SIZE} px on batches of {TINY_BATCH} unless --size / --batch say.")
 @click.option("--steps", type=click.IntRange(1), default=1000, show_default=True)
-@click.option("--batch", type=click.IntRange(1), default=16, show_default=True)
-@click.option("--micro-batch", type=click.IntRange(1), default=4, show_default=True,
-              help="Samples per forward pass; gradients accumulate to --batch.")
+@click.option("--batch", type=click.IntRange(1), default=None,
+              help=f"Samples per step (default: 16; {TINY_BATCH} with --tiny).")
+@click.option("--micro-batch", type=click.IntRange(1), default=None,
+              help="Samples per forward pass; gradients accumulate to --batch (default: 4, "
+                   "or --batch if smaller).")
+@click.option("--size", type=click.IntRange(8), default=None,
+              help=f"Train at SIZE px, a multiple of 8 (the samples are resized; default: "
+                   f"their own size, {TINY_SIZE} with --tiny).")
 @click.option("--lr", type=float, default=3e-5, show_default=True, help="AdamW learning rate.")
 @click.option("--every", type=click.IntRange(1), default=100, show_default=True,
               help="Steps between checkpoints.")
 @click.option("--device", default="cpu", show_default=True, help="torch device, e.g. cuda.")
 @STORE_OPT
 @_user_errors
-def train_command(net, config, out_dir, base, tiny, steps, batch, micro_batch, lr, every, device, store):
+def train_command(net, config, out_dir, base, tiny, steps, batch, micro_batch, size, lr, every,
+                  device, store):
     """Train an enhancement network (or all three, in the paper's order f_br, f_sh, f_srgb) on
     the datagen samples of CONFIG: a datagen sweep (configs/datagen.yaml, run it first with
     `flow sweep`) or a config with a computed datagen stage. A run that finds a checkpoint in
-    OUT/NET resumes from it."""
+    OUT/NET resumes from it. Ctrl-C (or SIGTERM) writes the checkpoint and loss log of the last
+    finished step, says where they are and exits 130 (143)."""
 
     if not base and not tiny:
         raise dag.FlowError("train: give --base SD_FOLDER (a local Stable Diffusion) or --tiny")
-    o = TrainOpts(steps=steps, batch=batch, micro_batch=micro_batch, lr=lr, every=every,
-                         device=device, base=base, tiny=tiny)
-    for n in (ORDER if net == "all" else (net,)):
-        conds, targets = load_samples(Path(config), store, n)
+    batch = batch or (TINY_BATCH if tiny else 16)
+    o = TrainOpts(steps=steps, batch=batch, micro_batch=micro_batch or min(4, batch), lr=lr,
+                  every=every, device=device, base=base, tiny=tiny,
+                  size=size or (TINY_SIZE if tiny else None))
+    done, n = [], net
+    with _StopSignals() as stop:             # SIGTERM too, before training begins
         try:
-            res = train(n, conds, targets, Path(out_dir) / n, o)
-        except ValueError as e:
-            raise dag.FlowError(str(e)) from None
-        click.echo(f"{n}: {res['steps']} steps, loss {res['first_loss']:.4f} -> "
-                   f"{res['last_loss']:.4f}, checkpoint {res['checkpoint']}")
+            for n in (ORDER if net == "all" else (net,)):
+                conds, targets = load_samples(Path(config), store, n)
+                if size is None and o.size is not None and o.size > conds.shape[-2]:
+                    o.size = None                     # --tiny never enlarges small samples
+                try:
+                    res = train(n, conds, targets, Path(out_dir) / n, o)
+                except ValueError as e:
+                    raise dag.FlowError(str(e)) from None
+                click.echo(f"{n}: {res['steps']} steps, loss {res['first_loss']:.4f} -> "
+                           f"{res['last_loss']:.4f}, checkpoint {res['checkpoint']}")
+                done.append(n)
+        except TrainInterrupted as e:
+            click.echo(f"flow: {e}", err=True)
+            sys.exit(e.exit_code)
+        except KeyboardInterrupt:
+            why = signal.Signals(stop.signum).name if stop.signum else "KeyboardInterrupt"
+            fin = f"; finished before it: {', '.join(done)} in {out_dir}" if done else ""
+            click.echo(f"flow: train {n} interrupted ({why}) before its first step; nothing of "
+                       f"it written{fin}", err=True)
+            sys.exit(128 + int(stop.signum or signal.SIGINT))
