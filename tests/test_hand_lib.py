@@ -276,7 +276,9 @@ def test_the_gui_starts_from_the_detected_hand(tmp_path):
     p = dag.plan(dag.load_config(cfg), until="place", store=tmp_path / "st")
     pl = dict(p.store.artifact("place", p.nodes["place"].key).group().attrs["placement"])
     st = s.state()["placement"]
-    assert np.allclose(st["center"], pl["center"]) and st["width_px"] == pl["width_px"]
+    # the GUI keeps what `save` writes: points to 0.01 px, the other numbers to 4 decimals
+    assert np.allclose(st["center"], pl["center"], atol=0.005)
+    assert abs(st["width_px"] - pl["width_px"]) <= 5e-5
     s.save(_gui.Placement.from_dict(st, s.T, s.W, s.H))          # becomes place: manual
     import yaml
 
