@@ -85,8 +85,8 @@ def test_show_depth_and_mask_pictures(demo):
         r = subprocess.run([sys.executable, "-m", "cli", "show", str(cfg), what, "--frame", "5",
                             "-o", str(out)], cwd=tmp, capture_output=True, text=True, timeout=120)
         assert r.returncode == 0, r.stderr
-        img = cv2.imread(str(out))      # depth gets a colour bar beside the frame
-        assert img.shape[0] == 144 and img.shape[1] >= 192 and img.std() > 5
+        img = cv2.imread(str(out))      # the frame, and beside or under it a colour bar
+        assert img.shape[0] >= 144 and img.shape[1] >= 192 and img.std() > 5, what
     mp4 = tmp / "depth.mp4"
     r = subprocess.run([sys.executable, "-m", "cli", "show", str(cfg), "scene.depth", "-o",
                         str(mp4)], cwd=tmp, capture_output=True, text=True, timeout=120)
