@@ -184,3 +184,20 @@ def test_gc_keeps_what_named_configs_need_and_asks_first(tmp_path):
     keys = {(n, node.key) for n, node in p.nodes.items()}
     rep = st.collect(p.store, keep_runs=1, keep_keys=keys)
     assert kept.is_done() and len(p.store.stage_keys("t_map")) == 2 and len(rep.removed) == 2
+
+
+def test_flow_gc_with_a_config_keeps_every_artifact_that_config_needs(tmp_path):
+    """`flow gc CONFIG` plans CONFIG (keys only, nothing runs) and keeps its artifacts even
+    with --keep-runs 0; an artifact no config and no run needs goes."""
+    store = st.Store(tmp_path / "s")
+    p = dag.plan(dag.load_config(None), store=store.root)
+    for stage, key in [("splat", p.nodes["splat"].key), ("splat", "f" * 32)]:
+        art = store.artifact(stage, key)
+        (art.dir / "data").mkdir(parents=True)
+        (art.dir / "data" / "zarr.json").write_text("{}")
+        art.done_path.write_text('{"outputs": [], "files": []}')
+    store.mark()
+    demo = ROOT / "configs" / "demo.yaml"
+    r = _flow("gc", str(demo), "--store", str(store.root), "--keep-runs", "0", "--yes",
+              cwd=tmp_path)
+    assert store.stage_keys("splat") == [p.nodes["splat"].key], r.stderr
