@@ -103,6 +103,7 @@ class StageImpl:
     available: Callable[[], str | None]  # None if usable, else why not
     aliases: tuple[str, ...] = ()
     module: str = ""
+    window: int | None = None  # per-frame: frames either side of a chunk its output reads
 
     @property
     def per_frame(self) -> bool:
@@ -148,7 +149,8 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
           prepare: Callable | None = None, external: Callable | None = None,
           files: tuple[str, ...] = (), exports: Callable | None = None,
           nokey: tuple[str, ...] = (), version: int = 1, default: bool = False,
-          auto: bool = True, available: Callable | None = None, aliases: tuple[str, ...] = ()):
+          auto: bool = True, available: Callable | None = None, aliases: tuple[str, ...] = (),
+          window: int | None = None):
     """Register `fn` as implementation `impl` of stage `name`.
 
     kind: "per_frame" (mapped over frame chunks, resumable chunk by chunk: the function gets
@@ -163,6 +165,11 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
     arguments gets the engine's: `log(msg)` (one line, kept in the artifact) and
     `progress(total, what) -> update(n=1)`; stages never print or draw bars themselves.
     aliases: other names for `--until`.
+    window: for a per-frame stage, how many frames either side of a chunk the chunk's outputs
+    depend on (0: only its own frames). With it, a run whose key changed only because inputs
+    changed in some frames reuses the previous artifact's chunks whose inputs are unchanged
+    (executor: chunk reuse). None (the default): the stage may read any frame, so every chunk
+    is recomputed.
     """
     if kind not in KINDS:
         raise StageError(f"stage {name}/{impl}: kind must be one of {', '.join(KINDS)}, got {kind!r}")
@@ -181,7 +188,7 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
                        external=external or _const({}), files=tuple(files),
                        exports=exports or _const({}), nokey=tuple(nokey), version=version,
                        available=available or _const(None), aliases=tuple(aliases),
-                       module=fn.__module__)
+                       module=fn.__module__, window=window)
         with _REG_LOCK:
             sd = REGISTRY.get(name)
             if sd is None:
@@ -492,6 +499,7 @@ class Node:
     inputs: dict[str, str]  # role -> upstream stage
     key: str = ""
     external_hashes: dict[str, str] = field(default_factory=dict)
+    identity: str = ""  # the key without the inputs' keys: same stage, code, params, chunking
 
 
 @dataclass
@@ -604,12 +612,13 @@ def _node_key(node: Node, done: dict[str, Node], cfg: Config, fh: FileHashCache,
             raise ConfigError(f"config error: {node.name}.{pname}: file not found: {path}") from None
         params[pname] = {"sha256": node.external_hashes[pname]}
     try:
-        return tokenize({
-            "engine": engine, "stage": node.name, "impl": si.impl,
-            "code": fingerprint(si.module, si.fn.__name__), "version": si.version, "params": params,
-            "inputs": {role: done[up].key for role, up in node.inputs.items()},
-            "chunk": cfg.chunk if (si.per_frame or si.streaming) else None,
-        })[:32]
+        what = {"engine": engine, "stage": node.name, "impl": si.impl,
+                "code": fingerprint(si.module, si.fn.__name__), "version": si.version,
+                "params": params, "chunk": cfg.chunk if (si.per_frame or si.streaming) else None,
+                "window": si.window}
+        node.identity = tokenize(what)[:32]
+        return tokenize({**what, "inputs": {role: done[up].key
+                                            for role, up in node.inputs.items()}})[:32]
     except UnhashableError as e:
         raise ConfigError(f"config error: {node.name}: {e}") from None
 
@@ -619,8 +628,10 @@ def state_of(p: Plan, name: str) -> dict:
     node = p.nodes[name]
     art = p.store.artifact(name, node.key)
     if art.is_done():
-        info = art.done_info()
-        return {"state": "done", "seconds": info.get("seconds"), "size": art.size_bytes()}
+        info = art.done_info()        # the size finalize recorded: no walk of the tree
+        size = info.get("bytes")
+        return {"state": "done", "seconds": info.get("seconds"),
+                "size": art.size_bytes() if size is None else size}
     if art.exists():
         chunks = art.chunks_done()
         m = (art.plan_info() or {}).get("n_chunks", "?")

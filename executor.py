@@ -160,8 +160,115 @@ def _run_chunk(payload: dict) -> int:
     missing = [k for k in wanted if k not in out]
     if missing:
         raise FlowError(f"stage {si.stage}: chunk {idx} did not return {missing}")
-    art.write_chunk(idx, t0, t1, {k: out[k] for k in wanted}, time.perf_counter() - start)
+    extra = {"sig": payload["sig"]} if payload.get("sig") else None
+    art.write_chunk(idx, t0, t1, {k: out[k] for k in wanted}, time.perf_counter() - start,
+                    extra=extra)
     return t1 - t0
+
+
+# ---------------------------------------------------------------------------------------------
+# chunk reuse: a per-frame stage with a declared window whose key changed only because its
+# inputs changed in some frames recomputes only the chunks whose inputs changed
+# ---------------------------------------------------------------------------------------------
+def chunk_signatures(p: Plan, node: Node, bounds) -> dict[int, str] | None:
+    """Per chunk i of `bounds` [(i, t0, t1)], a digest of everything the chunk's outputs may
+    depend on: for each input, the content hashes of its T outputs' zarr chunks that overlap
+    [t0 - window, t1 + window) and of its other outputs. None when the stage declares no
+    window or an input lacks per-chunk hashes (not done, or from before they were kept)."""
+    from store import tokenize
+
+    w = node.impl.window
+    if w is None or not node.impl.per_frame:
+        return None
+    ins = []
+    for role, up in sorted(node.inputs.items()):
+        art = p.store.artifact(up, p.nodes[up].key)
+        if not art.is_done():
+            return None
+        markers = sorted(art.chunks_done().values(), key=lambda m: m["t0"])
+        tables, whole = {}, {}
+        for name, _dt, shape, dims, _u, ct in (art.plan_info() or {"arrays": []})["arrays"]:
+            if dims[:1] == ["T"]:
+                parts = [h for m in markers for h in m.get("parts", {}).get(name, [])]
+                c = max(1, min(int(ct or shape[0] or 1), int(shape[0]) or 1))
+                if len(parts) != -(-int(shape[0]) // c):
+                    return None                    # no per-chunk hashes: no reuse
+                tables[name] = (c, parts)
+            else:
+                whole[name] = next((m["hashes"][name] for m in markers
+                                    if name in m.get("hashes", {})), None)
+        ins.append((role, tables, sorted(whole.items())))
+    out = {}
+    for i, t0, t1 in bounds:
+        lo, hi = max(0, t0 - w), t1 + w
+        out[i] = tokenize([[role, {n: ps[lo // c:-(-hi // c)] for n, (c, ps) in tables.items()},
+                            whole] for role, tables, whole in ins])
+    return out
+
+
+def find_donor(p: Plan, node: Node, plan_info: dict | None = None):
+    """(artifact, its chunk markers) of the newest other done artifact of this stage with the
+    same identity (stage, impl, code, params, chunking, window) and, given plan_info, the same
+    array layout; or None: the artifact whose unchanged chunks a new key may reuse."""
+    best = None
+    for key in p.store.stage_keys(node.name):
+        if key == node.key:
+            continue
+        d = p.store.artifact(node.name, key)
+        try:
+            info = d.done_info() if d.is_done() else None
+        except (OSError, ValueError):
+            info = None
+        if not info or info.get("identity") != node.identity or (
+                plan_info is not None and d.plan_info() != plan_info):
+            continue
+        if best is None or info.get("finished", 0) > best[1]:
+            best = (d, info.get("finished", 0))
+    return None if best is None else (best[0], best[0].chunks_done())
+
+
+def dry_run(p: Plan, force: str | None = None) -> list[list[str]]:
+    """What `flow run -n` prints: per stage, whether it is cached or would run, and for a
+    per-frame stage with a window whose inputs are computed, how many chunks would run."""
+    forced = p.downstream(force) if force else set()
+    chunk = p.config.chunk
+    rows = []
+    pending: set[str] = set()
+    for name, node in p.nodes.items():
+        art = p.store.artifact(name, node.key)
+        if art.is_done() and name not in forced:
+            rows.append([name, "cached", ""])
+            continue
+        pending.add(name)
+        si = node.impl
+        why = ("forced" if name in forced else "damaged" if art.damaged() else
+               "inputs change first" if set(node.inputs.values()) & pending else
+               "new key" if p.store.stage_keys(name) else "never computed")
+        detail = "whole clip" if not si.per_frame else "every chunk"
+        if si.per_frame and not set(node.inputs.values()) & pending:
+            T = _input_frames(p, node)
+            if T:
+                bounds = [(i, t0, min(T, t0 + chunk)) for i, t0 in enumerate(range(0, T, chunk))]
+                sigs = chunk_signatures(p, node, bounds)
+                donor = find_donor(p, node) if sigs else None
+                if sigs and donor is not None:
+                    same = sum(1 for i, t0, t1 in bounds
+                               if (m := donor[1].get(i)) and m.get("sig") == sigs[i])
+                    detail = (f"{len(bounds) - same} of {len(bounds)} chunks "
+                              f"({same} reused from {donor[0].key[:12]})")
+                elif si.window is None:
+                    detail = "every chunk (no declared window: no chunk reuse)"
+        rows.append([name, "would run", f"{why}; {detail}"])
+    return rows
+
+
+def _input_frames(p: Plan, node: Node) -> int | None:
+    for up in node.inputs.values():
+        for _n, _dt, shape, dims, _u, _ct in (p.store.artifact(up, p.nodes[up].key).plan_info()
+                                              or {"arrays": []})["arrays"]:
+            if dims[:1] == ["T"]:
+                return int(shape[0])
+    return None
 
 
 def _frames_of(art) -> int | None:
@@ -195,6 +302,7 @@ class _Run:
         self.width = max([len(n) for n in p.nodes] + [10])
         self.verbose = False
         self.stop_now = False       # a second Ctrl-C: the CLI exits without waiting
+        self.reused: dict[str, tuple[int, str]] = {}   # stage -> (chunks reused, donor key)
 
     def say(self, msg: str) -> None:
         """A line the user must see even with --quiet (an interrupt)."""
@@ -270,6 +378,7 @@ class _Run:
             views = _open_inputs(p.store, input_keys)
             si = node.impl
             attrs = {"stage": node.name, "impl": si.impl, "key": node.key,
+                     "identity": node.identity,
                      "params": node.cfg.model_dump(mode="json"), "inputs": base["inputs"],
                      "external": node.external_hashes}
             try:
@@ -290,8 +399,11 @@ class _Run:
             frames = _frames_of(art)
             rate = f" ({frames / seconds:.1f} frames/s)" if frames and seconds > 0 else ""
             self.line(node.name, f"{status} in {seconds:.2f} s{rate}")
-        return {**base, "status": "forced" if forced else status, "seconds": seconds,
-                "chunks_run": nrun}
+        rec = {**base, "status": "forced" if forced else status, "seconds": seconds,
+               "chunks_run": nrun}
+        if node.name in self.reused:
+            rec["chunks_reused"], rec["reused_from"] = self.reused[node.name]
+        return rec
 
     def _per_frame(self, node, art, views, input_keys, attrs):
         si, chunk = node.impl, self.p.config.chunk
@@ -308,10 +420,26 @@ class _Run:
         if done:
             self.log(f"{node.name}: resuming at chunk {todo[0][0] if todo else len(bounds)} "
                      f"({len(done)} of {len(bounds)} chunks already done)")
+        sigs = chunk_signatures(self.p, node, bounds)
+        donor = find_donor(self.p, node, art.plan_info()) if sigs and todo else None
+        if donor is not None:
+            kept = []
+            for b in todo:
+                m = donor[1].get(b[0])
+                if m is not None and m.get("sig") == sigs[b[0]] and (m["t0"], m["t1"]) == b[1:]:
+                    art.adopt_chunk(donor[0], b[0], m, {"sig": sigs[b[0]]})
+                else:
+                    kept.append(b)
+            if len(kept) < len(todo):
+                self.reused[node.name] = (len(todo) - len(kept), donor[0].key)
+                self.line(node.name, f"reuses {len(todo) - len(kept)} of {len(bounds)} chunks "
+                                     f"of {donor[0].key[:12]} (inputs unchanged there)")
+            todo = kept
         payloads = [{"modules": list(self.p.config.values.get("modules", [])), "quiet": self.quiet,
                      "stage": node.name, "impl": si.impl,
                      "cfg": node.cfg.model_dump(mode="python"), "store": str(self.p.store.root),
-                     "key": node.key, "inputs": input_keys, "index": i, "t0": t0, "t1": t1}
+                     "key": node.key, "inputs": input_keys, "index": i, "t0": t0, "t1": t1,
+                     "sig": sigs[i] if sigs else None}
                     for i, t0, t1 in todo]
         bar = self.bar(node.name, T)
         bar.update(T - sum(t1 - t0 for _, t0, t1 in todo))

@@ -118,8 +118,11 @@ def main():
 @QUIET_OPT
 @click.option("--verbose", "-v", is_flag=True, envvar="FLOW_VERBOSE",
               help="Debug lines: each stage's key, inputs and folder; tracebacks of errors.")
+@click.option("--dry-run", "-n", is_flag=True,
+              help="Compute nothing: say per stage whether it is cached or would run, and why "
+                   "(for a per-frame stage, how many chunks would run and how many are reused).")
 @_user_errors
-def run(config, until, force, overrides, store, workers, scheduler, quiet, verbose):
+def run(config, until, force, overrides, store, workers, scheduler, quiet, verbose, dry_run):
     """Run the pipeline of CONFIG (default: the built-in demo).
 
     On a terminal each stage shows a progress bar; otherwise (a log file, a pipe) each stage
@@ -127,6 +130,9 @@ def run(config, until, force, overrides, store, workers, scheduler, quiet, verbo
     and frames per second."""
     cfg = dag.load_config(config, list(overrides))
     p = dag.plan(cfg, until=until, store=store)
+    if dry_run:
+        click.echo(_table(executor.dry_run(p, force), ["stage", "state", "why"]))
+        return
     try:
         res = executor.run(p, force=force, workers=workers, scheduler=scheduler, quiet=quiet,
                            argv=sys.argv[1:], verbose=verbose)

@@ -43,13 +43,19 @@ SCHEMA = 1
 _HASHER = ThreadPoolExecutor(max_workers=2, thread_name_prefix="wf-hash")
 
 
-def _atomic_json(path: Path, obj) -> None:
+def _atomic_json(path: Path, obj, sync: bool = True) -> None:
+    """Write JSON to a temp file and rename it into place (a reader sees the old file or the
+    new one, never half of one). sync: fsync it first. Chunk markers skip that: the zarr chunk
+    files they vouch for are not fsynced either (zarr does not), so a marker's fsync would
+    promise nothing after a power cut; after a killed process both are in the page cache.
+    done.json is fsynced, once per artifact."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{time.monotonic_ns()}.partial")
     with open(tmp, "w") as f:
         json.dump(obj, f, indent=1, sort_keys=True, default=str)
-        f.flush()
-        os.fsync(f.fileno())
+        if sync:
+            f.flush()
+            os.fsync(f.fileno())
     os.replace(tmp, path)
 
 
@@ -112,14 +118,15 @@ def create_array(g, s: ArraySpec):
     return a
 
 
-def _dir_size(p: Path) -> int:
+def _dir_size(p: Path, own: bool = False) -> int:
     total = 0
     for root, _dirs, files in os.walk(p):
         for f in files:
             try:
-                total += os.lstat(os.path.join(root, f)).st_size
+                st = os.lstat(os.path.join(root, f))
             except OSError:
-                pass
+                continue
+            total += st.st_size // max(1, st.st_nlink) if own else st.st_size
     return total
 
 
@@ -177,8 +184,17 @@ class Artifact:
         p = self.dir / "plan.json"
         return json.loads(p.read_text()) if p.exists() else None
 
-    def size_bytes(self) -> int:
-        return _dir_size(self.dir) if self.dir.exists() else 0
+    def size_bytes(self, own: bool = False) -> int:
+        """Bytes under the folder (own: counting a hard-linked chunk file shared with another
+        artifact once per link, i.e. as 1/links of its size: what this artifact adds)."""
+        return _dir_size(self.dir, own) if self.dir.exists() else 0
+
+    def recorded_bytes(self) -> int | None:
+        """The size done.json recorded at finalize (None for artifacts from before)."""
+        try:
+            return self.done_info().get("bytes")
+        except (OSError, ValueError):
+            return None
 
     def lock_path(self) -> Path:
         return self.store.root / "locks" / f"{self.stage}-{self.key}.lock"
@@ -223,13 +239,16 @@ class Artifact:
         return d
 
     def write_chunk(self, index: int, t0: int, t1: int, arrays: dict[str, np.ndarray],
-                    seconds: float, group=None) -> None:
+                    seconds: float, group=None, extra: dict | None = None) -> None:
         """Write frames [t0, t1) of T outputs (and whole non-T outputs), then the marker.
 
-        Each output's content hash is computed on a helper thread while zarr writes it.
+        Each output's content hash is computed on a helper thread while zarr writes it. A T
+        output also gets one hash per zarr chunk of frames ("parts": what chunk reuse compares
+        downstream); its hash is that chunk's, or the digest of the parts' list. `extra` goes
+        into the marker (a per-frame chunk's input signature).
         """
         g = group if group is not None else self.group("r+")
-        pending = {}
+        pending, parts = {}, {}
         for name, data in arrays.items():
             arr = g[name]
             data = np.asarray(data)
@@ -242,14 +261,48 @@ class Artifact:
             if data.shape != want:
                 raise ValueError(f"{self.stage}.{name}: chunk {index} has shape {data.shape}, "
                                  f"expected {want}")
-            pending[name] = _HASHER.submit(array_digest, data)
             if is_t:
+                c = int(arr.chunks[0])
+                parts[name] = [_HASHER.submit(array_digest, data[j:j + c])
+                               for j in range(0, len(data), c)]
                 arr[t0:t1] = data
             else:
+                pending[name] = _HASHER.submit(array_digest, data)
                 arr[...] = data
         hashes = {name: f.result() for name, f in pending.items()}
+        parts = {name: [f.result() for f in fs] for name, fs in parts.items()}
+        hashes.update({name: ps[0] if len(ps) == 1 else tokenize(ps)
+                       for name, ps in parts.items()})
         _atomic_json(self.dir / "chunks" / f"{index}.json",
-                     {"t0": t0, "t1": t1, "hashes": hashes, "seconds": seconds})
+                     {"t0": t0, "t1": t1, "hashes": hashes, "parts": parts, "seconds": seconds,
+                      **(extra or {})}, sync=False)
+
+    def adopt_chunk(self, donor: "Artifact", index: int, marker: dict, extra: dict) -> None:
+        """Take chunk `index` of `donor` (same plan: same arrays, shapes, chunking) as this
+        artifact's own: its zarr chunk files are hard-linked (no bytes copied or stored twice;
+        copied where links fail), then the marker is written with the donor's hashes."""
+        plan = self.plan_info() or {"arrays": []}
+        for name, _dtype, _shape, dims, _units, _ct in plan["arrays"]:
+            is_t = dims[:1] == ["T"]
+            if not is_t and index != 0:
+                continue
+            src = donor.dir / "data" / name / "c"
+            src, dst = (src / str(index), self.dir / "data" / name / "c" / str(index)) if is_t \
+                else (src, self.dir / "data" / name / "c")
+            for root, _dirs, files in os.walk(src):
+                out = dst / Path(root).relative_to(src)
+                out.mkdir(parents=True, exist_ok=True)
+                for f in files:
+                    if (out / f).exists():
+                        (out / f).unlink()
+                    try:
+                        os.link(Path(root) / f, out / f)
+                    except OSError:
+                        shutil.copy2(Path(root) / f, out / f)
+        _atomic_json(self.dir / "chunks" / f"{index}.json",
+                     {"t0": marker["t0"], "t1": marker["t1"], "hashes": marker["hashes"],
+                      "parts": marker.get("parts", {}), "seconds": 0.0,
+                      "reused_from": donor.key, **extra}, sync=False)
 
     def write_files_hashes(self) -> dict[str, str]:
         d = self.dir / "files"
@@ -276,10 +329,13 @@ class Artifact:
                      "finished": time.time()})
         g.attrs.update(full)
         chunk_seconds = sum(m.get("seconds", 0.0) for m in markers.values())
+        reused = sum(1 for m in markers.values() if "reused_from" in m)
         info = {"stage": self.stage, "key": self.key, "content_hash": content,
                 "file_hash": files, "seconds": seconds, "chunk_seconds": chunk_seconds,
                 "finished": time.time(), "outputs": [a[0] for a in plan["arrays"]],
-                "files": sorted(files)}
+                "files": sorted(files), "identity": attrs.get("identity"),
+                "chunks": len(markers), "chunks_reused": reused,
+                "bytes": self.size_bytes(own=True)}
         _atomic_json(self.done_path, info)
         return info
 

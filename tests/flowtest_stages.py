@@ -93,3 +93,56 @@ def t_like(src, *, cfg, t, log):
     if t.start == 0:
         log("first chunk")
     return {"mask": np.asarray(src["frames"][t][..., 0], np.float32) / 255.0}
+
+
+class EditCfg(StageConfig):
+    frames: int = 40
+    size: int = 8
+    edit_frame: int = -1   # this frame gets +1 (an edited input frame)
+
+
+@stage("t_edit", impl="gen", config=EditCfg, kind="per_frame", auto=False,
+       outputs={"img": "f32[T,H,W] a.u.", "k": "f64[2] a.u."},
+       prepare=lambda c: {"dims": {"T": c.frames, "H": c.size, "W": c.size}}, window=0)
+def t_edit(*, cfg, t):
+    rng = np.random.default_rng(7)
+    base = rng.random((cfg.frames, cfg.size, cfg.size)).astype(np.float32)
+    if 0 <= cfg.edit_frame < cfg.frames:
+        base[cfg.edit_frame] += 1.0
+    return {"img": base[t], "k": np.array([1.0, 2.0])}
+
+
+def _logged(name, t):
+    log = os.environ.get("FLOWTEST_LOG")
+    if log:
+        with open(log, "a") as f:
+            f.write(f"{name} {t.start}\n")
+
+
+@stage("t_loc", impl="np", config=MapCfg, kind="per_frame", auto=False,
+       inputs={"src": "t_edit"}, outputs={"img": "f32[T,H,W] a.u."}, window=0)
+def t_loc(src, *, cfg, t):
+    """Frame-local: frame t from input frame t."""
+    _logged("t_loc", t)
+    return {"img": np.asarray(src["img"][t]) * cfg.gain}
+
+
+@stage("t_win", impl="np", config=MapCfg, kind="per_frame", auto=False,
+       inputs={"src": "t_loc"}, outputs={"img": "f32[T,H,W] a.u."}, window=2)
+def t_win(src, *, cfg, t):
+    """Temporal: frame t is the mean of input frames t-2..t+2."""
+    _logged("t_win", t)
+    a = src["img"]
+    T = a.shape[0]
+    lo, hi = max(0, t.start - 2), min(T, t.stop + 2)
+    x = np.asarray(a[lo:hi])
+    out = [x[max(0, i - 2 - lo):i + 3 - lo].mean(axis=0) for i in range(t.start, t.stop)]
+    return {"img": np.stack(out).astype(np.float32)}
+
+
+@stage("t_any", impl="np", config=MapCfg, kind="per_frame", auto=False,
+       inputs={"src": "t_loc"}, outputs={"img": "f32[T,H,W] a.u."})
+def t_any(src, *, cfg, t):
+    """No declared window (reads the whole clip's mean): every chunk reruns."""
+    _logged("t_any", t)
+    return {"img": np.asarray(src["img"][t]) - float(np.asarray(src["img"][...]).mean())}

@@ -35,7 +35,7 @@ class FovCfg(StageConfig):
     fov_deg: float = Field(60.0, gt=1, lt=170, description="horizontal field of view, degrees")
 
 
-@stage("camera", impl="fov", config=FovCfg, outputs=CAMERA, kind="per_frame",
+@stage("camera", impl="fov", config=FovCfg, outputs=CAMERA, kind="per_frame", window=0,
        inputs={"decode": "decode"}, dims_from="decode",
        default=True, version=1)
 def camera_fov(decode, *, cfg: FovCfg, t: slice) -> dict:
@@ -70,7 +70,7 @@ def _calibrated(cfg: FileCfg, decode, t: slice, reader) -> dict:
     return {"frames": frames, "K": K}
 
 
-@stage("camera", impl="file", config=FileCfg, outputs=CAMERA, kind="per_frame",
+@stage("camera", impl="file", config=FileCfg, outputs=CAMERA, kind="per_frame", window=0,
        inputs={"decode": "decode"}, dims_from="decode",
        external=lambda c: {"path": c.path}, version=1)
 def camera_file(decode, *, cfg: FileCfg, t: slice) -> dict:
@@ -81,6 +81,7 @@ def camera_file(decode, *, cfg: FileCfg, t: slice) -> dict:
 
 
 @stage("camera", impl="opencv-dat", config=FileCfg, outputs=CAMERA, kind="per_frame",
+       window=0,
        inputs={"decode": "decode"}, dims_from="decode",
        external=lambda c: {"path": c.path}, version=1)
 def camera_dat(decode, *, cfg: FileCfg, t: slice) -> dict:
@@ -94,7 +95,7 @@ class SceneCamCfg(StageConfig):
     pass
 
 
-@stage("camera", impl="scene", config=SceneCamCfg, outputs=CAMERA, kind="per_frame",
+@stage("camera", impl="scene", config=SceneCamCfg, outputs=CAMERA, kind="per_frame", window=0,
        inputs={"decode": "decode", "scene": "scene"},
        dims_from="decode", version=1)
 def camera_scene(decode, scene, *, cfg: SceneCamCfg, t: slice) -> dict:

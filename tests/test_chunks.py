@@ -1,0 +1,135 @@
+"""Chunk-level invalidation (issue 16 item 1): a per-frame stage with a declared window whose
+key changed only because its inputs changed in some frames recomputes only the chunks whose
+inputs (within the window) changed, takes the others from the previous artifact by hard link,
+and the store grows by what changed. Also the dry run's counts and the real decode path."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+import dag
+import executor
+
+TESTS = Path(__file__).resolve().parent
+
+
+@pytest.fixture(autouse=True)
+def _tests_on_path(monkeypatch):
+    monkeypatch.syspath_prepend(str(TESTS))
+
+
+def _cfg(tmp_path, edit=-1, gain=2.0):
+    return dag.load_config(values={"modules": ["flowtest_stages"], "chunk": 4,
+                                   "store": str(tmp_path / "store"),
+                                   "t_edit": {"frames": 40, "size": 8, "edit_frame": edit},
+                                   "t_loc": {"gain": gain}})
+
+
+def _run(tmp_path, until, log, monkeypatch, **kw):
+    log.write_text("")
+    monkeypatch.setenv("FLOWTEST_LOG", str(log))
+    p = dag.plan(_cfg(tmp_path, **kw), until=until)
+    r = executor.run(p, quiet=True, workers=2)
+    ran = {}
+    for line in log.read_text().split("\n"):
+        if line:
+            name, t0 = line.split()
+            ran.setdefault(name, set()).add(int(t0) // 4)
+    return r, p, ran
+
+
+def _arr(p, stage):
+    return np.asarray(p.store.artifact(stage, p.nodes[stage].key).group()["img"][...])
+
+
+def test_one_changed_frame_reruns_only_its_chunk_and_its_window(tmp_path, monkeypatch):
+    log = tmp_path / "log.txt"
+    _run(tmp_path, "t_win", log, monkeypatch)
+    _run(tmp_path, "t_any", log, monkeypatch)
+    # frame 17 changes: chunk 4 (frames 16..19) of t_loc; t_win's window of 2 frames reaches
+    # chunk 4 only (frames 14..21 are in chunks 3..5: chunks 3 and 5 read frames 16..17 and
+    # 18..19 through the window, frame 17 is one of them)
+    r, p, ran = _run(tmp_path, "t_win", log, monkeypatch, edit=17)
+    assert ran["t_loc"] == {4}
+    assert ran["t_win"] == {3, 4, 5}
+    rec = r.manifest["stages"]
+    assert rec["t_loc"]["chunks_reused"] == 9 and rec["t_win"]["chunks_reused"] == 7
+    # the result is exactly a full recomputation's
+    q = dag.plan(dag.load_config(values={**_cfg(tmp_path, edit=17).values,
+                                         "store": str(tmp_path / "clean")}), until="t_win")
+    executor.run(q, quiet=True, workers=2)
+    np.testing.assert_array_equal(_arr(p, "t_loc"), _arr(q, "t_loc"))
+    np.testing.assert_array_equal(_arr(p, "t_win"), _arr(q, "t_win"))
+    # the store holds the reused chunks once (hard links): the new t_loc adds ~1/10 of one
+    arts = [p.store.artifact("t_loc", k) for k in p.store.stage_keys("t_loc")]
+    new = p.store.artifact("t_loc", p.nodes["t_loc"].key)
+    old = next(a for a in arts if a.key != new.key)
+
+    def files(a):
+        return [f for f in (a.dir / "data" / "img" / "c").rglob("*") if f.is_file()]
+
+    shared = {f.stat().st_ino for f in files(old)}
+    added = sum(f.stat().st_size for f in files(new) if f.stat().st_ino not in shared)
+    assert 0 < added < 0.2 * sum(f.stat().st_size for f in files(old))
+    # a stage that declares no window reruns every chunk
+    _, _, ran = _run(tmp_path, "t_any", log, monkeypatch, edit=17)
+    assert ran["t_any"] == set(range(10))
+
+
+def test_a_changed_parameter_reuses_nothing(tmp_path, monkeypatch):
+    log = tmp_path / "log.txt"
+    _run(tmp_path, "t_loc", log, monkeypatch)
+    r, _, ran = _run(tmp_path, "t_loc", log, monkeypatch, gain=3.0)   # another identity
+    assert ran["t_loc"] == set(range(10)) and "chunks_reused" not in r.manifest["stages"]["t_loc"]
+
+
+def test_dry_run_says_how_many_chunks_would_run(tmp_path, monkeypatch):
+    import cli
+
+    log = tmp_path / "log.txt"
+    _run(tmp_path, "t_loc", log, monkeypatch)
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(f"modules: [flowtest_stages]\nchunk: 4\nstore: {tmp_path / 'store'}\n"
+                   "t_edit: {frames: 40, size: 8, edit_frame: 17}\n")
+    # t_edit's key changed (its own parameter): it must run before t_loc's chunks are known
+    r = CliRunner().invoke(cli.main, ["run", str(cfg), "--until", "t_loc", "-n"])
+    assert r.exit_code == 0, r.output
+    rows = {ln.split()[0]: ln for ln in r.output.splitlines()[2:]}
+    assert "would run" in rows["t_edit"] and "inputs change first" in rows["t_loc"]
+    monkeypatch.setenv("FLOWTEST_LOG", str(log))
+    executor.run(dag.plan(dag.load_config(cfg), until="t_edit"), quiet=True)
+    log.write_text("")
+    r = CliRunner().invoke(cli.main, ["run", str(cfg), "--until", "t_loc", "-n"])
+    rows = {ln.split()[0]: ln for ln in r.output.splitlines()[2:]}
+    assert "cached" in rows["t_edit"] and "1 of 10 chunks (9 reused from" in rows["t_loc"]
+    assert not log.read_text().count("t_loc")           # a dry run computes nothing
+
+
+def test_an_edited_png_of_a_folder_reruns_one_chunk_of_the_camera(tmp_path):
+    """The real path: decode of a frames folder, then camera (per-frame, window 0)."""
+    import cv2
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(24):
+        cv2.imwrite(str(folder / f"f{i:03d}.png"), rng.integers(0, 255, (48, 64, 3), np.uint8))
+    values = {"store": str(tmp_path / "s"), "chunk": 4,
+              "decode": {"impl": "file", "path": str(folder)}}
+    executor.run(dag.plan(dag.load_config(values=values), until="camera"), quiet=True)
+    img = cv2.imread(str(folder / "f010.png"))
+    img[:8, :8] = 255 - img[:8, :8]                       # an 8 x 8 patch in one frame
+    cv2.imwrite(str(folder / "f010.png"), img)
+    os.utime(folder / "f010.png", None)
+    p = dag.plan(dag.load_config(values=values), until="camera")
+    r = executor.run(p, quiet=True)
+    rec = r.manifest["stages"]
+    assert rec["decode"]["status"] == "ran"                # the source is read again
+    assert rec["camera"]["chunks_run"] == 1 and rec["camera"]["chunks_reused"] == 5
+    frames = np.asarray(p.store.artifact("camera", p.nodes["camera"].key).group()["frames"][10])
+    assert (frames[:8, :8] == cv2.cvtColor(img, cv2.COLOR_BGR2RGB)[:8, :8]).all()
