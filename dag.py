@@ -133,6 +133,21 @@ def _const(v):
     return lambda *_a, **_k: v
 
 
+@dataclass(frozen=True)
+class Unchanged:
+    """What a per-frame stage returns for an output that is one of its inputs' outputs over
+    the same frames, byte for byte (camera's frames when nothing is undistorted): the engine
+    stores links to the input's zarr chunks instead of a copy (or the copy, where the two
+    arrays' layouts differ)."""
+
+    view: Any       # the input (an executor.Inputs)
+    name: str       # its output
+
+
+def unchanged(view, name: str = "frames") -> Unchanged:
+    return Unchanged(view, name)
+
+
 def frames_dims(view) -> dict[str, int]:
     """T, H, W of an input view's `frames` (u8[T,H,W,3]): what `dims_from=` sizes outputs by."""
     T, H, W = (int(n) for n in view["frames"].shape[:3])

@@ -21,7 +21,8 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
-from dag import (REGISTRY, ConfigError, FlowError, Node, Plan, StageImpl, SweepSpec, _apply_set,
+from dag import (REGISTRY, ConfigError, FlowError, Node, Plan, StageImpl, SweepSpec, Unchanged,
+                 _apply_set,
                  _model_error,
                  default_config_path, load_config, load_modules, plan, read_yaml)
 from store import ArraySpec, ArtifactLock, FileHashCache, LockTimeout, Store
@@ -161,8 +162,18 @@ def _run_chunk(payload: dict) -> int:
     if missing:
         raise FlowError(f"stage {si.stage}: chunk {idx} did not return {missing}")
     extra = {"sig": payload["sig"]} if payload.get("sig") else None
-    art.write_chunk(idx, t0, t1, {k: out[k] for k in wanted}, time.perf_counter() - start,
-                    extra=extra)
+    arrays, linked = {}, {}
+    for k in wanted:
+        v = out[k]
+        if isinstance(v, Unchanged):       # the input's frames: links, not a copy
+            parts = art.link_chunk(v.view.artifact, v.name, k, idx, t0, t1)
+            if parts is not None:
+                linked[k] = parts
+                continue
+            v = v.view[v.name][t0:t1]
+        arrays[k] = v
+    art.write_chunk(idx, t0, t1, arrays, time.perf_counter() - start, extra=extra,
+                    linked=linked)
     return t1 - t0
 
 
@@ -173,8 +184,9 @@ def _run_chunk(payload: dict) -> int:
 def chunk_signatures(p: Plan, node: Node, bounds) -> dict[int, str] | None:
     """Per chunk i of `bounds` [(i, t0, t1)], a digest of everything the chunk's outputs may
     depend on: for each input, the content hashes of its T outputs' zarr chunks that overlap
-    [t0 - window, t1 + window) and of its other outputs. None when the stage declares no
-    window or an input lacks per-chunk hashes (not done, or from before they were kept)."""
+    [t0 - window, t1 + window), of its other outputs, and of the attrs its stage wrote. None
+    when the stage declares no window or an input lacks per-chunk hashes (not done, or from
+    before they were kept)."""
     from store import tokenize
 
     w = node.impl.window
@@ -197,13 +209,26 @@ def chunk_signatures(p: Plan, node: Node, bounds) -> dict[int, str] | None:
             else:
                 whole[name] = next((m["hashes"][name] for m in markers
                                     if name in m.get("hashes", {})), None)
-        ins.append((role, tables, sorted(whole.items())))
+        ins.append((role, tables, sorted(whole.items()), _stage_attrs(art)))
     out = {}
     for i, t0, t1 in bounds:
         lo, hi = max(0, t0 - w), t1 + w
         out[i] = tokenize([[role, {n: ps[lo // c:-(-hi // c)] for n, (c, ps) in tables.items()},
-                            whole] for role, tables, whole in ins])
+                            whole, attrs] for role, tables, whole, attrs in ins])
     return out
+
+
+# what the engine writes into an artifact's attrs; the rest came from the stage (e.g. place's
+# proxy) and is read by stages downstream, so it enters chunk signatures
+_ENGINE_ATTRS = {"stage", "impl", "key", "identity", "params", "inputs", "external",
+                 "content_hash", "file_hash", "seconds", "finished", "log"}
+
+
+def _stage_attrs(art) -> str:
+    from store import tokenize
+
+    return tokenize({k: v for k, v in sorted(art.group().attrs.items())
+                     if k not in _ENGINE_ATTRS})
 
 
 def find_donor(p: Plan, node: Node, plan_info: dict | None = None):

@@ -118,6 +118,21 @@ def create_array(g, s: ArraySpec):
     return a
 
 
+def _link_tree(src: Path, dst: Path) -> None:
+    """Hard-link every file under src to the same place under dst (a copy where a link
+    fails: another file system). zarr replaces a chunk file by renaming a new one over it, so
+    a link is never written through."""
+    for root, _dirs, files in os.walk(src):
+        out = dst / Path(root).relative_to(src)
+        out.mkdir(parents=True, exist_ok=True)
+        for f in files:
+            (out / f).unlink(missing_ok=True)
+            try:
+                os.link(Path(root) / f, out / f)
+            except OSError:
+                shutil.copy2(Path(root) / f, out / f)
+
+
 def _dir_size(p: Path, own: bool = False) -> int:
     total = 0
     for root, _dirs, files in os.walk(p):
@@ -238,8 +253,31 @@ class Artifact:
         d.mkdir(parents=True, exist_ok=True)
         return d
 
+    def link_chunk(self, src: "Artifact", src_name: str, name: str, index: int, t0: int,
+                   t1: int) -> list[str] | None:
+        """Make frames [t0, t1) of output `name` (zarr chunk `index`) hard links to the same
+        chunk of `src`'s output `src_name`, when both arrays have the same layout (shape,
+        dtype, chunking, codecs) and src's chunk covers the same frames. Returns its
+        per-chunk hashes ("parts"), or None when it cannot (the caller writes a copy)."""
+        keys = ("shape", "data_type", "chunk_grid", "chunk_key_encoding", "codecs",
+                "fill_value")
+        try:
+            a = json.loads((src.dir / "data" / src_name / "zarr.json").read_text())
+            b = json.loads((self.dir / "data" / name / "zarr.json").read_text())
+            m = json.loads((src.dir / "chunks" / f"{index}.json").read_text())
+        except (OSError, ValueError):
+            return None
+        parts = m.get("parts", {}).get(src_name)
+        if any(a.get(k) != b.get(k) for k in keys) or (m.get("t0"), m.get("t1")) != (t0, t1) \
+                or not parts:
+            return None
+        _link_tree(src.dir / "data" / src_name / "c" / str(index),
+                   self.dir / "data" / name / "c" / str(index))
+        return list(parts)
+
     def write_chunk(self, index: int, t0: int, t1: int, arrays: dict[str, np.ndarray],
-                    seconds: float, group=None, extra: dict | None = None) -> None:
+                    seconds: float, group=None, extra: dict | None = None,
+                    linked: dict[str, list[str]] | None = None) -> None:
         """Write frames [t0, t1) of T outputs (and whole non-T outputs), then the marker.
 
         Each output's content hash is computed on a helper thread while zarr writes it. A T
@@ -271,6 +309,7 @@ class Artifact:
                 arr[...] = data
         hashes = {name: f.result() for name, f in pending.items()}
         parts = {name: [f.result() for f in fs] for name, fs in parts.items()}
+        parts.update(linked or {})            # outputs stored as links (link_chunk)
         hashes.update({name: ps[0] if len(ps) == 1 else tokenize(ps)
                        for name, ps in parts.items()})
         _atomic_json(self.dir / "chunks" / f"{index}.json",
@@ -289,16 +328,7 @@ class Artifact:
             src = donor.dir / "data" / name / "c"
             src, dst = (src / str(index), self.dir / "data" / name / "c" / str(index)) if is_t \
                 else (src, self.dir / "data" / name / "c")
-            for root, _dirs, files in os.walk(src):
-                out = dst / Path(root).relative_to(src)
-                out.mkdir(parents=True, exist_ok=True)
-                for f in files:
-                    if (out / f).exists():
-                        (out / f).unlink()
-                    try:
-                        os.link(Path(root) / f, out / f)
-                    except OSError:
-                        shutil.copy2(Path(root) / f, out / f)
+            _link_tree(src, dst)
         _atomic_json(self.dir / "chunks" / f"{index}.json",
                      {"t0": marker["t0"], "t1": marker["t1"], "hashes": marker["hashes"],
                       "parts": marker.get("parts", {}), "seconds": 0.0,

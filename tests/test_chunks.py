@@ -133,3 +133,23 @@ def test_an_edited_png_of_a_folder_reruns_one_chunk_of_the_camera(tmp_path):
     assert rec["camera"]["chunks_run"] == 1 and rec["camera"]["chunks_reused"] == 5
     frames = np.asarray(p.store.artifact("camera", p.nodes["camera"].key).group()["frames"][10])
     assert (frames[:8, :8] == cv2.cvtColor(img, cv2.COLOR_BGR2RGB)[:8, :8]).all()
+
+
+def test_camera_stores_links_to_decodes_frames_not_a_copy(tmp_path):
+    """Issue 16 item 3: a stage output returned as dag.unchanged(input) is stored as hard
+    links to the input's zarr chunks, and reads back the same."""
+    values = {"store": str(tmp_path / "s"), "chunk": 4,
+              "scene": {"frames": 8, "width": 160, "height": 120}, "decode": {"impl": "scene"},
+              "camera": {"impl": "fov"}}
+    p = dag.plan(dag.load_config(values=values), until="camera")
+    executor.run(p, quiet=True)
+    dec = p.store.artifact("decode", p.nodes["decode"].key)
+    cam = p.store.artifact("camera", p.nodes["camera"].key)
+    np.testing.assert_array_equal(np.asarray(cam.group()["frames"][...]),
+                                  np.asarray(dec.group()["frames"][...]))
+    ino = {f.relative_to(dec.dir / "data" / "frames").as_posix(): f.stat().st_ino
+           for f in (dec.dir / "data" / "frames" / "c").rglob("*") if f.is_file()}
+    got = {f.relative_to(cam.dir / "data" / "frames").as_posix(): f.stat().st_ino
+           for f in (cam.dir / "data" / "frames" / "c").rglob("*") if f.is_file()}
+    assert got == ino and len(got) == 2                   # 8 frames in chunks of 4
+    assert cam.done_info()["content_hash"]["frames"] == dec.done_info()["content_hash"]["frames"]

@@ -39,6 +39,7 @@ def _prepare(cfg: SceneCfg) -> dict:
 
 
 @stage("scene", impl="procedural", config=SceneCfg, kind="per_frame", auto=False, prepare=_prepare,
+       window=0,
        version=1,
        outputs={"frames": "u8[T,H,W,3] sRGB",
                 "depth": "f32[T,H,W] m z-depth",

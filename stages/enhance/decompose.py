@@ -81,6 +81,7 @@ INTRINSICS = {"albedo": "f16[T,H,W,3] linear reflectance",
 
 
 @stage("decompose", impl="retinex", config=RetinexCfg, outputs=INTRINSICS, kind="per_frame",
+       window=0,
        inputs={"preview": "preview", "regions": "regions"}, dims_from="preview", default=True,
        version=2)
 def decompose_retinex(preview, regions, *, cfg: RetinexCfg, t: slice) -> dict:
@@ -123,6 +124,7 @@ class IntrinsicCfg(StageConfig):
 
 
 @stage("decompose", impl="intrinsic", config=IntrinsicCfg, outputs=INTRINSICS, kind="per_frame",
+       window=0,
        inputs={"preview": "preview"}, dims_from="preview",
        external=lambda c: {"weights": c.weights}, nokey=("device",),
        available=_intrinsic_missing, version=1)

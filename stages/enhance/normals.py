@@ -59,7 +59,7 @@ class DepthNormalsCfg(StageConfig):
                                               "changes (M and M_surr); 0 (unknown) outside")
 
 
-@stage("normals", impl="depth", config=DepthNormalsCfg, kind="per_frame",
+@stage("normals", impl="depth", config=DepthNormalsCfg, kind="per_frame", window=0,
        outputs={"normals": "f16[T,H,W,3] unit camera-frame, facing the camera (0 = unknown)"},
        inputs={"depth": "depth", "camera": "camera", "regions": "regions"}, dims_from="camera",
        default=True, version=2)

@@ -49,7 +49,7 @@ class RegionsCfg(StageConfig):
     margin: int = Field(12, ge=0, description="px added around the scaled box")
 
 
-@stage("regions", impl="box", config=RegionsCfg, kind="per_frame",
+@stage("regions", impl="box", config=RegionsCfg, kind="per_frame", window=0,
        outputs={"bracelet": "f16[T,H,W] mask M", "surround": "f16[T,H,W] mask M_surr = 1 - M_bg - M",
                 "background": "u8[T,H,W] mask M_bg, outside the expanded box"},
        inputs={"occlude": "occlude", "camera": "camera"},

@@ -161,7 +161,7 @@ def _prepare(cfg, camera, splat, **_):
     return {"dims": frames_dims(camera), "attrs": {"material": splat.attrs.get("material")}}
 
 
-@stage("relight", impl="physical", config=RelightCfg, kind="per_frame",
+@stage("relight", impl="physical", config=RelightCfg, kind="per_frame", window=0,
        outputs=RELIGHT_OUT,
        inputs={"decompose": "decompose", "normals": "normals", "render": "render",
                "regions": "regions", "pose": "pose", "place": "place", "camera": "camera",

@@ -198,7 +198,7 @@ def contact_strength(shading_luma: np.ndarray, lo: float, hi: float) -> float:
     return float(np.clip(c, lo, hi))
 
 
-@stage("shadow", impl="physical", config=ShadowCfg, kind="per_frame",
+@stage("shadow", impl="physical", config=ShadowCfg, kind="per_frame", window=0,
        outputs=SHADOW_OUT,
        inputs={"relight": "relight", "regions": "regions", "depth": "depth",
                "normals": "normals", "occlude": "occlude", "pose": "pose", "splat": "splat",

@@ -36,7 +36,7 @@ class SrgbCfg(StageConfig):
                                                                         "highlight scaling")
 
 
-@stage("srgb", impl="physical", config=SrgbCfg, kind="per_frame", outputs=SRGB_OUT,
+@stage("srgb", impl="physical", config=SrgbCfg, kind="per_frame", window=0, outputs=SRGB_OUT,
        inputs={"decompose": "decompose", "shadow": "shadow", "regions": "regions",
                "preview": "preview", "relight": "relight"},
        dims_from="preview", default=True,

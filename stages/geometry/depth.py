@@ -23,7 +23,7 @@ class ProxyCfg(StageConfig):
     far: float = Field(10.0, gt=0, description="background plane, m")
 
 
-@stage("depth", impl="proxy", config=ProxyCfg, outputs=DEPTH, kind="per_frame",
+@stage("depth", impl="proxy", config=ProxyCfg, outputs=DEPTH, kind="per_frame", window=0,
        inputs={"camera": "camera", "pose": "pose", "place": "place"},
        dims_from="camera", default=True, version=1)
 def depth_proxy(camera, pose, place, *, cfg: ProxyCfg, t: slice) -> dict:
@@ -57,7 +57,7 @@ def _indices(cfg: FileCfg, decode, t: slice) -> list[int]:
     return idx
 
 
-@stage("depth", impl="file", config=FileCfg, outputs=DEPTH, kind="per_frame",
+@stage("depth", impl="file", config=FileCfg, outputs=DEPTH, kind="per_frame", window=0,
        inputs={"camera": "camera", "decode": "decode"},
        dims_from="camera", external=lambda c: {"path": c.path},
        version=1)
@@ -94,6 +94,7 @@ def _model(cfg: TransformersCfg):
 
 
 @stage("depth", impl="transformers", config=TransformersCfg, outputs=DEPTH, kind="per_frame",
+       window=0,
        inputs={"camera": "camera"}, dims_from="camera",
        external=lambda c: {"path": c.path}, nokey=("device",), version=1)
 def depth_transformers(camera, *, cfg: TransformersCfg, t: slice) -> dict:
@@ -105,7 +106,7 @@ class SceneDepthCfg(StageConfig):
     pass
 
 
-@stage("depth", impl="scene", config=SceneDepthCfg, outputs=DEPTH, kind="per_frame",
+@stage("depth", impl="scene", config=SceneDepthCfg, outputs=DEPTH, kind="per_frame", window=0,
        inputs={"camera": "camera", "scene": "scene", "decode": "decode"},
        dims_from="camera", version=1)
 def depth_scene(camera, scene, decode, *, cfg: SceneDepthCfg, t: slice) -> dict:

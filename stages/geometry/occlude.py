@@ -73,7 +73,7 @@ def soft_mask(alpha, br_depth, scene_depth, sigma: float, margin: float = 0.0):
     return alpha.astype(np.float32) * f, front & has & (alpha >= 0.5)
 
 
-@stage("occlude", impl="depth", config=OccludeCfg, kind="per_frame",
+@stage("occlude", impl="depth", config=OccludeCfg, kind="per_frame", window=0,
        outputs={"mask": "f16[T,H,W] bracelet weight M 0..1",
                 "visible": "u8[T,H,W] 1 = bracelet seen (alpha >= 0.5, in front)",
                 "scale": "f32[T] depth scale s_t (NaN = too few anchors, then 1 or the chunk's)"},

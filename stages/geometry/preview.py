@@ -10,7 +10,7 @@ class PreviewCfg(StageConfig):
     pass
 
 
-@stage("preview", impl="composite", config=PreviewCfg, kind="per_frame",
+@stage("preview", impl="composite", config=PreviewCfg, kind="per_frame", window=0,
        outputs={"frames": "u8[T,H,W,3] sRGB"},
        inputs={"camera": "camera", "render": "render", "occlude": "occlude"},
        dims_from="camera", default=True, version=1)

@@ -42,8 +42,10 @@ def camera_fov(decode, *, cfg: FovCfg, t: slice) -> dict:
     """K from a horizontal field of view (principal point at the image centre, no distortion)."""
     from stages.common.camera import k_from_fov
 
-    fr = decode["frames"]
-    return {"frames": fr[t], "K": k_from_fov(fr.shape[2], fr.shape[1], cfg.fov_deg)}
+    from dag import unchanged
+
+    fr = decode["frames"]            # the frames are decode's: stored as links, not a copy
+    return {"frames": unchanged(decode), "K": k_from_fov(fr.shape[2], fr.shape[1], cfg.fov_deg)}
 
 
 class FileCfg(StageConfig):
@@ -59,15 +61,16 @@ def _calibrated(cfg: FileCfg, decode, t: slice, reader) -> dict:
 
     from stages.io._calibration import undistorter
 
+    from dag import unchanged
+
     cal = reader(cfg.path)
     K = _fit_to_frames(cal["K"], cfg.size or cal.get("size"), decode)
-    frames = decode["frames"][t]
     dist = cal.get("dist")
     if cfg.undistort and dist is not None and np.any(np.asarray(dist) != 0):
         _, H, W, _ = decode["frames"].shape
         fix = undistorter(K, dist, (W, H))
-        frames = np.stack([fix(f) for f in frames])
-    return {"frames": frames, "K": K}
+        return {"frames": np.stack([fix(f) for f in decode["frames"][t]]), "K": K}
+    return {"frames": unchanged(decode), "K": K}    # stored as links to decode's chunks
 
 
 @stage("camera", impl="file", config=FileCfg, outputs=CAMERA, kind="per_frame", window=0,
@@ -102,4 +105,6 @@ def camera_scene(decode, scene, *, cfg: SceneCamCfg, t: slice) -> dict:
     """The demo scene's true K."""
     import numpy as np
 
-    return {"frames": decode["frames"][t], "K": np.asarray(scene["K"][:], dtype=np.float64)}
+    from dag import unchanged
+
+    return {"frames": unchanged(decode), "K": np.asarray(scene["K"][:], dtype=np.float64)}

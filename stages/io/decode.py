@@ -112,7 +112,7 @@ def _prepare_scene(cfg: DecodeSceneCfg, scene) -> dict:
                       "indices": idx, "audio_start_s": 0.0}}
 
 
-@stage("decode", impl="scene", config=DecodeSceneCfg, outputs=FRAMES, kind="per_frame",
+@stage("decode", impl="scene", config=DecodeSceneCfg, outputs=FRAMES, kind="per_frame", window=0,
        inputs={"scene": "scene"}, prepare=_prepare_scene, version=1)
 def decode_scene(scene, *, cfg: DecodeSceneCfg, t: slice) -> dict:
     """Take the frames of the built-in demo scene."""

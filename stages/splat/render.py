@@ -66,6 +66,7 @@ class TorchCfg(StageConfig):
 
 
 @stage("render", impl="torch", config=TorchCfg, outputs=RENDER, kind="per_frame", inputs=INPUTS,
+       window=0,
        dims_from="camera", nokey=("backend",),
        default=True, version=2)
 def render_torch(splat, pose, place, camera, *, cfg: TorchCfg, t: slice) -> dict:
@@ -97,6 +98,7 @@ class GsplatCfg(StageConfig):
 
 
 @stage("render", impl="gsplat", config=GsplatCfg, outputs=RENDER, kind="per_frame", inputs=INPUTS,
+       window=0,
        dims_from="camera", nokey=("device",),
        available=_gsplat_missing, version=1)
 def render_gsplat(splat, pose, place, camera, *, cfg: GsplatCfg, t: slice) -> dict:

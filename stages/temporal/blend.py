@@ -11,7 +11,7 @@ class BlendCfg(StageConfig):
     pass
 
 
-@stage("blend", impl="mask", config=BlendCfg, kind="per_frame",
+@stage("blend", impl="mask", config=BlendCfg, kind="per_frame", window=0,
        outputs={"frames": "u8[T,H,W,3] sRGB, I_smooth (the final video)"},
        inputs={"bracelet": "smooth-bracelet", "shadow": "smooth-shadow", "regions": "regions"},
        dims_from="shadow", default=True, version=1)

@@ -114,6 +114,7 @@ class NoSmoothCfg(StageConfig):
 
 
 @stage("smooth-bracelet", impl="none", config=NoSmoothCfg, outputs=REBRACELET, kind="per_frame",
+       window=0,
        inputs={"srgb": "srgb", "camera": "camera"},
        dims_from="camera", version=1)
 def smooth_none(srgb, camera, *, cfg: NoSmoothCfg, t: slice) -> dict:

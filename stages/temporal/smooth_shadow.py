@@ -140,7 +140,7 @@ def smooth_flow(srgb, preview, regions, *, cfg: FlowCfg, t: slice) -> dict:
     return {"frames": np.stack(out)}
 
 
-@stage("smooth-shadow", impl="none", config=NoSmoothCfg, kind="per_frame",
+@stage("smooth-shadow", impl="none", config=NoSmoothCfg, kind="per_frame", window=0,
        outputs={"frames": "u8[T,H,W,3] sRGB, I_interp"}, inputs={"srgb": "srgb"},
        dims_from="srgb", version=1)
 def smooth_shadow_none(srgb, *, cfg: NoSmoothCfg, t: slice) -> dict:

@@ -1,0 +1,97 @@
+"""One edited frame of a real clip: what a rerun recomputes, how long it takes next to the full
+run, and how much the store grows (issue 16, chunk-level invalidation). Prints a table.
+
+The clip is handpose3d cam1 (shared data), frames START..START+N exported at 640x640 as a
+PNG folder and run with configs/video.yaml's placement and calibration. Then an 8 x 8 patch
+of one PNG (away from the arm) is inverted and the flow runs again.
+
+    python benchmarks/bench_edit.py [--frames 120] [--edit 60] [--workers 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+sys.path.insert(0, str(ROOT))
+
+import dag  # noqa: E402
+import executor  # noqa: E402
+
+CLIP = ROOT.parent / "shared" / "data" / "videos" / "handpose3d_cam1_test.mp4"
+START = 230
+
+
+def _du(path: Path) -> int:
+    """Bytes on disk under path, each hard-linked file once (as `du` counts)."""
+    seen, total = set(), 0
+    for root, _dirs, files in os.walk(path):
+        for f in files:
+            st = os.lstat(os.path.join(root, f))
+            if st.st_ino not in seen:
+                seen.add(st.st_ino)
+                total += st.st_size
+    return total
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=120)
+    ap.add_argument("--edit", type=int, default=60, help="which frame gets the patch")
+    ap.add_argument("--workers", type=int, default=2)
+    a = ap.parse_args()
+    import cv2
+
+    from stages.io import _video
+
+    with tempfile.TemporaryDirectory(prefix="wfedit-") as tmp:
+        tmp = Path(tmp)
+        folder = tmp / "frames"
+        folder.mkdir()
+        info = _video.probe(CLIP, start=START, end=START + a.frames, max_side=640)
+        for i, fr in enumerate(_video.iter_frames(info)):
+            cv2.imwrite(str(folder / f"f{i:04d}.png"), cv2.cvtColor(fr, cv2.COLOR_RGB2BGR))
+        sets = [f"store={tmp / 'store'}", "decode.impl=file", f"decode.path={folder}",
+                "decode.start=0", "decode.end=null", "decode.max_side=null",
+                "camera.size=[720,720]", f"encode.output={tmp / 'v.mp4'}",
+                f"encode.contact_sheet={tmp / 'c.png'}", f"encode.side_by_side={tmp / 's.mp4'}",
+                f"metrics.output={tmp / 'm.json'}"]
+        cfg_path = ROOT / "configs" / "video.yaml"
+
+        def run():
+            p = dag.plan(dag.load_config(cfg_path, sets))
+            t = time.perf_counter()
+            r = executor.run(p, quiet=True, workers=a.workers)
+            return time.perf_counter() - t, r
+
+        full, _ = run()
+        size0 = _du(tmp / "store")
+        img = cv2.imread(str(folder / f"f{a.edit:04d}.png"))
+        img[8:16, 8:16] = 255 - img[8:16, 8:16]
+        cv2.imwrite(str(folder / f"f{a.edit:04d}.png"), img)
+        dry = subprocess.run([sys.executable, "-m", "cli", "run", str(cfg_path), "-n",
+                              *sum((["--set", s] for s in sets), [])], cwd=ROOT,
+                             capture_output=True, text=True).stdout
+        edit, r = run()
+        size1 = _du(tmp / "store")
+    print(f"handpose3d cam1, {a.frames} frames 640x640, frame {a.edit} edited (8x8 patch), "
+          f"workers={a.workers}")
+    print(f"full run {full:.1f} s; rerun after the edit {edit:.1f} s ({edit / full:.2f}x)")
+    print(f"store {size0 / 2**20:.0f} MiB -> {size1 / 2**20:.0f} MiB "
+          f"(+{(size1 - size0) / max(size0, 1):.1%} of the first run's store)")
+    print(f"{'stage':>16} {'status':>8} {'chunks run':>11} {'reused':>7} {'s':>7}")
+    for name, st in r.manifest["stages"].items():
+        print(f"{name:>16} {st['status']:>8} {str(st.get('chunks_run', '')):>11} "
+              f"{str(st.get('chunks_reused', '')):>7} {st['seconds']:7.2f}")
+    print("\nflow run -n before the rerun said:\n" + dry)
+
+
+if __name__ == "__main__":
+    main()
