@@ -227,8 +227,7 @@ _ENGINE_ATTRS = {"stage", "impl", "key", "identity", "params", "inputs", "extern
 def _stage_attrs(art) -> str:
     from store import tokenize
 
-    return tokenize({k: v for k, v in sorted(art.group().attrs.items())
-                     if k not in _ENGINE_ATTRS})
+    return tokenize({k: v for k, v in sorted(art.attrs().items()) if k not in _ENGINE_ATTRS})
 
 
 def find_donor(p: Plan, node: Node, plan_info: dict | None = None):

@@ -169,7 +169,7 @@ def _hidden_summary(p: dag.Plan) -> str:
         return ""
     from stages.geometry._safe import summary
 
-    text = summary(list(art.group("r").attrs.get("hidden") or []))
+    text = summary(list(art.attrs().get("hidden") or []))
     return f"pose: {text} (decoded frame numbers; see pose.shown)" if text else ""
 
 

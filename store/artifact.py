@@ -243,6 +243,15 @@ class Artifact:
         _atomic_json(self.dir / "plan.json", plan)
         return False
 
+    def attrs(self) -> dict:
+        """The group's attrs, read from its zarr.json without importing zarr (a no-op run
+        that only reads attrs stays cheap)."""
+        try:
+            return json.loads((self.dir / "data" / "zarr.json").read_text()).get("attributes",
+                                                                                 {})
+        except (OSError, ValueError):
+            return {}
+
     def group(self, mode: str = "r"):
         import zarr
 
