@@ -88,18 +88,28 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
 
     phases = progress(4 + (scene is not None and pose is not None) + (oracle is not None),
                       "scores")                   # warping, fidelity, ghosts, rings, ...
-    src = camera["frames"][:]
-    soft = np.asarray(regions["bracelet"][:], np.float32)
-    bg = np.asarray(regions["background"][:], bool)
-    M = soft > 0.5
-    vids = {"preview": preview["frames"][:], "enhanced": srgb["frames"][:],
-            "final": blend["frames"][:]}
+    from stages.common.frames import FrameCache
+
+    # Every video and mask is read frame by frame through a one-chunk cache, never whole:
+    # the stage's memory does not grow with the clip's length.
+    src = FrameCache(camera["frames"])
+    soft = _Frames(FrameCache(regions["bracelet"]), lambda a: np.asarray(a, np.float32))
+    bg = _Frames(FrameCache(regions["background"]), lambda a: np.asarray(a, bool))
+    M = _Frames(soft, lambda a: a > 0.5)
+    vids = {"preview": FrameCache(preview["frames"]), "enhanced": FrameCache(srgb["frames"]),
+            "final": FrameCache(blend["frames"])}
     warp = warping_errors(vids, src, M)
     phases()
-    both = M[1:] & M[:-1]
-    consistency = {k: _mean([np.abs(v[t + 1].astype(np.float32) - v[t].astype(np.float32))
-                             [both[t]].mean() / 255.0 if both[t].any() else np.nan
-                             for t in range(len(v) - 1)]) for k, v in vids.items()}
+
+    def consistency_of(v):
+        out = []
+        for t in range(len(v) - 1):
+            both = M[t + 1] & M[t]
+            out.append(np.abs(np.asarray(v[t + 1], np.float32) - np.asarray(v[t], np.float32))
+                       [both].mean() / 255.0 if both.any() else np.nan)
+        return _mean(out)
+
+    consistency = {k: consistency_of(v) for k, v in vids.items()}
     fidelity = np.array([region_scores(vids["final"][t], vids["preview"][t], M[t])
                          for t in range(len(src))])
     phases()
@@ -107,8 +117,9 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
     phases()
     arm = None           # the skin ring: the observed arm, where the landmark stage saw one
     if landmarks is not None and "mask" in landmarks:
-        arm = np.asarray(landmarks["mask"][:]) > 0
-        arm = arm if arm.shape == bg.shape and arm.any() else None
+        arm = _Frames(FrameCache(landmarks["mask"]), lambda a: np.asarray(a) > 0)
+        ok = tuple(landmarks["mask"].shape) == tuple(regions["background"].shape)
+        arm = arm if ok and any(arm[t].any() for t in range(len(arm))) else None
     ring_px = None       # the ring: RING_WIDTHS of the observed wrist width, where observed
     if arm is not None and "width_px" in landmarks:
         w = np.asarray(landmarks["width_px"][:], np.float64)
@@ -144,7 +155,8 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
         "final_vs_plain_render_in_M": {"psnr_db": _mean(fidelity[:, 0]),
                                        "ssim": _mean(fidelity[:, 1])},
         "clip": ({"skipped": "no local CLIP model given (metrics.clip)"} if cfg.clip is None
-                 else _clip(cfg, vids, regions, render, place, progress)),
+                 else _clip(cfg, {k: v.arr[:] for k, v in vids.items()}, regions, render,
+                            place, progress)),   # CLIP (opt-in) embeds whole videos
     }
     if scene is not None and pose is not None:
         from scipy.spatial.transform import Rotation
@@ -166,8 +178,8 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
 
         report["annotations"] = score_run(cfg.annotations, pose, decode, camera, landmarks)
     if oracle is not None:
-        orc = oracle["frames"][:]
-        region = ~bg
+        orc = FrameCache(oracle["frames"])
+        region = _Frames(bg, lambda a: ~a)
         report["vs_oracle_in_M_and_M_surr"] = {}
         for k, v in vids.items():
             sc = np.array([region_scores(v[t], orc[t], region[t]) for t in range(len(v))])
@@ -178,6 +190,20 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
     return {"warp_preview": warp["preview"], "warp_enhanced": warp["enhanced"],
             "warp_final": warp["final"], "ghost_pixels": ghosts, "ring_ratio": ring,
             "attrs": {"summary": report}}
+
+
+class _Frames:
+    """frames[t] = fn(base[t]): a per-frame view (a mask from a stored map, ...), computed
+    when asked, so that no whole-clip array is held."""
+
+    def __init__(self, base, fn):
+        self.base, self.fn = base, fn
+
+    def __len__(self):
+        return len(self.base)
+
+    def __getitem__(self, t):
+        return self.fn(self.base[t])
 
 
 def _clip(cfg: MetricsCfg, vids, regions, render, place, progress) -> dict:
@@ -233,22 +259,24 @@ def _occlusion_iou(occlude, splat, scene, truth, idx) -> float:
     from stages.splat.gaussians import from_view
     from stages.splat.raster import render
 
+    from stages.common.frames import FrameCache
+
     g = from_view(splat)
     K = np.asarray(scene["K"][:], np.float64)
-    D = scene["depth"].oindex[idx]
-    vis = np.asarray(occlude["visible"][:], bool)
-    H, W = D.shape[1:]
+    D, vis = FrameCache(scene["depth"]), FrameCache(occlude["visible"])
+    H, W = scene["depth"].shape[1:3]
     inter = union = 0
     for t, P in enumerate(truth):
         r = render(g, viewmat=P, K=K, width=W, height=H)   # only the bracelet's box
-        n_est = int(vis[t].sum())
+        v = np.asarray(vis[t], bool)
+        n_est = int(v.sum())
         if r.box is None:
             union += n_est
             continue
         x0, y0, x1, y1 = r.box
         f = r.finished()
-        true_vis = (f["alpha"] >= 0.5) & (f["depth"] <= D[t, y0:y1, x0:x1])
-        both = int((true_vis & vis[t, y0:y1, x0:x1]).sum())
+        true_vis = (f["alpha"] >= 0.5) & (f["depth"] <= D[idx[t]][y0:y1, x0:x1])
+        both = int((true_vis & v[y0:y1, x0:x1]).sum())
         inter += both
         union += int(true_vis.sum()) + n_est - both
     return inter / union if union else float("nan")
