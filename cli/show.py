@@ -11,8 +11,6 @@ A picture is u8[H', W', 3] sRGB: the frame's H x W pixels at the top left, a sid
 
 from __future__ import annotations
 
-import os
-import uuid
 from pathlib import Path
 from typing import Callable
 
@@ -51,21 +49,14 @@ def write_picture(img: np.ndarray, path: Path) -> Path:
     """Write u8[H,W,3] RGB as PNG or JPEG (by the suffix), atomically (temp file + rename)."""
     import cv2
 
+    from stages.io._video_out import write_image
+
     suf = check_suffix(path)
     params = [cv2.IMWRITE_JPEG_QUALITY, 92] if suf in (".jpg", ".jpeg") else []
-    ok, buf = cv2.imencode(suf, cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2BGR),
-                           params)
-    if not ok:
-        raise dag.FlowError(f"-o {path}: OpenCV could not encode the picture as {suf}")
-    path = Path(os.fspath(path)).expanduser()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
     try:
-        tmp.write_bytes(buf.tobytes())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+        return write_image(img, path, suf, params)
+    except ValueError as e:      # VideoError (a ValueError) from the encoder: one line
+        raise dag.FlowError(f"-o {path}: {e}") from None
 
 
 # ----------------------------------------------------------------------------- maps

@@ -200,14 +200,22 @@ def encode_mp4(frames: Iterable[np.ndarray], path, *, fps: float, audio_from: st
 
 def write_png(img: np.ndarray, path) -> None:
     """Write u8[H,W] (grey) or u8[H,W,3] (RGB) as a PNG, atomically (temp file + rename)."""
+    write_image(img, path, ".png")
+
+
+def write_image(img: np.ndarray, path, fmt: str = ".png", params=()) -> Path:
+    """Write u8[H,W] (grey) or u8[H,W,3] (RGB) encoded as `fmt` (an OpenCV suffix: .png,
+    .jpg, ...; `params` its imwrite flags), atomically: a temp file renamed into place."""
     import cv2
 
     a = np.asarray(img)
     if a.dtype != np.uint8 or not (a.ndim == 2 or (a.ndim == 3 and a.shape[2] == 3)):
-        raise ValueError(f"write_png needs uint8 HxW or HxWx3 RGB, got {a.dtype} {a.shape}")
-    ok, buf = cv2.imencode(".png", a if a.ndim == 2 else cv2.cvtColor(a, cv2.COLOR_RGB2BGR))
+        raise ValueError(f"write_image needs uint8 HxW or HxWx3 RGB, got {a.dtype} {a.shape}")
+    ok, buf = cv2.imencode(fmt, a if a.ndim == 2 else cv2.cvtColor(np.ascontiguousarray(a),
+                                                                     cv2.COLOR_RGB2BGR),
+                           list(params))
     if not ok:
-        raise _err(path, "PNG encoding failed")
+        raise _err(path, f"{fmt[1:].upper()} encoding failed")
     out = Path(os.fspath(path)).expanduser()
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.{uuid.uuid4().hex[:8]}.tmp")
@@ -216,6 +224,7 @@ def write_png(img: np.ndarray, path) -> None:
         os.replace(tmp, out)
     finally:
         tmp.unlink(missing_ok=True)
+    return out
 
 
 def _fit_tile(frame: np.ndarray, tw: int, th: int) -> np.ndarray:
