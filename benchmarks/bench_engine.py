@@ -46,7 +46,7 @@ store: {tmp / 'store'}
 scene: {{frames: {frames}, width: 640, height: 480, supersample: 1}}
 decode: {{impl: scene}}
 splat: {{impl: builtin, n: 2000}}
-encode: {{output: {tmp / 'out.mp4'}, contact_sheet: {tmp / 'sheet.png'}}}
+encode: {{input: decode, output: {tmp / 'out.mp4'}, contact_sheet: {tmp / 'sheet.png'}}}
 """)
     t = time.perf_counter()
     subprocess.run([sys.executable, "-m", "cli", "run", str(cfg_path), "--until", "encode", "-q"], check=True,

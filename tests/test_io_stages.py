@@ -34,7 +34,8 @@ def test_video_round_trip_decode_encode_decode(tmp_path):
     r, p = _run(tmp_path, "encode",
                 decode={"impl": "file", "path": str(clip), "start": 10, "end": 40,
                         "max_side": 256},
-                encode={"output": str(out), "contact_sheet": str(tmp_path / "sheet.png")})
+                encode={"input": "decode", "output": str(out),
+                        "contact_sheet": str(tmp_path / "sheet.png")})
     assert r.ran == ["decode", "encode"]
     frames = _arr(p, "decode", "frames")
     assert frames.shape == (30, 256, 256, 3)
@@ -113,12 +114,12 @@ def test_encode_copies_the_source_audio_and_keeps_fps(tmp_path):
                     "-c:a", "aac", "-shortest", str(src)], check=True)
     out = tmp_path / "enc.mp4"
     _run(tmp_path, "encode", decode={"impl": "file", "path": str(src)},
-         encode={"output": str(out), "contact_sheet": None})
+         encode={"input": "decode", "output": str(out), "contact_sheet": None})
     info = _video.probe(out)
     assert info.has_audio and abs(info.src_fps - 25.0) < 0.01 and info.src_frames == 50
     out2 = tmp_path / "silent.mp4"
     _run(tmp_path, "encode", decode={"impl": "file", "path": str(src)},
-         encode={"output": str(out2), "audio": False})
+         encode={"input": "decode", "output": str(out2), "audio": False})
     assert not _video.probe(out2).has_audio
 
 

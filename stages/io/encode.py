@@ -10,7 +10,8 @@ from dag import StageConfig, stage
 
 
 class EncodeCfg(StageConfig):
-    input: str = Field("decode", description="stage whose `frames` are encoded")
+    input: str = Field("blend", description="stage whose `frames` are encoded: blend (the "
+                                            "final video), srgb (enhanced), preview, decode")
     output: str | None = Field("out/{name}/video.mp4",
                                description="where the mp4 is copied ({name}: the run's name)")
     contact_sheet: str | None = Field("out/{name}/contact.png",
