@@ -8,6 +8,7 @@ from __future__ import annotations
 from pydantic import Field
 
 from dag import StageConfig, stage
+from stages.common.frames import FrameCache
 
 
 class MetricsCfg(StageConfig):
@@ -88,16 +89,15 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
 
     phases = progress(4 + (scene is not None and pose is not None) + (oracle is not None),
                       "scores")                   # warping, fidelity, ghosts, rings, ...
-    from stages.common.frames import FrameCache
-
-    # Every video and mask is read frame by frame through a one-chunk cache, never whole:
-    # the stage's memory does not grow with the clip's length.
-    src = FrameCache(camera["frames"])
-    soft = _Frames(FrameCache(regions["bracelet"]), lambda a: np.asarray(a, np.float32))
-    bg = _Frames(FrameCache(regions["background"]), lambda a: np.asarray(a, bool))
+    # Every video and mask is read frame by frame through a cache of BLOCK chunks, never
+    # whole: the stage's memory does not grow with the clip's length.
+    cache = _Blocks
+    src = cache(camera["frames"])
+    soft = _Frames(cache(regions["bracelet"]), lambda a: np.asarray(a, np.float32))
+    bg = _Frames(cache(regions["background"]), lambda a: np.asarray(a, bool))
     M = _Frames(soft, lambda a: a > 0.5)
-    vids = {"preview": FrameCache(preview["frames"]), "enhanced": FrameCache(srgb["frames"]),
-            "final": FrameCache(blend["frames"])}
+    vids = {"preview": cache(preview["frames"]), "enhanced": cache(srgb["frames"]),
+            "final": cache(blend["frames"])}
     warp = warping_errors(vids, src, M)
     phases()
 
@@ -117,7 +117,7 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
     phases()
     arm = None           # the skin ring: the observed arm, where the landmark stage saw one
     if landmarks is not None and "mask" in landmarks:
-        arm = _Frames(FrameCache(landmarks["mask"]), lambda a: np.asarray(a) > 0)
+        arm = _Frames(cache(landmarks["mask"]), lambda a: np.asarray(a) > 0)
         ok = tuple(landmarks["mask"].shape) == tuple(regions["background"].shape)
         arm = arm if ok and any(arm[t].any() for t in range(len(arm))) else None
     ring_px = None       # the ring: RING_WIDTHS of the observed wrist width, where observed
@@ -178,7 +178,7 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
 
         report["annotations"] = score_run(cfg.annotations, pose, decode, camera, landmarks)
     if oracle is not None:
-        orc = FrameCache(oracle["frames"])
+        orc = cache(oracle["frames"])
         region = _Frames(bg, lambda a: ~a)
         report["vs_oracle_in_M_and_M_surr"] = {}
         for k, v in vids.items():
@@ -190,6 +190,18 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
     return {"warp_preview": warp["preview"], "warp_enhanced": warp["enhanced"],
             "warp_final": warp["final"], "ghost_pixels": ghosts, "ring_ratio": ring,
             "attrs": {"summary": report}}
+
+
+BLOCK = 4   # zarr chunks per read: each zarr call costs ~10 ms beside the data's own
+
+
+class _Blocks(FrameCache):
+    """FrameCache reading BLOCK chunks at a time (32 frames at the default chunk of 8):
+    metrics walks several arrays several times."""
+
+    def __init__(self, arr):
+        super().__init__(arr)
+        self.c = arr.chunks[0] * BLOCK
 
 
 class _Frames:
@@ -258,8 +270,6 @@ def _occlusion_iou(occlude, splat, scene, truth, idx) -> float:
 
     from stages.splat.gaussians import from_view
     from stages.splat.raster import render
-
-    from stages.common.frames import FrameCache
 
     g = from_view(splat)
     K = np.asarray(scene["K"][:], np.float64)
