@@ -270,7 +270,8 @@ def dry_run(p: Plan, force: str | None = None) -> list[list[str]]:
                "new key" if p.store.stage_keys(name) else "never computed")
         detail = "whole clip" if not si.per_frame else "every chunk"
         if si.per_frame and not set(node.inputs.values()) & pending:
-            T = _input_frames(p, node)
+            T = next((n for up in node.inputs.values()
+                      if (n := _frames_of(p.store.artifact(up, p.nodes[up].key)))), None)
             if T:
                 bounds = [(i, t0, min(T, t0 + chunk)) for i, t0 in enumerate(range(0, T, chunk))]
                 sigs = chunk_signatures(p, node, bounds)
@@ -284,15 +285,6 @@ def dry_run(p: Plan, force: str | None = None) -> list[list[str]]:
                     detail = "every chunk (no declared window: no chunk reuse)"
         rows.append([name, "would run", f"{why}; {detail}"])
     return rows
-
-
-def _input_frames(p: Plan, node: Node) -> int | None:
-    for up in node.inputs.values():
-        for _n, _dt, shape, dims, _u, _ct in (p.store.artifact(up, p.nodes[up].key).plan_info()
-                                              or {"arrays": []})["arrays"]:
-            if dims[:1] == ["T"]:
-                return int(shape[0])
-    return None
 
 
 def _frames_of(art) -> int | None:
@@ -341,7 +333,7 @@ class _Run:
 
     def log(self, msg: str) -> None:
         if not self.quiet:
-            print(msg if self.bars else f"{time.strftime('%H:%M:%S')} {msg}", file=sys.stderr)
+            self.say(msg)
 
     def line(self, name: str, what: str) -> None:
         """`HH:MM:SS stage  what`, stage names aligned (no terminal: every stage's start and
@@ -622,7 +614,7 @@ def exported(p: Plan) -> list[Path]:
     return out
 
 
-def export_stage_video(p: Plan, stage: str, quiet: bool = True) -> Path | None:
+def export_stage_video(p: Plan, stage: str) -> Path | None:
     """`--until STAGE` of a stage whose output is video frames (preview, srgb, blend, ...)
     in a plan without encode: its frames as out/{name}/<stage>.mp4 (H.264 at the source
     fps, no audio), written again only when the artifact is newer. None when the stage has
@@ -743,7 +735,7 @@ def run(p: Plan, *, force: str | None = None, workers: int | None = None,
                 "config": p.config.resolved(), "argv": argv or [], "targets": p.targets,
                 "force": force, "workers": r.workers, "scheduler": scheduler or "threads",
                 "order": list(p.nodes), "stages": {}}
-    ran, cached = [], []
+    ran, cached, interrupt = [], [], None
     # Registered before any stage runs: the manifest names every key this run will make or
     # read, and the run's lock says it is live, so gc keeps all of it (also what it finished
     # before a crash: the manifest is rewritten after each stage).
@@ -767,7 +759,7 @@ def run(p: Plan, *, force: str | None = None, workers: int | None = None,
     except KeyboardInterrupt as e:
         manifest["status"] = "interrupted"
         e.stop_now = r.stop_now                  # the CLI exits at once when True
-        e.manifest_path = p.store.write_manifest(r.run_id, manifest)
+        interrupt = e
         raise
     except BaseException:
         manifest["status"] = "failed"
@@ -777,6 +769,8 @@ def run(p: Plan, *, force: str | None = None, workers: int | None = None,
         manifest["seconds"] = manifest["finished"] - manifest["started"]
         try:
             path = p.store.write_manifest(r.run_id, manifest)
+            if interrupt is not None:
+                interrupt.manifest_path = path   # the CLI says where it is
         finally:
             live.release()
             p.store.run_lock_path(r.run_id).unlink(missing_ok=True)

@@ -204,13 +204,6 @@ class Artifact:
         artifact once per link, i.e. as 1/links of its size: what this artifact adds)."""
         return _dir_size(self.dir, own) if self.dir.exists() else 0
 
-    def recorded_bytes(self) -> int | None:
-        """The size done.json recorded at finalize (None for artifacts from before)."""
-        try:
-            return self.done_info().get("bytes")
-        except (OSError, ValueError):
-            return None
-
     def lock_path(self) -> Path:
         return self.store.root / "locks" / f"{self.stage}-{self.key}.lock"
 
