@@ -28,6 +28,29 @@ def _describe(path: Path) -> str:
     return f"run {info.get('run', '?')} (pid {info.get('pid', '?')} on {info.get('host', '?')}, since {when})"
 
 
+def _flock(path: Path, mode: int, timeout: float | None, blocked, timeout_message) -> int:
+    """Open `path` (made if missing) and flock it in `mode` (LOCK_EX or LOCK_SH), polling
+    every 50 ms while another holds it: `blocked()` is called once when it is held, and after
+    `timeout` s (None: forever) the file is closed and LockTimeout(timeout_message()) raised.
+    Returns the locked file descriptor."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    deadline = None if timeout is None else time.monotonic() + timeout
+    waited = False
+    while True:
+        try:
+            fcntl.flock(fd, mode | fcntl.LOCK_NB)
+            return fd
+        except BlockingIOError:
+            if not waited:
+                waited = True
+                blocked()
+            if deadline is not None and time.monotonic() > deadline:
+                os.close(fd)
+                raise LockTimeout(timeout_message()) from None
+            time.sleep(0.05)
+
+
 class ArtifactLock:
     """Exclusive lock on one artifact. Use as a context manager.
 
@@ -43,27 +66,16 @@ class ArtifactLock:
         self._fd: int | None = None
 
     def acquire(self) -> "ArtifactLock":
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = _describe(self.path)
+        holder = []             # who holds it, read once when it turns out to be held
+
+        def blocked():
+            holder.append(_describe(self.path))
             if self.on_wait is not None:
-                self.on_wait(f"waiting for {self.path.stem}: locked by {holder}")
-            deadline = None if self.timeout is None else time.monotonic() + self.timeout
-            while True:
-                try:
-                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                    break
-                except BlockingIOError:
-                    if deadline is not None and time.monotonic() > deadline:
-                        os.close(fd)
-                        raise LockTimeout(
-                            f"{self.path.stem} is locked by {holder}; wait for it to finish "
-                            "or stop that run"
-                        ) from None
-                    time.sleep(0.05)
+                self.on_wait(f"waiting for {self.path.stem}: locked by {holder[0]}")
+
+        fd = _flock(self.path, fcntl.LOCK_EX, self.timeout, blocked,
+                    lambda: f"{self.path.stem} is locked by {holder[0]}; wait for it to finish "
+                            "or stop that run")
         info = {"pid": os.getpid(), "host": socket.gethostname(), "run": self.run_id,
                 "since": time.time()}
         os.ftruncate(fd, 0)
@@ -115,25 +127,14 @@ class StoreLock:
         self._fd: int | None = None
 
     def __enter__(self) -> "StoreLock":
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        mode = (fcntl.LOCK_EX if self.exclusive else fcntl.LOCK_SH) | fcntl.LOCK_NB
-        deadline = None if self.timeout is None else time.monotonic() + self.timeout
-        told = False
-        while True:
-            try:
-                fcntl.flock(fd, mode)
-                break
-            except BlockingIOError:
-                if not told and self.on_wait is not None:
-                    self.on_wait(f"waiting for {self.what}")
-                    told = True
-                if deadline is not None and time.monotonic() > deadline:
-                    os.close(fd)
-                    raise LockTimeout(f"{self.what} stayed busy for {self.timeout:.0f} s; "
-                                      "try again when it is done") from None
-                time.sleep(0.05)
-        self._fd = fd
+        def blocked():
+            if self.on_wait is not None:
+                self.on_wait(f"waiting for {self.what}")
+
+        self._fd = _flock(self.path, fcntl.LOCK_EX if self.exclusive else fcntl.LOCK_SH,
+                          self.timeout, blocked,
+                          lambda: f"{self.what} stayed busy for {self.timeout:.0f} s; try "
+                                  "again when it is done")
         return self
 
     def __exit__(self, *exc) -> None:
