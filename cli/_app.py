@@ -248,12 +248,15 @@ def gc(configs, store, config, keep_runs, dry_run, yes):
     src = config or (configs[0] if configs else None)
     root = store or (dag.load_config(src).store if src else dag.GLOBAL_DEFAULTS["store"])
     keep = _config_keys(list(configs), root)
-    log = lambda m: click.echo(f"gc: {m}", err=True)  # noqa: E731
-    try:
-        plan = st.collect(st.Store(root), keep_runs=keep_runs, dry_run=True, keep_keys=keep,
-                          on_wait=log)
-    except st.NotAStore as e:
-        raise dag.FlowError(str(e)) from None
+
+    def collect(dry: bool):
+        try:
+            return st.collect(st.Store(root), keep_runs=keep_runs, dry_run=dry, keep_keys=keep,
+                              on_wait=lambda m: click.echo(f"gc: {m}", err=True))
+        except st.GcRefused as e:
+            raise dag.FlowError(str(e)) from None
+
+    plan = collect(True)
     if not plan.removed and not (plan.partial_files or plan.tmp_dirs or plan.manifests_removed):
         click.echo(f"gc: nothing to remove in {root}; kept {plan.kept} artifact(s)"
                    + (f" ({plan.live_runs} live run(s))" if plan.live_runs else ""), err=True)
@@ -263,9 +266,7 @@ def gc(configs, store, config, keep_runs, dry_run, yes):
                    f"({_fmt_size(size)})")
     if len(plan.removed) > 30:
         click.echo(f"... and {len(plan.removed) - 30} more")
-    summary = (f"{len(plan.removed)} artifact(s), {_fmt_size(plan.bytes_freed)}, "
-               f"{plan.partial_files} partial file(s), {plan.tmp_dirs} tmp leftover(s), "
-               f"{plan.manifests_removed} manifest(s); keeping {plan.kept} artifact(s)"
+    summary = (_gc_summary(plan) + f"; keeping {plan.kept} artifact(s)"
                + (f", {plan.kept_live} of them for {plan.live_runs} live run(s)"
                   if plan.live_runs else ""))
     if dry_run:
@@ -278,13 +279,14 @@ def gc(configs, store, config, keep_runs, dry_run, yes):
         if not click.confirm(f"Remove {summary}?", default=False, err=True):
             click.echo("gc: nothing removed", err=True)
             return
-    try:
-        rep = st.collect(st.Store(root), keep_runs=keep_runs, keep_keys=keep, on_wait=log)
-    except st.NotAStore as e:
-        raise dag.FlowError(str(e)) from None
-    click.echo(f"gc: removed {len(rep.removed)} artifact(s), {_fmt_size(rep.bytes_freed)}, "
-               f"{rep.partial_files} partial file(s), {rep.tmp_dirs} tmp leftover(s), "
-               f"{rep.manifests_removed} manifest(s); kept {rep.kept}", err=True)
+    rep = collect(False)
+    click.echo(f"gc: removed {_gc_summary(rep)}; kept {rep.kept}", err=True)
+
+
+def _gc_summary(rep) -> str:
+    return (f"{len(rep.removed)} artifact(s), {_fmt_size(rep.bytes_freed)}, "
+            f"{rep.partial_files} partial file(s), {rep.tmp_dirs} tmp leftover(s), "
+            f"{rep.manifests_removed} manifest(s)")
 
 
 def _config_keys(paths: list[str], root: str) -> set[tuple[str, str]]:

@@ -24,7 +24,11 @@ from .artifact import Store
 from .lock import LockTimeout, is_locked
 
 
-class NotAStore(ValueError):
+class GcRefused(ValueError):
+    """gc did nothing: one line says why (runs kept registering past the timeout, ...)."""
+
+
+class NotAStore(GcRefused):
     """gc was pointed at a folder that is not a wristflow store."""
 
 
@@ -59,7 +63,7 @@ def collect(store: Store, *, keep_runs: int | None = None, dry_run: bool = False
         with store.gc_lock(exclusive=True, timeout=lock_timeout, on_wait=on_wait):
             return _collect(store, keep_runs, dry_run, set(keep_keys))
     except LockTimeout as e:
-        raise NotAStore(f"gc: {e}") from None
+        raise GcRefused(f"gc: {e}") from None
 
 
 def _collect(store: Store, keep_runs, dry_run, keep_keys) -> GcReport:
@@ -76,8 +80,11 @@ def _collect(store: Store, keep_runs, dry_run, keep_keys) -> GcReport:
                 Path(m["_path"]).unlink(missing_ok=True)
     live_keys = {k for m in live for k in _keys(m)}
     referenced = live_keys | keep_keys | {k for m in ended for k in _keys(m)}
+    busy = set()                        # artifacts being written now: their lock is held
     for art in store.all_artifacts():
-        if (art.stage, art.key) in referenced or is_locked(art.lock_path()):
+        if is_locked(art.lock_path()):
+            busy.add(art.dir)
+        if (art.stage, art.key) in referenced or art.dir in busy:
             rep.kept += 1
             rep.kept_live += (art.stage, art.key) in live_keys
             continue
@@ -87,7 +94,7 @@ def _collect(store: Store, keep_runs, dry_run, keep_keys) -> GcReport:
         if not dry_run:
             store.delete_dir(art.dir)
             art.lock_path().unlink(missing_ok=True)
-    _partials(store, rep, dry_run)
+    _partials(store, busy, rep, dry_run)
     _tmp_leftovers(store, rep, dry_run)
     return rep
 
@@ -99,10 +106,10 @@ def _keys(manifest: dict) -> set[tuple[str, str]]:
     return out
 
 
-def _partials(store: Store, rep: GcReport, dry_run: bool) -> None:
-    """`*.partial` files of killed writes: in artifacts/ (outside artifacts being written),
-    runs/ and the store's own top-level files. os.walk does not follow links."""
-    busy = {a.dir for a in store.all_artifacts() if is_locked(a.lock_path())}
+def _partials(store: Store, busy: set, rep: GcReport, dry_run: bool) -> None:
+    """`*.partial` files of killed writes: in artifacts/ (outside the `busy` artifact folders,
+    being written), runs/ and the store's own top-level files. os.walk does not follow
+    links."""
     places = [store.root / "artifacts", store.root / "runs"]
     found = [store.root / f for f in os.listdir(store.root) if f.endswith(".partial")
              and (store.root / f).is_file() and not (store.root / f).is_symlink()]
