@@ -409,20 +409,32 @@ def _chromium():
                                          reason="playwright not installed")
 
 
-def test_the_page_scrubs_across_frames_with_a_lost_track(server):
+@contextlib.contextmanager
+def _page(url: str):
+    """(page, errors): the GUI at `url` in headless Chromium, loaded until its canvas is
+    ready; errors collects the page's uncaught errors. Skips where Chromium is absent."""
     chromium, sync_api = _chromium()
-    s = server["session"]
     errors = []
-    with _a_lost_track(server) as pl, sync_api.sync_playwright() as p:
-        t = (pl.frame + 5) % s.T
-        vis = s.tracked["visible"][t] & np.isfinite(s.tracked["tracks"][t]).all(-1)
-        lost = f"{(~vis).sum()} of {len(vis)} tracks lost"
+    with sync_api.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=chromium, headless=True,
                                     args=["--no-sandbox"])
         page = browser.new_page(viewport={"width": 1300, "height": 800})
         page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto(server["url"])
+        page.goto(url)
         page.wait_for_selector("canvas[data-ready]", timeout=60_000)
+        try:
+            yield page, errors
+        finally:
+            browser.close()
+
+
+def test_the_page_scrubs_across_frames_with_a_lost_track(server):
+    _chromium()                                        # skip before tracking, not after
+    s = server["session"]
+    with _a_lost_track(server) as pl, _page(server["url"]) as (page, errors):
+        t = (pl.frame + 5) % s.T
+        vis = s.tracked["visible"][t] & np.isfinite(s.tracked["tracks"][t]).all(-1)
+        lost = f"{(~vis).sum()} of {len(vis)} tracks lost"
         page.focus("#frame")
         for _ in range((t - pl.frame) % s.T):          # scrub frame by frame, as a drag does
             page.keyboard.press("ArrowRight" if t > pl.frame else "ArrowLeft")
@@ -436,7 +448,6 @@ def test_the_page_scrubs_across_frames_with_a_lost_track(server):
         info = page.locator("#info").inner_text()
         assert "pose from tracking" in info and lost in info, (info, lost)
         png = page.evaluate("document.getElementById('view').toDataURL('image/png')")
-        browser.close()
     assert not errors, errors
     shown = cv2.cvtColor(cv2.imdecode(np.frombuffer(base64.b64decode(png.split(",")[1]),
                                                     np.uint8), cv2.IMREAD_COLOR),
@@ -446,19 +457,11 @@ def test_the_page_scrubs_across_frames_with_a_lost_track(server):
 
 
 def test_the_page_in_headless_chromium(server):
-    chromium, sync_api = _chromium()
     s = server["session"]
     cx, cy = 250.0, 225.0                    # near the demo's wrist
     hx, hy = 320.0, 240.0                    # dragged toward the hand
     ax, ay = 180.0, 260.0                    # a new anchor
-    errors = []
-    with sync_api.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=chromium, headless=True,
-                                    args=["--no-sandbox"])
-        page = browser.new_page(viewport={"width": 1300, "height": 800})
-        page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto(server["url"])
-        page.wait_for_selector("canvas[data-ready]", timeout=60_000)
+    with _page(server["url"]) as (page, errors):
         box = page.locator("#view").bounding_box()
         sx, sy = box["width"] / s.W, box["height"] / s.H
 
@@ -490,7 +493,6 @@ def test_the_page_in_headless_chromium(server):
         page.wait_for_selector("body[data-saved]", timeout=60_000)
         ARTIFACTS.mkdir(parents=True, exist_ok=True)
         page.screenshot(path=str(ARTIFACTS / "gui.png"), full_page=True)
-        browser.close()
     assert not errors, errors
     sec = yaml.safe_load(server["cfg"].read_text())["place"]
     assert np.allclose(sec["center"], [cx, cy], atol=1.5)
@@ -590,16 +592,8 @@ def test_final_look_runs_in_the_background_and_relights_the_bracelet(tiny):
 
 
 def test_the_page_marks_hidden_frames_plays_and_shows_the_final_look(tiny):
-    chromium, sync_api = _chromium()
     s = tiny["session"]
-    errors = []
-    with sync_api.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=chromium, headless=True,
-                                    args=["--no-sandbox"])
-        page = browser.new_page(viewport={"width": 1300, "height": 800})
-        page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto(tiny["url"])
-        page.wait_for_selector("canvas[data-ready]", timeout=60_000)
+    with _page(tiny["url"]) as (page, errors):
         page.click("#track")
         page.wait_for_function("document.getElementById('status').textContent"
                                ".startsWith('tracked')", timeout=120_000)
@@ -654,7 +648,6 @@ def test_the_page_marks_hidden_frames_plays_and_shows_the_final_look(tiny):
         page.click("#load")
         page.wait_for_selector("#status.err", timeout=30_000)
         assert "file not found" in page.locator("#status").inner_text()
-        browser.close()
     assert not errors, errors
     assert s.splat_info()["kind"] == "silver_bangle"          # a bad file changed nothing
 
