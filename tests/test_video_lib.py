@@ -353,5 +353,5 @@ def test_a_file_damaged_inside_its_frames_is_reported_not_cut_short(tmp_path):
         V.probe(bad, start=0, end=60)
     short = V.probe(bad, allow_short=True)
     assert 0 < short.src_frames < 80 and "damaged" in short.damage
-    assert V.damage("x", 147, 149) is None and V.damage("x", 11, 30) is not None
+    assert V.damage(147, 149) is None and V.damage(11, 30) is not None
     assert V.probe(_need(PILLOW)).src_frames == 147   # intact: not damaged

@@ -91,13 +91,12 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
                       "scores")                   # warping, fidelity, ghosts, rings, ...
     # Every video and mask is read frame by frame through a cache of BLOCK chunks, never
     # whole: the stage's memory does not grow with the clip's length.
-    cache = _Blocks
-    src = cache(camera["frames"])
-    soft = _Frames(cache(regions["bracelet"]), lambda a: np.asarray(a, np.float32))
-    bg = _Frames(cache(regions["background"]), lambda a: np.asarray(a, bool))
+    src = _Blocks(camera["frames"])
+    soft = _Frames(_Blocks(regions["bracelet"]), lambda a: np.asarray(a, np.float32))
+    bg = _Frames(_Blocks(regions["background"]), lambda a: np.asarray(a, bool))
     M = _Frames(soft, lambda a: a > 0.5)
-    vids = {"preview": cache(preview["frames"]), "enhanced": cache(srgb["frames"]),
-            "final": cache(blend["frames"])}
+    vids = {"preview": _Blocks(preview["frames"]), "enhanced": _Blocks(srgb["frames"]),
+            "final": _Blocks(blend["frames"])}
     warp = warping_errors(vids, src, M)
     phases()
 
@@ -117,7 +116,7 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
     phases()
     arm = None           # the skin ring: the observed arm, where the landmark stage saw one
     if landmarks is not None and "mask" in landmarks:
-        arm = _Frames(cache(landmarks["mask"]), lambda a: np.asarray(a) > 0)
+        arm = _Frames(_Blocks(landmarks["mask"]), lambda a: np.asarray(a) > 0)
         ok = tuple(landmarks["mask"].shape) == tuple(regions["background"].shape)
         arm = arm if ok and any(arm[t].any() for t in range(len(arm))) else None
     ring_px = None       # the ring: RING_WIDTHS of the observed wrist width, where observed
@@ -178,7 +177,7 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
 
         report["annotations"] = score_run(cfg.annotations, pose, decode, camera, landmarks)
     if oracle is not None:
-        orc = cache(oracle["frames"])
+        orc = _Blocks(oracle["frames"])
         region = _Frames(bg, lambda a: ~a)
         report["vs_oracle_in_M_and_M_surr"] = {}
         for k, v in vids.items():

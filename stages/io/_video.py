@@ -164,7 +164,7 @@ def _packets(log: str) -> int | None:
 DAMAGE_SLACK = 4
 
 
-def damage(path, decoded: int, packets: int | None) -> str | None:
+def damage(decoded: int, packets: int | None) -> str | None:
     """A one-line description when `decoded` frames fall short of the file's `packets` by
     more than DAMAGE_SLACK (and at least 2 %): the file is damaged from frame `decoded` on."""
     if packets is None or packets - decoded <= max(DAMAGE_SLACK, packets // 50):
@@ -323,7 +323,7 @@ def probe(path, *, start: int = 0, end: int | None = None, stride: int = 1,
             raise _err(p, "file is empty (0 bytes)")
         has_audio, log = _scan_file(str(p))
         n, sw, sh, src_fps, pts = _count_frames(str(p))
-        broken = damage(p, n, _packets(log))
+        broken = damage(n, _packets(log))
         if broken and not allow_short:
             raise _err(p, f"{broken}; re-encode or re-download it, or set decode.allow_short: "
                           f"true to use frames 0..{n - 1}")
@@ -334,7 +334,7 @@ def probe(path, *, start: int = 0, end: int | None = None, stride: int = 1,
     info = VideoInfo(path=str(p), kind=kind, src_frames=n, src_fps=float(src_fps),
                      src_width=sw, src_height=sh, indices=indices, width=w, height=h,
                      fps=float(src_fps) / int(stride), has_audio=has_audio)
-    if kind == "file" and broken:
+    if broken:
         object.__setattr__(info, "damage", broken)   # hidden, like _pts_ms below
     if pts is not None:
         # Hidden (not a dataclass field: not in asdict/repr/eq) but kept by pickle. Lets

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pydantic import Field
 
-from dag import StageConfig, stage
+from dag import StageConfig, stage, unchanged
 
 CAMERA = {"frames": "u8[T,H,W,3] sRGB, undistorted",
           "K": "f64[3,3] px"}
@@ -42,8 +42,6 @@ def camera_fov(decode, *, cfg: FovCfg, t: slice) -> dict:
     """K from a horizontal field of view (principal point at the image centre, no distortion)."""
     from stages.common.camera import k_from_fov
 
-    from dag import unchanged
-
     fr = decode["frames"]            # the frames are decode's: stored as links, not a copy
     return {"frames": unchanged(decode), "K": k_from_fov(fr.shape[2], fr.shape[1], cfg.fov_deg)}
 
@@ -60,8 +58,6 @@ def _calibrated(cfg: FileCfg, decode, t: slice, reader) -> dict:
     import numpy as np
 
     from stages.io._calibration import undistorter
-
-    from dag import unchanged
 
     cal = reader(cfg.path)
     K = _fit_to_frames(cal["K"], cfg.size or cal.get("size"), decode)
@@ -104,7 +100,5 @@ class SceneCamCfg(StageConfig):
 def camera_scene(decode, scene, *, cfg: SceneCamCfg, t: slice) -> dict:
     """The demo scene's true K."""
     import numpy as np
-
-    from dag import unchanged
 
     return {"frames": unchanged(decode), "K": np.asarray(scene["K"][:], dtype=np.float64)}
