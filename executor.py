@@ -754,7 +754,8 @@ def run(p: Plan, *, force: str | None = None, workers: int | None = None,
             manifest["stages"][name] = rec
             (ran if rec["status"] != "cached" else cached).append(name)
             r.export(p.nodes[name])
-            p.store.write_manifest(r.run_id, manifest)
+            if rec["status"] != "cached":      # what a cached stage needs is in `planned`
+                p.store.write_manifest(r.run_id, manifest)
         manifest["status"] = "finished"
     except KeyboardInterrupt as e:
         manifest["status"] = "interrupted"

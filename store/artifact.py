@@ -35,8 +35,6 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from .hashing import hash_file, tokenize
 
 SCHEMA = 1
@@ -72,6 +70,8 @@ def _cast(data: np.ndarray, dtype) -> np.ndarray:
     (tests/test_common.py); they no longer depend on what the process imported before (a
     resumed run used to write other bytes than an uninterrupted one). Other casts: numpy.
     """
+    import numpy as np
+
     dtype = np.dtype(dtype)
     if dtype == np.float16 and data.dtype == np.float32:
         import torch
@@ -83,6 +83,8 @@ def _cast(data: np.ndarray, dtype) -> np.ndarray:
 
 def array_digest(a: np.ndarray) -> str:
     """sha256 of an array's dtype, shape and C-order bytes."""
+    import numpy as np
+
     a = np.ascontiguousarray(a)
     h = hashlib.sha256(a.dtype.str.encode() + repr(a.shape).encode())
     h.update(memoryview(a).cast("B"))
@@ -287,6 +289,8 @@ class Artifact:
         downstream); its hash is that chunk's, or the digest of the parts' list. `extra` goes
         into the marker (a per-frame chunk's input signature).
         """
+        import numpy as np
+
         g = group if group is not None else self.group("r+")
         pending, parts = {}, {}
         for name, data in arrays.items():

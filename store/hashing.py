@@ -14,10 +14,9 @@ import json
 import math
 import os
 import struct
+import sys
 import threading
 from pathlib import Path
-
-import numpy as np
 
 
 class UnhashableError(TypeError):
@@ -25,17 +24,20 @@ class UnhashableError(TypeError):
 
 
 def _feed(h, value, path: str) -> None:
-    """Feed a canonical, type-tagged encoding of `value` into hash `h`."""
+    """Feed a canonical, type-tagged encoding of `value` into hash `h`. numpy is not imported
+    for it: a value can only be a numpy one once something else has imported numpy (a no-op
+    run that hashes plain config values never loads it)."""
+    np = sys.modules.get("numpy")
     if value is None:
         h.update(b"N")
     elif isinstance(value, bool):
         h.update(b"T" if value else b"F")
     elif isinstance(value, enum.Enum):
         _feed(h, value.value, path)
-    elif isinstance(value, (int, np.integer)):
+    elif isinstance(value, int) or (np is not None and isinstance(value, np.integer)):
         s = str(int(value)).encode()
         h.update(b"i%d:" % len(s) + s)
-    elif isinstance(value, (float, np.floating)):
+    elif isinstance(value, float) or (np is not None and isinstance(value, np.floating)):
         f = float(value)
         if math.isnan(f):
             raise UnhashableError(f"{path or 'value'}: NaN has no canonical hash")
@@ -61,7 +63,7 @@ def _feed(h, value, path: str) -> None:
             _feed(h, k, path)
             _feed(h, value[k], f"{path}.{k}" if path else k)
         h.update(b"}")
-    elif isinstance(value, np.ndarray):
+    elif np is not None and isinstance(value, np.ndarray):
         if value.dtype == object:
             raise UnhashableError(f"{path or 'value'}: object arrays have no canonical hash")
         a = np.ascontiguousarray(value)
