@@ -512,6 +512,39 @@ def test_disk_cache_gives_the_same_fingerprint(tmp_path, monkeypatch):
     assert _fp(tmp_path, "pkg.stagemod", "lazy") == warm
 
 
+def test_a_persisted_fingerprint_is_reused_by_a_new_process_and_changes_with_the_source(
+        tmp_path):
+    """Issue 16 item 2: a fresh process takes a finished digest from the on-disk index while
+    every file and folder it was computed from keeps its size / mtime (it resolves nothing:
+    the resolver is made to fail), and computes a new one after an edit of a reached file."""
+    _write(tmp_path, BASIC)
+    cache = tmp_path / "cache"
+    code = ("import sys, json; from store import fingerprint as fp\n"
+            "if sys.argv[2] == 'index-only':\n"
+            "    def _no(*a, **k): raise AssertionError('resolved again')\n"
+            "    fp._closure = _no\n"
+            "print(fp.fingerprint('pkg.sub.rel', 'uses_relative', packages=('pkg',), "
+            "path=[sys.argv[1]]))\n")
+
+    def fresh(mode):
+        env = dict(os.environ, WRISTFLOW_CACHE=str(cache), PYTHONPATH=str(ROOT))
+        r = subprocess.run([sys.executable, "-c", code, str(tmp_path), mode], env=env,
+                           capture_output=True, text=True, cwd=ROOT)
+        assert r.returncode == 0, r.stderr[-2000:]
+        return r.stdout.strip()
+
+    first = fresh("compute")
+    assert list(cache.glob("*/index/*.json"))             # the persisted digests
+    assert fresh("index-only") == first                  # no resolving in the new process
+    _edit(tmp_path / "pkg/sub/tools.py", "LIMIT = 5", "LIMIT = 7")  # reached: clamp, LIMIT
+    edited = fresh("compute")
+    assert edited != first
+    assert edited == _fp(tmp_path, "pkg.sub.rel", "uses_relative")   # same as in-process
+    assert fresh("index-only") == edited
+    _edit(tmp_path / "pkg/util.py", "return 2", "return 3")   # h: not reached, same digest
+    assert fresh("compute") == edited
+
+
 def test_unknown_entry_or_unparseable_module(tmp_path):
     _write(tmp_path, BASIC)
     (tmp_path / "pkg/broken.py").write_text("def f(:\n")
