@@ -104,6 +104,7 @@ class StageImpl:
     aliases: tuple[str, ...] = ()
     module: str = ""
     window: int | None = None  # per-frame: frames either side of a chunk its output reads
+    delta: dict[str, tuple[str, str]] = field(default_factory=dict)  # output -> (role, output)
 
     @property
     def per_frame(self) -> bool:
@@ -165,7 +166,7 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
           files: tuple[str, ...] = (), exports: Callable | None = None,
           nokey: tuple[str, ...] = (), version: int = 1, default: bool = False,
           auto: bool = True, available: Callable | None = None, aliases: tuple[str, ...] = (),
-          window: int | None = None):
+          window: int | None = None, delta: dict[str, str] | None = None):
     """Register `fn` as implementation `impl` of stage `name`.
 
     kind: "per_frame" (mapped over frame chunks, resumable chunk by chunk: the function gets
@@ -185,6 +186,11 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
     changed in some frames reuses the previous artifact's chunks whose inputs are unchanged
     (executor: chunk reuse). None (the default): the stage may read any frame, so every chunk
     is recomputed.
+    delta: {output: "role.output"}: store the output as its bitwise difference (XOR) from
+    that input array (same shape and dtype), for outputs that copy most of an input and change
+    a region (the composites, relit shading): unchanged values are stored as zeros, which
+    compress to almost nothing. Readers get the values (`Artifact.array`); nothing else
+    changes for the stage.
     """
     if kind not in KINDS:
         raise StageError(f"stage {name}/{impl}: kind must be one of {', '.join(KINDS)}, got {kind!r}")
@@ -194,6 +200,13 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
         role = dims_from
         prepare = lambda cfg, **views: {"dims": frames_dims(views[role])}  # noqa: E731
     config = _Empty if config is None else config
+    deltas = {}
+    for out_name, src in (delta or {}).items():
+        d_role, _, d_name = src.partition(".")
+        if out_name not in (outputs or {}) or not d_role or not d_name:
+            raise StageError(f"stage {name}/{impl}: delta {out_name!r}: {src!r} must be "
+                             "'role.output' for one of the stage's outputs")
+        deltas[out_name] = (d_role, d_name)
 
     def deco(fn):
         inp = inputs if callable(inputs) else _const(dict(inputs or {}))
@@ -203,7 +216,7 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
                        external=external or _const({}), files=tuple(files),
                        exports=exports or _const({}), nokey=tuple(nokey), version=version,
                        available=available or _const(None), aliases=tuple(aliases),
-                       module=fn.__module__, window=window)
+                       module=fn.__module__, window=window, delta=deltas)
         with _REG_LOCK:
             sd = REGISTRY.get(name)
             if sd is None:
@@ -630,7 +643,7 @@ def _node_key(node: Node, done: dict[str, Node], cfg: Config, fh: FileHashCache,
         what = {"engine": engine, "stage": node.name, "impl": si.impl,
                 "code": fingerprint(si.module, si.fn.__name__), "version": si.version,
                 "params": params, "chunk": cfg.chunk if (si.per_frame or si.streaming) else None,
-                "window": si.window}
+                "window": si.window, "delta": {k: list(v) for k, v in si.delta.items()}}
         node.identity = tokenize(what)[:32]
         return tokenize({**what, "inputs": {role: done[up].key
                                             for role, up in node.inputs.items()}})[:32]

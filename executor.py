@@ -72,14 +72,26 @@ def _bind_dims(views: dict[str, Inputs]) -> dict[str, int]:
     return dims
 
 
-def _specs(si: StageImpl, dims: dict[str, int], chunk: int) -> list[ArraySpec]:
+def _specs(si: StageImpl, dims: dict[str, int], chunk: int,
+           views: dict[str, "Inputs"]) -> list[ArraySpec]:
     out = []
     for name, o in si.outputs.items():
         try:
             shape = tuple(int(d) if d.isdigit() else dims[d] for d in o.dims)
         except KeyError as e:
             raise FlowError(f"stage {si.stage}: cannot size output {name!r}: axis {e} unknown")
-        out.append(ArraySpec(name, o.dtype, shape, o.dims, o.units, chunk if o.per_t else None))
+        base = None
+        if name in si.delta:                       # stored as its XOR with an input array
+            role, src = si.delta[name]
+            v = views.get(role)
+            arr = v[src] if v is not None and src in v else None
+            if arr is None or tuple(arr.shape) != shape or str(arr.dtype) != o.dtype:
+                raise FlowError(f"stage {si.stage}/{si.impl}: output {name} is declared a delta "
+                                f"of {role}.{src}, which is not an input array of "
+                                f"{o.dtype}{list(shape)}")
+            base = (v.stage, v.key, src)
+        out.append(ArraySpec(name, o.dtype, shape, o.dims, o.units, chunk if o.per_t else None,
+                             base))
     return out
 
 
@@ -430,7 +442,7 @@ class _Run:
         attrs.update(prep.get("attrs", {}))
         T = dims["T"]
         bounds = [(i, t0, min(T, t0 + chunk)) for i, t0 in enumerate(range(0, T, chunk))]
-        resumed = art.prepare(_specs(si, dims, chunk), attrs, len(bounds))
+        resumed = art.prepare(_specs(si, dims, chunk, views), attrs, len(bounds))
         done = art.chunks_done() if resumed else {}
         todo = [b for b in bounds if b[0] not in done]
         if done:
@@ -508,7 +520,7 @@ class _Run:
         attrs.update(prep.get("attrs", {}))
         T = dims.get("T", 0)
         n_chunks = max(1, -(-T // chunk))
-        resumed = art.prepare(_specs(si, dims, chunk), attrs, n_chunks)
+        resumed = art.prepare(_specs(si, dims, chunk, views), attrs, n_chunks)
         done = art.chunks_done() if resumed else {}
         kwargs = dict(views)
         if si.files:
@@ -561,7 +573,7 @@ class _Run:
                                     f"declared {len(o.dims)} ({' '.join(o.dims)})")
                 for d, n in zip(o.dims, arrays[k].shape):
                     dims.setdefault(d, n)
-            art.prepare(_specs(si, dims, chunk), attrs, 1)
+            art.prepare(_specs(si, dims, chunk, views), attrs, 1)
             if tmp_files is not None:
                 shutil.move(str(tmp_files), str(art.dir / "files"))
                 tmp_files = None

@@ -17,6 +17,10 @@ Layout under the store root::
     store.json                           marks the folder as a store (gc refuses others)
     filehash.json                        content hashes of external files by path/size/mtime
 
+An output declared a delta (`dag.stage(delta=...)`) is stored as its bitwise XOR with an
+input array (its attrs name it: `delta: {stage, key, name}`; plan.json's `bases`, done.json's
+`refs`); `group("r")` / `array(name)` read its values back (DeltaArray).
+
 Markers and done.json are written to a temp file and renamed, and only after the data they
 vouch for is on disk, so an artifact that looks complete is complete. An artifact is deleted
 by renaming its folder into tmp/ first (one atomic step) and removing it there, so a delete
@@ -34,8 +38,12 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from .hashing import hash_file, tokenize
+
+if TYPE_CHECKING:
+    import numpy as np
 
 SCHEMA = 1
 _HASHER = ThreadPoolExecutor(max_workers=2, thread_name_prefix="wf-hash")
@@ -101,6 +109,7 @@ class ArraySpec:
     dims: tuple[str, ...]
     units: str = ""
     chunk_t: int | None = None  # frames per chunk along axis 0 (T outputs), else one chunk
+    base: tuple[str, str, str] | None = None  # (stage, key, output): stored XOR that array
 
 
 def create_array(g, s: ArraySpec):
@@ -113,11 +122,74 @@ def create_array(g, s: ArraySpec):
         chunks = (max(1, min(s.chunk_t, s.shape[0])),) + tuple(max(1, n) for n in s.shape[1:])
     else:
         chunks = tuple(max(1, n) for n in s.shape)
-    a = g.create_array(s.name, shape=s.shape, dtype=s.dtype, chunks=chunks,
-                       compressors=zarr.codecs.ZstdCodec(level=1), fill_value=0,
-                       overwrite=True)
+    if s.dtype in ("float32", "float64"):      # smooth maps (depth): bit planes compress
+        codec = zarr.codecs.BloscCodec(cname="zstd", clevel=1, shuffle="bitshuffle",
+                                       typesize=int(s.dtype[-2:]) // 8)   # 2.2x zstd alone
+    else:                                       # u8 frames, f16 maps: bitshuffle gains nothing
+        codec = zarr.codecs.ZstdCodec(level=1)
+    a = g.create_array(s.name, shape=s.shape, dtype=s.dtype, chunks=chunks, compressors=codec,
+                       fill_value=0, overwrite=True)
     a.attrs.update({"dims": list(s.dims), "units": s.units})
+    if s.base is not None:
+        a.attrs["delta"] = dict(zip(("stage", "key", "name"), s.base))
     return a
+
+
+def _xor(a, b):
+    """a XOR b bit for bit (same dtype and shape): how a delta output is stored and read
+    back (x ^ base ^ base == x exactly, for floats too, NaN payloads and -0.0 included)."""
+    import numpy as np
+
+    a, b = np.asarray(a), np.asarray(b)
+    if a.dtype != b.dtype or a.shape != b.shape:
+        raise ValueError(f"delta: {a.dtype}{list(a.shape)} against a base of "
+                         f"{b.dtype}{list(b.shape)}")
+    u = np.dtype(f"u{a.dtype.itemsize}")
+    return np.bitwise_xor(a.view(u), b.view(u)).view(a.dtype)
+
+
+class DeltaArray:
+    """Read view of an output stored as its XOR with a base array (another artifact's
+    output, itself maybe one): indexing gives the values. Has what stages use of a zarr array
+    (shape, dtype, chunks, attrs, slicing, np.asarray)."""
+
+    def __init__(self, stored, base):
+        self.stored, self.base = stored, base
+        self.shape, self.dtype, self.chunks = stored.shape, stored.dtype, stored.chunks
+        self.ndim, self.size = len(self.shape), stored.size
+
+    @property
+    def attrs(self):
+        return self.stored.attrs
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, sel):
+        return _xor(self.stored[sel], self.base[sel])
+
+    def __array__(self, dtype=None, copy=None):
+        import numpy as np
+
+        a = self[...]
+        return a if dtype is None else np.asarray(a, dtype)
+
+
+class _ReadGroup:
+    """An artifact's zarr group opened for reading whose `g[name]` resolves delta outputs
+    (DeltaArray); everything else is the zarr group's."""
+
+    def __init__(self, art: "Artifact", g):
+        self._art, self._g = art, g
+
+    def __getitem__(self, name: str):
+        return self._art._resolve(self._g[name])
+
+    def __contains__(self, name) -> bool:
+        return name in self._g
+
+    def __getattr__(self, name):
+        return getattr(self._g, name)
 
 
 def _link_tree(src: Path, dst: Path) -> None:
@@ -201,6 +273,13 @@ class Artifact:
         p = self.dir / "plan.json"
         return json.loads(p.read_text()) if p.exists() else None
 
+    def plan_info_safe(self) -> dict:
+        """plan.json, or {} when it is missing or unreadable."""
+        try:
+            return self.plan_info() or {}
+        except (OSError, ValueError):
+            return {}
+
     def size_bytes(self, own: bool = False) -> int:
         """Bytes under the folder (own: counting a hard-linked chunk file shared with another
         artifact once per link, i.e. as 1/links of its size: what this artifact adds)."""
@@ -225,6 +304,9 @@ class Artifact:
         plan = {"schema": SCHEMA, "n_chunks": n_chunks,
                 "arrays": [[s.name, s.dtype, list(s.shape), list(s.dims), s.units, s.chunk_t]
                            for s in specs]}
+        bases = {s.name: list(s.base) for s in specs if s.base is not None}
+        if bases:
+            plan["bases"] = bases
         old = self.plan_info()
         if old == plan and (self.dir / "data" / "zarr.json").exists():
             return True
@@ -248,9 +330,22 @@ class Artifact:
             return {}
 
     def group(self, mode: str = "r"):
+        """The zarr group; read-only ("r") it resolves delta outputs to their values, any
+        other mode gives the stored arrays as they are (for writing)."""
         import zarr
 
-        return zarr.open_group(self.dir / "data", mode=mode, zarr_format=3)
+        g = zarr.open_group(self.dir / "data", mode=mode, zarr_format=3)
+        return _ReadGroup(self, g) if mode == "r" else g
+
+    def array(self, name: str):
+        """Output `name`'s values: the zarr array, or a DeltaArray over its base."""
+        return self.group("r")[name]
+
+    def _resolve(self, arr):
+        d = arr.attrs.get("delta")
+        if not d:
+            return arr
+        return DeltaArray(arr, self.store.artifact(d["stage"], d["key"]).array(d["name"]))
 
     def files_dir(self) -> Path:
         d = self.dir / "files"
@@ -273,8 +368,8 @@ class Artifact:
             return None
         parts = m.get("parts", {}).get(src_name)
         if any(a.get(k) != b.get(k) for k in keys) or (m.get("t0"), m.get("t1")) != (t0, t1) \
-                or not parts:
-            return None
+                or not parts or any(z.get("attributes", {}).get("delta") for z in (a, b)):
+            return None                        # (a delta's stored bytes are not its values)
         _link_tree(src.dir / "data" / src_name / "c" / str(index),
                    self.dir / "data" / name / "c" / str(index))
         return list(parts)
@@ -287,12 +382,14 @@ class Artifact:
         Each output's content hash is computed on a helper thread while zarr writes it. A T
         output also gets one hash per zarr chunk of frames ("parts": what chunk reuse compares
         downstream); its hash is that chunk's, or the digest of the parts' list. `extra` goes
-        into the marker (a per-frame chunk's input signature).
+        into the marker (a per-frame chunk's input signature). A delta output is hashed as
+        its values and stored XOR its base's frames [t0, t1).
         """
         import numpy as np
 
         g = group if group is not None else self.group("r+")
         pending, parts = {}, {}
+        bases = (self.plan_info() or {}).get("bases", {})
         for name, data in arrays.items():
             arr = g[name]
             data = np.asarray(data)
@@ -305,14 +402,19 @@ class Artifact:
             if data.shape != want:
                 raise ValueError(f"{self.stage}.{name}: chunk {index} has shape {data.shape}, "
                                  f"expected {want}")
+            stored = data
+            if name in bases:
+                b_stage, b_key, b_name = bases[name]
+                base = self.store.artifact(b_stage, b_key).array(b_name)
+                stored = _xor(data, base[t0:t1] if is_t else base[...])
             if is_t:
                 c = int(arr.chunks[0])
                 parts[name] = [_HASHER.submit(array_digest, data[j:j + c])
                                for j in range(0, len(data), c)]
-                arr[t0:t1] = data
+                arr[t0:t1] = stored
             else:
                 pending[name] = _HASHER.submit(array_digest, data)
-                arr[...] = data
+                arr[...] = stored
         hashes = {name: f.result() for name, f in pending.items()}
         parts = {name: [f.result() for f in fs] for name, fs in parts.items()}
         parts.update(linked or {})            # outputs stored as links (link_chunk)
@@ -371,7 +473,8 @@ class Artifact:
                 "finished": time.time(), "outputs": [a[0] for a in plan["arrays"]],
                 "files": sorted(files), "identity": attrs.get("identity"),
                 "chunks": len(markers), "chunks_reused": reused,
-                "bytes": self.size_bytes(own=True)}
+                "bytes": self.size_bytes(own=True),
+                "refs": sorted({(b[0], b[1]) for b in plan.get("bases", {}).values()})}
         _atomic_json(self.done_path, info)
         return info
 

@@ -80,10 +80,11 @@ def _collect(store: Store, keep_runs, dry_run, keep_keys) -> GcReport:
                 Path(m["_path"]).unlink(missing_ok=True)
     live_keys = {k for m in live for k in _keys(m)}
     referenced = live_keys | keep_keys | {k for m in ended for k in _keys(m)}
-    busy = set()                        # artifacts being written now: their lock is held
-    for art in store.all_artifacts():
-        if is_locked(art.lock_path()):
-            busy.add(art.dir)
+    arts = store.all_artifacts()
+    busy = {a.dir for a in arts if is_locked(a.lock_path())}   # being written now
+    referenced = _with_bases(store, referenced | {(a.stage, a.key) for a in arts
+                                                  if a.dir in busy})
+    for art in arts:
         if (art.stage, art.key) in referenced or art.dir in busy:
             rep.kept += 1
             rep.kept_live += (art.stage, art.key) in live_keys
@@ -97,6 +98,21 @@ def _collect(store: Store, keep_runs, dry_run, keep_keys) -> GcReport:
     _partials(store, busy, rep, dry_run)
     _tmp_leftovers(store, rep, dry_run)
     return rep
+
+
+def _with_bases(store: Store, keys: set) -> set:
+    """keys and, transitively, the artifacts their delta outputs are stored against (an
+    output kept as its XOR with another artifact's array cannot outlive that array)."""
+    out, todo = set(keys), list(keys)
+    while todo:
+        stage, key = todo.pop()
+        info = store.artifact(stage, key).plan_info_safe()
+        for b in info.get("bases", {}).values():
+            ref = (b[0], b[1])
+            if ref not in out:
+                out.add(ref)
+                todo.append(ref)
+    return out
 
 
 def _keys(manifest: dict) -> set[tuple[str, str]]:

@@ -146,3 +146,71 @@ def t_any(src, *, cfg, t):
     """No declared window (reads the whole clip's mean): every chunk reruns."""
     _logged("t_any", t)
     return {"img": np.asarray(src["img"][t]) - float(np.asarray(src["img"][...]).mean())}
+
+
+# -- delta outputs (stored as their XOR with an input array) ----------------------------------
+@stage("t_noise", impl="gen", config=SrcCfg, kind="per_frame", auto=False, window=0,
+       outputs={"frames": "u8[T,H,W,3] sRGB", "map": "f16[T,H,W] a.u."},
+       prepare=lambda c: {"dims": {"T": c.frames, "H": c.size, "W": c.size}})
+def t_noise(*, cfg, t):
+    """Incompressible frames and map: what a stored copy of them costs is their size."""
+    rng = np.random.default_rng(t.start)
+    n = t.stop - t.start
+    return {"frames": rng.integers(0, 256, (n, cfg.size, cfg.size, 3), dtype=np.uint8),
+            "map": rng.standard_normal((n, cfg.size, cfg.size)).astype(np.float16)}
+
+
+def draw(frames, t0, value):
+    """frames with a 3 x 3 square of `value` at a place that moves with the frame index."""
+    out = np.array(frames)
+    for i in range(len(out)):
+        y = (t0 + i) % (out.shape[1] - 3)
+        out[i, y:y + 3, 2:5] = value
+    return out
+
+
+class DrawCfg(StageConfig):
+    value: int = 255
+
+
+@stage("t_draw", impl="np", config=DrawCfg, kind="per_frame", auto=False, window=0,
+       inputs={"src": "t_noise"}, dims_from="src",
+       outputs={"frames": "u8[T,H,W,3] sRGB", "map": "f16[T,H,W] a.u."},
+       delta={"frames": "src.frames", "map": "src.map"})
+def t_draw(src, *, cfg, t):
+    """A composite: the input with a small square drawn in, stored as a delta of it."""
+    m = np.array(src["map"][t])
+    m[:, 0, 0] = np.float16(-0.0)
+    return {"frames": draw(src["frames"][t], t.start, cfg.value), "map": m}
+
+
+@stage("t_draw2", impl="np", config=DrawCfg, kind="per_frame", auto=False, window=0,
+       inputs={"src": "t_draw"}, dims_from="src", outputs={"frames": "u8[T,H,W,3] sRGB"},
+       delta={"frames": "src.frames"})
+def t_draw2(src, *, cfg, t):
+    """A delta of a delta: its base's values come through a chain."""
+    return {"frames": draw(src["frames"][t], t.start + 5, 0)}
+
+
+@stage("t_plain", impl="np", config=DrawCfg, kind="per_frame", auto=False, window=0,
+       inputs={"src": "t_noise"}, dims_from="src", outputs={"frames": "u8[T,H,W,3] sRGB"})
+def t_plain(src, *, cfg, t):
+    """t_draw's frames stored as a plain copy (the reference)."""
+    return {"frames": draw(src["frames"][t], t.start, cfg.value)}
+
+
+@stage("t_same", impl="np", config=NoCfg, kind="per_frame", auto=False, window=0,
+       inputs={"src": "t_draw"}, dims_from="src", outputs={"frames": "u8[T,H,W,3] sRGB"})
+def t_same(src, *, cfg, t):
+    """An unchanged pass-through of a delta output (its stored bytes are not its values)."""
+    from dag import unchanged
+
+    return {"frames": unchanged(src)}
+
+
+@stage("t_bad_delta", impl="np", config=NoCfg, kind="per_frame", auto=False, window=0,
+       inputs={"src": "t_noise"}, dims_from="src", outputs={"frames": "u8[T,H,W,3] sRGB"},
+       delta={"frames": "src.map"})
+def t_bad_delta(src, *, cfg, t):
+    """Declares a delta against an array of another dtype and shape."""
+    return {"frames": np.asarray(src["frames"][t])}

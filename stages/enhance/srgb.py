@@ -39,7 +39,7 @@ class SrgbCfg(StageConfig):
 @stage("srgb", impl="physical", config=SrgbCfg, kind="per_frame", window=0, outputs=SRGB_OUT,
        inputs={"decompose": "decompose", "shadow": "shadow", "regions": "regions",
                "preview": "preview", "relight": "relight"},
-       dims_from="preview", default=True,
+       dims_from="preview", delta={"frames": "preview.frames"}, default=True,
        aliases=("enhance",), version=3)
 def srgb_physical(decompose, shadow, regions, preview, relight, *, cfg: SrgbCfg,
                   t: slice) -> dict:

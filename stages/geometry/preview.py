@@ -13,7 +13,7 @@ class PreviewCfg(StageConfig):
 @stage("preview", impl="composite", config=PreviewCfg, kind="per_frame", window=0,
        outputs={"frames": "u8[T,H,W,3] sRGB"},
        inputs={"camera": "camera", "render": "render", "occlude": "occlude"},
-       dims_from="camera", default=True, version=1)
+       dims_from="camera", delta={"frames": "camera.frames"}, default=True, version=1)
 def preview(camera, render, occlude, *, cfg: PreviewCfg, t: slice) -> dict:
     """The preview composite: M x bracelet + (1 - M) x frame."""
     import numpy as np

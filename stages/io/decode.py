@@ -8,7 +8,7 @@ import functools
 
 from pydantic import Field, model_validator
 
-from dag import StageConfig, stage
+from dag import StageConfig, stage, unchanged
 
 FRAMES = {"frames": "u8[T,H,W,3] sRGB"}
 
@@ -115,8 +115,11 @@ def _prepare_scene(cfg: DecodeSceneCfg, scene) -> dict:
 @stage("decode", impl="scene", config=DecodeSceneCfg, outputs=FRAMES, kind="per_frame", window=0,
        inputs={"scene": "scene"}, prepare=_prepare_scene, version=1)
 def decode_scene(scene, *, cfg: DecodeSceneCfg, t: slice) -> dict:
-    """Take the frames of the built-in demo scene."""
+    """Take the frames of the built-in demo scene (from its first frame, every frame: links to
+    the scene's chunks, no copy)."""
     idx = _scene_indices(cfg, scene["frames"].shape[0])[t]
+    if cfg.stride == 1 and cfg.start == 0:
+        return {"frames": unchanged(scene)}
     if cfg.stride == 1:
         return {"frames": scene["frames"][idx[0]:idx[-1] + 1]}
     return {"frames": scene["frames"].oindex[idx]}

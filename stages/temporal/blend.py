@@ -14,7 +14,7 @@ class BlendCfg(StageConfig):
 @stage("blend", impl="mask", config=BlendCfg, kind="per_frame", window=0,
        outputs={"frames": "u8[T,H,W,3] sRGB, I_smooth (the final video)"},
        inputs={"bracelet": "smooth-bracelet", "shadow": "smooth-shadow", "regions": "regions"},
-       dims_from="shadow", default=True, version=1)
+       dims_from="shadow", delta={"frames": "shadow.frames"}, default=True, version=1)
 def blend(bracelet, shadow, regions, *, cfg: BlendCfg, t: slice) -> dict:
     """I_smooth = M * I_rerender + (1 - M) * I_interp."""
     import numpy as np

@@ -75,7 +75,7 @@ def carried_frame(src, enh, bg, m, r_carried, r_own, cfg: FlowCfg):
 @stage("smooth-shadow", impl="flow", config=FlowCfg, kind="per_frame",
        outputs={"frames": "u8[T,H,W,3] sRGB, I_interp"},
        inputs={"srgb": "srgb", "preview": "preview", "regions": "regions"},
-       dims_from="preview", default=True, version=3)
+       dims_from="preview", delta={"frames": "srgb.frames"}, default=True, version=3)
 def smooth_flow(srgb, preview, regions, *, cfg: FlowCfg, t: slice) -> dict:
     """Shadows at keyframes, carried to the other frames by optical flow of the source video
     (as a ratio to the source frame, where the flow is consistent) and blended by temporal
@@ -142,7 +142,7 @@ def smooth_flow(srgb, preview, regions, *, cfg: FlowCfg, t: slice) -> dict:
 
 @stage("smooth-shadow", impl="none", config=NoSmoothCfg, kind="per_frame", window=0,
        outputs={"frames": "u8[T,H,W,3] sRGB, I_interp"}, inputs={"srgb": "srgb"},
-       dims_from="srgb", version=1)
+       dims_from="srgb", delta={"frames": "srgb.frames"}, version=1)
 def smooth_shadow_none(srgb, *, cfg: NoSmoothCfg, t: slice) -> dict:
     """No shadow interpolation: the refined frames."""
     return {"frames": srgb["frames"][t]}

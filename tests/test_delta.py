@@ -1,0 +1,98 @@
+"""Delta outputs (issue 16 item 3, a lean store): an output declared `delta=` is stored as its
+bitwise XOR with an input array, so a composite that changes a small region of its input
+costs that region, not a copy; readers get the exact values, content hashes are the values',
+gc keeps what a kept delta is stored against, and links never pass its stored bytes on."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import dag
+import executor
+from store import gc
+
+TESTS = Path(__file__).resolve().parent
+
+
+@pytest.fixture(autouse=True)
+def _tests_on_path(monkeypatch):
+    monkeypatch.syspath_prepend(str(TESTS))
+
+
+def _plan(tmp_path, until):
+    cfg = dag.load_config(values={"modules": ["flowtest_stages"], "chunk": 4,
+                                  "store": str(tmp_path / "store"),
+                                  "t_noise": {"frames": 12, "size": 64}})
+    return dag.plan(cfg, until=until)
+
+
+def _run(tmp_path, until):
+    p = _plan(tmp_path, until)
+    executor.run(p, quiet=True, workers=2)
+    return p
+
+
+def _art(p, stage):
+    return p.store.artifact(stage, p.nodes[stage].key)
+
+
+def _bytes(art, name) -> int:
+    return sum(f.stat().st_size for f in (art.dir / "data" / name).rglob("*") if f.is_file())
+
+
+def test_a_delta_output_reads_back_its_exact_values_and_stores_only_what_changed(tmp_path):
+    from flowtest_stages import draw
+
+    runs = {until: _run(tmp_path, until) for until in ("t_draw2", "t_plain", "t_same")}
+    p = runs["t_draw2"]
+    noise = np.asarray(_art(p, "t_noise").array("frames")[...])
+    drawn = draw(noise, 0, 255)
+    d, plain, two = _art(p, "t_draw"), _art(runs["t_plain"], "t_plain"), _art(p, "t_draw2")
+    np.testing.assert_array_equal(d.array("frames")[...], drawn)
+    np.testing.assert_array_equal(plain.array("frames")[...], drawn)
+    np.testing.assert_array_equal(two.array("frames")[...], draw(drawn, 5, 0))   # a chain
+    # slices, single frames and the engine's input views give the same values
+    view = executor.Inputs(p.store, "t_draw", d.key)["frames"]
+    np.testing.assert_array_equal(view[5], drawn[5])
+    np.testing.assert_array_equal(view[3:9, 10:20], drawn[3:9, 10:20])
+    np.testing.assert_array_equal(np.asarray(view), drawn)
+    # floats bit for bit, -0.0 included
+    m = np.asarray(_art(p, "t_noise").array("map")[...]).copy()
+    m[:, 0, 0] = np.float16(-0.0)
+    got = np.asarray(d.array("map")[...])
+    assert got.dtype == np.float16 and got.view(np.uint16).tobytes() == m.view(np.uint16).tobytes()
+    # the content hash is the values' (the same as a plain copy's), the stored bytes are few
+    assert d.done_info()["content_hash"]["frames"] == plain.done_info()["content_hash"]["frames"]
+    assert _bytes(d, "frames") < 0.1 * _bytes(plain, "frames")
+    assert _bytes(two, "frames") < 0.1 * _bytes(plain, "frames")
+    assert d.done_info()["refs"] == [["t_noise", _art(p, "t_noise").key]]
+    # a pass-through of a delta output is a copy of its values, not links to its XOR bytes
+    same = _art(runs["t_same"], "t_same")
+    np.testing.assert_array_equal(same.array("frames")[...], drawn)
+    assert all(f.stat().st_nlink == 1 for f in (same.dir / "data" / "frames" / "c").rglob("*")
+               if f.is_file())
+
+
+def test_gc_keeps_the_arrays_a_kept_delta_is_stored_against(tmp_path):
+    from flowtest_stages import draw
+
+    p = _run(tmp_path, "t_draw2")
+    _run(tmp_path, "t_plain")                       # not kept: gc must remove it
+    two = _art(p, "t_draw2")
+    rep = gc.collect(p.store, keep_runs=0, keep_keys={("t_draw2", two.key)})
+    assert {r[0].split("/")[0] for r in rep.removed} == {"t_plain"}
+    assert _art(p, "t_draw").is_done() and _art(p, "t_noise").is_done()
+    noise = np.asarray(_art(p, "t_noise").array("frames")[...])
+    np.testing.assert_array_equal(two.array("frames")[...], draw(draw(noise, 0, 255), 5, 0))
+
+
+def test_a_delta_against_an_array_of_another_layout_is_a_clear_error(tmp_path):
+    p = _plan(tmp_path, "t_bad_delta")
+    with pytest.raises(dag.FlowError, match=r"t_bad_delta/np: output frames is declared a "
+                                            r"delta of src.map"):
+        executor.run(p, quiet=True, workers=1)
+    with pytest.raises(dag.StageError, match="must be 'role.output'"):
+        dag.stage("t_x", outputs={"a": "u8[T] x"}, delta={"a": "src"})
