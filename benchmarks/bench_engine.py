@@ -362,7 +362,7 @@ def bench_write(tmp: Path, a) -> None:
 
     t = 32 if a.quick else 96
     chunk_t = 8
-    reps = 3 if a.quick else 5
+    reps = 3 if a.quick else 7
     arrays = [("u8 video", ArraySpec("frames", "uint8", (t, 480, 640, 3), ("T", "H", "W", "3"),
                                      "sRGB", chunk_t), _video(t, 480, 640)),
               ("f16 map", ArraySpec("depth", "float16", (t, 480, 640), ("T", "H", "W"), "m",
@@ -412,7 +412,8 @@ def bench_write(tmp: Path, a) -> None:
                      f"{_med([p / e for p, e in zip(tp, te)]):.2f}"])
     print_table(f"Store write throughput, one writer thread ({reps} interleaved pairs, medians)",
                 ["array", "plain zarr MB/s", "engine MB/s", "engine/plain"], rows)
-    print(f"codec (from store.artifact.create_array): {'; '.join(sorted(codecs))}. The engine "
+    print("engine/plain: the median of the per-pair ratios (not the ratio of the two medians). "
+          f"Codec (from store.artifact.create_array): {'; '.join(sorted(codecs))}. The engine "
           "also hashes each chunk (helper thread) and writes a marker per chunk and done.json.")
 
 
@@ -461,7 +462,7 @@ def main() -> None:
         a.demo_frames = 16
     try:
         head = subprocess.run(["git", "-C", str(ROOT), "log", "-1", "--format=%h %cI"],
-                              capture_output=True, text=True).stdout.strip() or "not a checkout"
+                              capture_output=True, text=True).stdout.strip() or "not a git checkout"
         dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--short", "-uno"],
                                capture_output=True, text=True).stdout.strip()
     except OSError:
