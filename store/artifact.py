@@ -12,6 +12,9 @@ Layout under the store root::
     runs/<time>-<run>.json               run manifests (config, keys, timings), written when a
                                          run starts (every key it will make or read) and again
                                          after each stage
+    objects/<ab>/<cd...>.json            content addressing: the first chunk file written
+                                         with a given layout and values (path, inode, size,
+                                         mtime); later identical chunks are hard links to it
     tmp/                                 whole-clip stages' files being made; gc-* folders
                                          being deleted
     store.json                           marks the folder as a store (gc refuses others)
@@ -417,12 +420,61 @@ class Artifact:
                 arr[...] = stored
         hashes = {name: f.result() for name, f in pending.items()}
         parts = {name: [f.result() for f in fs] for name, fs in parts.items()}
+        for name, ps in parts.items():
+            c = int(g[name].chunks[0])
+            if name not in bases and t0 % c == 0:
+                self._share(name, [(t0 // c + j, h) for j, h in enumerate(ps)])
         parts.update(linked or {})            # outputs stored as links (link_chunk)
         hashes.update({name: ps[0] if len(ps) == 1 else tokenize(ps)
                        for name, ps in parts.items()})
         _atomic_json(self.dir / "chunks" / f"{index}.json",
                      {"t0": t0, "t1": t1, "hashes": hashes, "parts": parts, "seconds": seconds,
                       **(extra or {})}, sync=False)
+
+    def _share(self, name: str, chunks: list[tuple[int, str]]) -> None:
+        """Store zarr chunks with the same values once (content addressing): for each
+        (chunk index, value hash) of output `name`, the store's objects/ index names the first
+        file written with that layout and those values; a later one becomes a hard link to it.
+        The index entry records the file's inode, size and mtime, and is trusted only while
+        they hold (zarr replaces a chunk file by renaming a new one over it). Delta outputs
+        are not shared (their stored bytes depend on their base). Files under 4 KiB, and
+        chunks zarr did not write (all fill value), are left alone."""
+        try:
+            meta = json.loads((self.dir / "data" / name / "zarr.json").read_text())
+        except (OSError, ValueError):
+            return
+        meta.pop("attributes", None)
+        layout = json.dumps(meta, sort_keys=True)
+        root = self.store.root
+        for j, value_hash in chunks:
+            d = self.dir / "data" / name / "c" / str(j)
+            files = [q for q in d.rglob("*") if q.is_file()] if d.is_dir() else []
+            if len(files) != 1:
+                continue
+            f = files[0]
+            st = f.stat()
+            if st.st_size < 4096:
+                continue
+            key = hashlib.sha256((layout + value_hash).encode()).hexdigest()
+            entry = root / "objects" / key[:2] / f"{key[2:]}.json"
+            try:
+                e = json.loads(entry.read_text())
+                q = root / e["path"]
+                sq = q.stat()
+                ok = [sq.st_ino, sq.st_size, sq.st_mtime_ns] == e["stat"]
+            except (OSError, ValueError, KeyError, TypeError):
+                ok = False
+            if ok:
+                if sq.st_ino != st.st_ino:
+                    tmp = f.with_name(f".{f.name}.{os.getpid()}.{time.monotonic_ns()}.partial")
+                    try:
+                        os.link(q, tmp)
+                        os.replace(tmp, f)
+                    except OSError:          # another file system: keep the copy
+                        tmp.unlink(missing_ok=True)
+                continue
+            _atomic_json(entry, {"path": str(f.relative_to(root)),
+                                 "stat": [st.st_ino, st.st_size, st.st_mtime_ns]}, sync=False)
 
     def adopt_chunk(self, donor: "Artifact", index: int, marker: dict, extra: dict) -> None:
         """Take chunk `index` of `donor` (same plan: same arrays, shapes, chunking) as this

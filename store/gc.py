@@ -16,6 +16,7 @@ Safety rules (each has a test in tests/test_gc.py):
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -97,7 +98,26 @@ def _collect(store: Store, keep_runs, dry_run, keep_keys) -> GcReport:
             art.lock_path().unlink(missing_ok=True)
     _partials(store, busy, rep, dry_run)
     _tmp_leftovers(store, rep, dry_run)
+    if not dry_run:
+        _stale_objects(store)
     return rep
+
+
+def _stale_objects(store: Store) -> None:
+    """Drop objects/ index entries whose file is gone or was replaced (the chunk it named
+    went with its artifact; the other links to it are ordinary files and stay)."""
+    d = store.root / "objects"
+    if not d.is_dir() or d.is_symlink():
+        return
+    for entry in d.glob("*/*.json"):
+        try:
+            e = json.loads(entry.read_text())
+            st = (store.root / e["path"]).stat()
+            if [st.st_ino, st.st_size, st.st_mtime_ns] == e["stat"]:
+                continue
+        except (OSError, ValueError, KeyError, TypeError):
+            pass
+        entry.unlink(missing_ok=True)
 
 
 def _with_bases(store: Store, keys: set) -> set:

@@ -5,6 +5,7 @@ gc keeps what a kept delta is stored against, and links never pass its stored by
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -72,8 +73,12 @@ def test_a_delta_output_reads_back_its_exact_values_and_stores_only_what_changed
     # a pass-through of a delta output is a copy of its values, not links to its XOR bytes
     same = _art(runs["t_same"], "t_same")
     np.testing.assert_array_equal(same.array("frames")[...], drawn)
-    assert all(f.stat().st_nlink == 1 for f in (same.dir / "data" / "frames" / "c").rglob("*")
-               if f.is_file())
+    def inodes(a):
+        return {f.stat().st_ino for f in (a.dir / "data" / "frames" / "c").rglob("*")
+                if f.is_file()}
+
+    assert inodes(same) and not inodes(same) & inodes(d)
+    assert inodes(same) == inodes(plain)       # the same values as t_plain's: stored once
 
 
 def test_gc_keeps_the_arrays_a_kept_delta_is_stored_against(tmp_path):
@@ -96,3 +101,38 @@ def test_a_delta_against_an_array_of_another_layout_is_a_clear_error(tmp_path):
         executor.run(p, quiet=True, workers=1)
     with pytest.raises(dag.StageError, match="must be 'role.output'"):
         dag.stage("t_x", outputs={"a": "u8[T] x"}, delta={"a": "src"})
+
+
+def test_chunks_with_the_same_values_are_stored_once_across_keys(tmp_path):
+    """Content addressing: t_noise's `value` changes its key, not its frames; the second
+    artifact's chunk files are links to the first's, the store barely grows, and both read
+    their values after gc removed the first."""
+    def run(value):
+        cfg = dag.load_config(values={"modules": ["flowtest_stages"], "chunk": 4,
+                                      "store": str(tmp_path / "store"),
+                                      "t_noise": {"frames": 12, "size": 128, "value": value}})
+        p = dag.plan(cfg, until="t_noise")
+        executor.run(p, quiet=True, workers=2)
+        return p, _art(p, "t_noise")
+
+    def du():
+        seen = {(f.stat().st_ino, f.stat().st_size) for f in (tmp_path / "store").rglob("*")
+                if f.is_file()}
+        return sum(size for _ino, size in seen)
+
+    p1, a1 = run(1.0)
+    one = du()
+    p2, a2 = run(2.0)
+    assert a1.key != a2.key
+    files = sorted((a1.dir / "data" / "frames" / "c").rglob("*"))
+    files = [f for f in files if f.is_file()]
+    assert len(files) == 3 and all(
+        f.stat().st_ino == (a2.dir / f.relative_to(a1.dir)).stat().st_ino for f in files)
+    assert du() - one < 0.05 * _bytes(a1, "frames")
+    want = np.asarray(a1.array("frames")[...])
+    rep = gc.collect(p2.store, keep_runs=0, keep_keys={("t_noise", a2.key)})
+    assert [r[0] for r in rep.removed] == [f"t_noise/{a1.key}"]
+    np.testing.assert_array_equal(a2.array("frames")[...], want)
+    entries = list((tmp_path / "store" / "objects").glob("*/*.json"))
+    assert not [e for e in entries                  # gc dropped those naming removed files
+                if not (tmp_path / "store" / json.loads(e.read_text())["path"]).exists()]
