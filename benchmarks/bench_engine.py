@@ -1,7 +1,7 @@
 """Engine benchmarks (issue 16), run by hand; prints one table per section.
 
-    python benchmarks/bench_engine.py                  # all sections (~8 min on 2 cores)
-    python benchmarks/bench_engine.py --quick          # smaller sizes, fewer pairs (~3 min)
+    python benchmarks/bench_engine.py                  # all sections (~9 min on 2 cores)
+    python benchmarks/bench_engine.py --quick          # smaller sizes, fewer rounds (~3 min)
     python benchmarks/bench_engine.py --only noop      # one section: noop | edit | write | render
 
 noop    CPU time (user+sys of the whole process tree, from getrusage(RUSAGE_CHILDREN)) of a
@@ -189,7 +189,7 @@ def _flow(verb: str, store: Path, *extra: str) -> list[str]:
 def bench_noop(tmp: Path, a) -> None:
     work = tmp / "work"          # cwd of the flow runs: encode's outputs go under work/out
     work.mkdir()
-    frames3 = 30 if a.quick else 300
+    frames3 = 16 if a.quick else 300
     demo_frames = ["--set", f"scene.frames={a.demo_frames}"] if a.demo_frames else []
     three = ["--until", "encode", "--set", f"scene.frames={frames3}", "--set",
              "scene.supersample=1", "--set", "encode.input=decode", "--set", "encode.sides=[]"]
@@ -449,17 +449,20 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="smaller sizes, fewer rounds")
     ap.add_argument("--only", choices=sorted(SECTIONS), action="append",
                     help="run only this section (repeatable)")
-    ap.add_argument("--pairs", type=int, help="no-op rounds (default 10, --quick 4)")
+    ap.add_argument("--pairs", type=int, help="no-op rounds (default 10, --quick 3)")
     ap.add_argument("--peers", type=Path, default=PEERS, help="folder of dvc and snakemake")
-    ap.add_argument("--chain-frames", type=int, default=300, help="files per peer stage")
+    ap.add_argument("--chain-frames", type=int,
+                    help="files per stage of the peers' chain (default 300, --quick 100)")
     ap.add_argument("--demo-frames", type=int,
-                    help="scene.frames of the demo (default: demo.yaml's; --quick 16)")
+                    help="scene.frames of the demo (default: demo.yaml's; --quick 8)")
     ap.add_argument("-v", "--verbose", action="store_true", help="show runs that did work")
     a = ap.parse_args()
     if a.pairs is None:
-        a.pairs = 4 if a.quick else 10
+        a.pairs = 3 if a.quick else 10
     if a.demo_frames is None and a.quick:
-        a.demo_frames = 16
+        a.demo_frames = 8
+    if a.chain_frames is None:
+        a.chain_frames = 100 if a.quick else 300
     try:
         head = subprocess.run(["git", "-C", str(ROOT), "log", "-1", "--format=%h %cI"],
                               capture_output=True, text=True).stdout.strip() or "not a git checkout"
