@@ -393,8 +393,9 @@ class Artifact:
         g = group if group is not None else self.group("r+")
         pending, parts = {}, {}
         bases = (self.plan_info() or {}).get("bases", {})
+        arrs = {}
         for name, data in arrays.items():
-            arr = g[name]
+            arr = arrs[name] = g[name]
             data = np.asarray(data)
             if not np.can_cast(data.dtype, arr.dtype, "same_kind"):
                 raise TypeError(f"{self.stage}.{name}: stage returned {data.dtype}, the output "
@@ -421,7 +422,7 @@ class Artifact:
         hashes = {name: f.result() for name, f in pending.items()}
         parts = {name: [f.result() for f in fs] for name, fs in parts.items()}
         for name, ps in parts.items():
-            c = int(g[name].chunks[0])
+            c = int(arrs[name].chunks[0])
             if name not in bases and t0 % c == 0:
                 self._share(name, [(t0 // c + j, h) for j, h in enumerate(ps)])
         parts.update(linked or {})            # outputs stored as links (link_chunk)
