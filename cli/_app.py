@@ -167,9 +167,9 @@ def _hidden_summary(p: dag.Plan) -> str:
     art = p.store.artifact("pose", node.key)
     if not art.is_done():
         return ""
-    from stages.geometry._safe import summary
+    from stages.common.checks import hidden_summary
 
-    text = summary(list(art.attrs().get("hidden") or []))
+    text = hidden_summary(list(art.attrs().get("hidden") or []))
     return f"pose: {text} (decoded frame numbers; see pose.shown)" if text else ""
 
 

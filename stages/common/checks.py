@@ -1,4 +1,6 @@
-"""Small helpers for the one-line errors the libraries raise (model folders, devices)."""
+"""Small helpers for one-line messages: the errors the libraries raise (model folders,
+devices) and the summary of the frames where the bracelet is hidden. No numpy: `flow run`
+prints that summary on a cached run."""
 
 from __future__ import annotations
 
@@ -22,3 +24,15 @@ def torch_device(device, what: str, error: type[ValueError]):
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise error(f"{what} device {device!r} requested but CUDA is not available")
     return dev
+
+
+def hidden_summary(hidden: list[dict]) -> str:
+    """'hidden in frames 34-40: wrist out of view; 50: tracking lost' (or '')."""
+    if not hidden:
+        return ""
+    parts = []
+    for h in hidden:
+        a, b = h["frames"]
+        parts.append(f"{a}" + (f"-{b}" if b != a else "") + f": {h['why']}")
+    n = sum(h["frames"][1] - h["frames"][0] + 1 for h in hidden)
+    return f"bracelet hidden in {n} frame(s), " + "; ".join(parts)

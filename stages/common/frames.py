@@ -95,10 +95,11 @@ class Resized:
 
 
 class FrameCache:
-    """frames[t] over a chunked zarr array, reading each chunk once."""
+    """frames[t] over a chunked zarr array, reading each chunk once (`blocks` zarr chunks at
+    a time: each zarr call costs ~10 ms beside the data's own)."""
 
-    def __init__(self, arr):
-        self.arr, self.c = arr, arr.chunks[0]
+    def __init__(self, arr, blocks: int = 1):
+        self.arr, self.c = arr, arr.chunks[0] * blocks
         self._k, self._buf = None, None
 
     def __len__(self):

@@ -9,16 +9,22 @@ adapter yet). Colour conventions: stages/common/colour.py (the paper's gamma 2.2
 
 from __future__ import annotations
 
-import numpy as np
+from typing import TYPE_CHECKING
+
 from pydantic import Field
 
 from dag import StageConfig, stage
-from stages.common.colour import LUMA
-from stages.common.frames import _f16
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
 def illuminant(img_lin: np.ndarray, p: float = 6.0, weight=None) -> np.ndarray:
     """f32[3] illuminant colour (luminance 1) by shades of grey (Minkowski p-norm per channel)."""
+    import numpy as np
+
+    from stages.common.colour import LUMA
+
     x = img_lin.reshape(-1, 3).astype(np.float64)
     w = None if weight is None else np.asarray(weight, np.float64).reshape(-1)
     e = (np.average(x ** p, axis=0, weights=w) + 1e-12) ** (1.0 / p)
@@ -41,6 +47,9 @@ def decompose(img_lin: np.ndarray, *, radii=(4, 16, 48), eps: float = 0.02,
     shades of grey over img; give the whole frame's when img is a crop of it).
     """
     import cv2
+    import numpy as np
+
+    from stages.common.colour import LUMA
 
     img = img_lin.astype(np.float32)
     lum = np.maximum(img @ LUMA, floor).astype(np.float32)
@@ -91,7 +100,7 @@ def decompose_retinex(preview, regions, *, cfg: RetinexCfg, t: slice) -> dict:
     import numpy as np
 
     from stages.common.colour import to_linear
-    from stages.common.frames import work_box
+    from stages.common.frames import _f16, work_box
 
     F = np.asarray(preview["frames"][t])
     BG = np.asarray(regions["background"][t]).astype(bool)

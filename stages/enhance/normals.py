@@ -3,11 +3,14 @@ z-depth (kornia), facing the camera, 0 where unknown (no depth, or across a dept
 
 from __future__ import annotations
 
-import numpy as np
+from typing import TYPE_CHECKING
+
 from pydantic import Field
 
 from dag import StageConfig, stage
-from stages.common.frames import _f16
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
 def normals_from_depth(D: np.ndarray, K: np.ndarray, *, smooth: float = 1.0,
@@ -16,6 +19,7 @@ def normals_from_depth(D: np.ndarray, K: np.ndarray, *, smooth: float = 1.0,
     f[n,H,W] (kornia.geometry.depth.depth_to_normals at `resolution`, after a Gaussian blur of
     `smooth` px; none across depth edges, where neighbouring depths differ by `edge_ratio`)."""
     import cv2
+    import numpy as np
     import torch
     from kornia.geometry.depth import depth_to_normals
 
@@ -68,7 +72,7 @@ def normals_depth(depth, camera, regions, *, cfg: DepthNormalsCfg, t: slice) -> 
     around the bracelet's region (0 = unknown outside)."""
     import numpy as np
 
-    from stages.common.frames import work_box
+    from stages.common.frames import _f16, work_box
 
     D = np.asarray(depth["depth"][t], np.float32)
     BG = np.asarray(regions["background"][t]).astype(bool)

@@ -7,17 +7,22 @@ everything outside M's box grown by `expand` (those pixels keep the input's byte
 
 from __future__ import annotations
 
-import numpy as np
+from typing import TYPE_CHECKING
+
 from pydantic import Field
 
 from dag import StageConfig, stage
-from stages.common.frames import _f16
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
 def region_masks(M: np.ndarray, expand: float, margin: float) -> tuple[np.ndarray, np.ndarray]:
     """(M_bg u8[H,W], M_surr f[H,W]) of a bracelet mask M f[H,W] (paper Sec. 3.2.1): the
     background outside the box of M > 0.01 scaled by `expand` about its centre plus `margin`
     px, and the surround between it and M."""
+    import numpy as np
+
     H, W = M.shape
     bg = np.ones((H, W), np.uint8)
     b = region_box(M, expand, margin)
@@ -30,6 +35,8 @@ def region_box(M: np.ndarray, expand: float, margin: float):
     """(rows, cols) slices of the box outside M_bg for a bracelet mask M f[H,W] (that of
     M > 0.01 scaled by `expand` about its centre plus `margin` px, clipped); None when M is
     empty."""
+    import numpy as np
+
     H, W = M.shape
     on = np.asarray(M) > np.float32(0.01)      # float32's 0.01 whatever M's float type
     ys, xs = np.flatnonzero(on.any(axis=1)), np.flatnonzero(on.any(axis=0))
@@ -57,6 +64,8 @@ class RegionsCfg(StageConfig):
 def regions(occlude, camera, *, cfg: RegionsCfg, t: slice) -> dict:
     """The paper's three regions: bracelet M, background M_bg, surrounding M_surr."""
     import numpy as np
+
+    from stages.common.frames import _f16
 
     M = np.asarray(occlude["mask"][t])          # as stored; converted only in each box
     n, H, W = M.shape

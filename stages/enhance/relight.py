@@ -11,13 +11,14 @@ frame's illuminant colour, so the light's colour lives in S and not in the albed
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
-import numpy as np
 from pydantic import Field
 
 from dag import StageConfig, stage
-from stages.common.colour import LUMA
-from stages.common.frames import _f16
+
+if TYPE_CHECKING:
+    import numpy as np
 
 SH_K = 9  # order-2 SH: 9 coefficients
 
@@ -25,6 +26,8 @@ SH_K = 9  # order-2 SH: 9 coefficients
 # ----------------------------------------------------------------------------- SH lighting
 def sh9(n: np.ndarray) -> np.ndarray:
     """f64[M,9] real SH basis (orders 0-2, the standard constants) of unit normals n f[M,3]."""
+    import numpy as np
+
     x, y, z = (np.asarray(n, np.float64)[:, i] for i in range(3))
     return np.stack([np.full_like(x, 0.282095), 0.488603 * y, 0.488603 * z, 0.488603 * x,
                      1.092548 * x * y, 1.092548 * y * z, 0.315392 * (3 * z * z - 1),
@@ -39,6 +42,8 @@ def fit_sh(normals: np.ndarray, shading: np.ndarray, weights=None, *, ridge: flo
     residual scaled by its MAD; a ridge term (stronger on order 2) keeps directions the scene
     never shows (normals facing away from the camera) from blowing up.
     """
+    import numpy as np
+
     B = sh9(normals)
     y = np.asarray(shading, np.float64).reshape(len(B), -1)
     w0 = np.ones(len(B)) if weights is None else np.asarray(weights, np.float64)
@@ -57,10 +62,13 @@ def fit_sh(normals: np.ndarray, shading: np.ndarray, weights=None, *, ridge: flo
 
 def eval_sh(coef: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """f64[M,C] irradiance of unit normals under SH coefficients coef f[9,C]."""
+
     return sh9(normals) @ coef
 
 
 def _fibonacci(n: int = 4000) -> np.ndarray:
+    import numpy as np
+
     i = np.arange(n) + 0.5
     z = 1.0 - 2.0 * i / n
     r = np.sqrt(1.0 - z * z)
@@ -72,6 +80,10 @@ def dominant_direction(coef: np.ndarray) -> np.ndarray:
     """f64[3] unit direction toward the light: where the fitted irradiance (luminance) peaks
     on the sphere, refined as the irradiance-weighted mean of the directions near the peak.
     (The order-1 band alone is biased when the normals cover only the visible hemisphere.)"""
+    import numpy as np
+
+    from stages.common.colour import LUMA
+
     c = coef @ LUMA.astype(np.float64) if coef.ndim == 2 and coef.shape[1] == 3 else coef.ravel()
     dirs = _fibonacci()
     e = sh9(dirs) @ c
@@ -98,6 +110,7 @@ def relight(shading: np.ndarray, scene_normals: np.ndarray, bracelet_normals: np
     bracelet's normals, beta keeps the original (rendered) shading's material detail.
     """
     import cv2
+    import numpy as np
 
     H, W = mask.shape
     bg = context.astype(bool)
@@ -176,6 +189,7 @@ def relight_physical(decompose, normals, render, regions, pose, place, camera, s
     diffuse shading is scaled by 1 - metallic."""
     import numpy as np
 
+    from stages.common.frames import _f16
     from stages.splat._material import from_dict
 
     m = splat.attrs.get("material")
@@ -196,6 +210,7 @@ def _specular(i, b, M, Nb, coef, K, lit: dict, cfg: RelightCfg):
     """f32[h,w,3] the scene-lit specular radiance times the bracelet alpha in box b of frame i
     (zero where the bracelet has no depth)."""
     import cv2
+    import numpy as np
 
     from stages.common.colour import to_linear
     from stages.enhance._pbr import FrameEnv, scene_specular
@@ -243,7 +258,7 @@ def relight_frames(S, Ns, Nb, M, K, poses, proxy: dict, cfg: RelightCfg, backgro
     each frame is converted to float32 only in its box."""
     import numpy as np
 
-    from stages.common.frames import work_box
+    from stages.common.frames import _f16, work_box
     from stages.common.proxy import cylinder_depth
 
     H, W = M.shape[1:]

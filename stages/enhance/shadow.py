@@ -23,16 +23,20 @@ fitted SH irradiance).
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
-import numpy as np
 from pydantic import Field
 
 from dag import StageConfig, stage
-from stages.common.frames import _f16
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
 # ----------------------------------------------------------------------------- shadows
 def _light_basis(l: np.ndarray):
+    import numpy as np
+
     l = np.asarray(l, np.float64) / max(np.linalg.norm(l), 1e-12)
     a = np.array([1.0, 0.0, 0.0]) if abs(l[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     e1 = np.cross(l, a)
@@ -51,6 +55,8 @@ def shadow_visibility(points: np.ndarray, caster: np.ndarray, caster_r: np.ndarr
     a point is in shadow where that is more than `bias` above its own. Percentage-closer
     filtering over (2 soft + 1)^2 cells softens the edge.
     """
+    import numpy as np
+
     l, e1, e2 = _light_basis(light_dir)
     M = len(points)
     if M == 0 or len(caster) == 0:
@@ -101,6 +107,7 @@ def contact_occlusion(points: np.ndarray, caster: np.ndarray, *, height: float =
     that it ends at 0 there without a step. It falls off like (h / d)^2 / 2, as occlusion
     does, not like a Gaussian: skin a band-height or two away still loses some sky. Points
     outside the caster's box grown by the reach are not searched at all."""
+    import numpy as np
     from scipy.spatial import cKDTree
 
     out = np.ones(len(points), np.float32)
@@ -121,6 +128,8 @@ def contact_occlusion(points: np.ndarray, caster: np.ndarray, *, height: float =
 
 def wall_falloff(d: np.ndarray, height: float) -> np.ndarray:
     """contact_occlusion's w(d) in [0, 1] (see there)."""
+    import numpy as np
+
     def g(x):
         return 1.0 - x / np.sqrt(x * x + height * height)
     end = g(REACH * height)
@@ -136,6 +145,8 @@ def apply_shadow(shading: np.ndarray, surround: np.ndarray, visibility: np.ndarr
     share `direct` f[H,W] (0..1) of the light is kept where the bracelet does not block it
     (visibility) and the ambient rest where the band does not occlude it (the contact
     occlusion `ao`); elsewhere unchanged."""
+    import numpy as np
+
     return (shading * shadow_factor(surround, visibility, ao, direct)[..., None]).astype(
         np.float32)
 
@@ -151,6 +162,8 @@ def box_fade(ys, xs, box, shape, px: int) -> np.ndarray:
     """f32[P] weight 0..1 of box pixels (ys, xs relative to the box (rows, cols) slices): a
     smoothstep from 0 on the box's sides to 1 `px` pixels in; sides on the frame's border do
     not fade (the shadow goes on past the frame). px 0: all 1."""
+    import numpy as np
+
     if px <= 0:
         return np.ones(len(ys), np.float32)
     (r, c), (H, W) = box, shape
@@ -189,6 +202,8 @@ class ShadowCfg(StageConfig):
 def contact_strength(shading_luma: np.ndarray, lo: float, hi: float) -> float:
     """The contact shadow's strength from the scene's own shading contrast: 1 - p10 / p90 of
     the shading luminance f[M] over the arm, clipped to [lo, hi] (lo with too few pixels)."""
+    import numpy as np
+
     v = np.asarray(shading_luma, np.float64)
     v = v[np.isfinite(v)]
     if v.size < 16:
@@ -213,7 +228,7 @@ def shadow_physical(relight, regions, depth, normals, occlude, pose, splat, plac
 
     from stages.common.camera import unproject
     from stages.common.colour import LUMA64
-    from stages.common.frames import work_box
+    from stages.common.frames import _f16, work_box
     from stages.common.proxy import cylinder_grazes, cylinder_hits
     from stages.enhance.relight import eval_sh
     from stages.splat.gaussians import from_view

@@ -6,17 +6,23 @@ of enhancement, so `flow run --until enhance` stops here (the stage declares the
 
 from __future__ import annotations
 
-import numpy as np
+from typing import TYPE_CHECKING
+
 from pydantic import Field
 
 from dag import StageConfig, stage
-from stages.common.colour import to_srgb, to_u8
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
 def recombine(albedo, shading, residual, frame_u8, background, *, gain=None,
               specular=None) -> np.ndarray:
     """u8[H,W,3] sRGB frame: albedo * shading + gain * residual (+ specular), back through
     gamma 1/2.2; background pixels (bool[H,W]) are the input's bytes exactly."""
+
+    from stages.common.colour import to_srgb, to_u8
+
     r = residual if gain is None else residual * gain[..., None]
     lin = albedo * shading + r
     if specular is not None:

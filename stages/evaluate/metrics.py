@@ -8,7 +8,6 @@ from __future__ import annotations
 from pydantic import Field
 
 from dag import StageConfig, stage
-from stages.common.frames import FrameCache
 
 
 class MetricsCfg(StageConfig):
@@ -84,19 +83,24 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
 
     import numpy as np
 
-    from stages.evaluate._scores import (ghost_pixels, region_scores, ring_darkening,
-                                         skin_rings, warping_errors)
+    from stages.evaluate._scores import (
+        ghost_pixels,
+        region_scores,
+        ring_darkening,
+        skin_rings,
+        warping_errors,
+    )
 
     phases = progress(4 + (scene is not None and pose is not None) + (oracle is not None),
                       "scores")                   # warping, fidelity, ghosts, rings, ...
     # Every video and mask is read frame by frame through a cache of BLOCK chunks, never
     # whole: the stage's memory does not grow with the clip's length.
-    src = _Blocks(camera["frames"])
-    soft = _Frames(_Blocks(regions["bracelet"]), lambda a: np.asarray(a, np.float32))
-    bg = _Frames(_Blocks(regions["background"]), lambda a: np.asarray(a, bool))
+    src = _blocks(camera["frames"])
+    soft = _Frames(_blocks(regions["bracelet"]), lambda a: np.asarray(a, np.float32))
+    bg = _Frames(_blocks(regions["background"]), lambda a: np.asarray(a, bool))
     M = _Frames(soft, lambda a: a > 0.5)
-    vids = {"preview": _Blocks(preview["frames"]), "enhanced": _Blocks(srgb["frames"]),
-            "final": _Blocks(blend["frames"])}
+    vids = {"preview": _blocks(preview["frames"]), "enhanced": _blocks(srgb["frames"]),
+            "final": _blocks(blend["frames"])}
     warp = warping_errors(vids, src, M)
     phases()
 
@@ -116,7 +120,7 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
     phases()
     arm = None           # the skin ring: the observed arm, where the landmark stage saw one
     if landmarks is not None and "mask" in landmarks:
-        arm = _Frames(_Blocks(landmarks["mask"]), lambda a: np.asarray(a) > 0)
+        arm = _Frames(_blocks(landmarks["mask"]), lambda a: np.asarray(a) > 0)
         ok = tuple(landmarks["mask"].shape) == tuple(regions["background"].shape)
         arm = arm if ok and any(arm[t].any() for t in range(len(arm))) else None
     ring_px = None       # the ring: RING_WIDTHS of the observed wrist width, where observed
@@ -177,7 +181,7 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
 
         report["annotations"] = score_run(cfg.annotations, pose, decode, camera, landmarks)
     if oracle is not None:
-        orc = _Blocks(oracle["frames"])
+        orc = _blocks(oracle["frames"])
         region = _Frames(bg, lambda a: ~a)
         report["vs_oracle_in_M_and_M_surr"] = {}
         for k, v in vids.items():
@@ -194,13 +198,12 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
 BLOCK = 4   # zarr chunks per read: each zarr call costs ~10 ms beside the data's own
 
 
-class _Blocks(FrameCache):
-    """FrameCache reading BLOCK chunks at a time (32 frames at the default chunk of 8):
+def _blocks(arr):
+    """A FrameCache reading BLOCK chunks at a time (32 frames at the default chunk of 8):
     metrics walks several arrays several times."""
+    from stages.common.frames import FrameCache
 
-    def __init__(self, arr):
-        super().__init__(arr)
-        self.c = arr.chunks[0] * BLOCK
+    return FrameCache(arr, BLOCK)
 
 
 class _Frames:
@@ -267,6 +270,7 @@ def _occlusion_iou(occlude, splat, scene, truth, idx) -> float:
     true depth."""
     import numpy as np
 
+    from stages.common.frames import FrameCache
     from stages.splat.gaussians import from_view
     from stages.splat.raster import render
 

@@ -17,6 +17,8 @@ from collections import Counter
 
 import numpy as np
 
+from stages.common.checks import hidden_summary as summary
+
 LOST = "tracking lost"
 OUT = "wrist out of view"
 NOT_SEEN = "wrist not found"  # landmarks and anchors both lost: behind something, blurred, gone
@@ -57,18 +59,6 @@ def ranges(idx) -> list[tuple[int, int]]:
         else:
             out.append((i, i))
     return out
-
-
-def summary(hidden: list[dict]) -> str:
-    """'hidden in frames 34-40: wrist out of view; 50: tracking lost' (or '')."""
-    if not hidden:
-        return ""
-    parts = []
-    for h in hidden:
-        a, b = h["frames"]
-        parts.append(f"{a}" + (f"-{b}" if b != a else "") + f": {h['why']}")
-    n = sum(h["frames"][1] - h["frames"][0] + 1 for h in hidden)
-    return f"bracelet hidden in {n} frame(s), " + "; ".join(parts)
 
 
 def shown_weights(conf, why, on_lost: str, min_conf: float, fade: int, log=None):

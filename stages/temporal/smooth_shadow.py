@@ -16,7 +16,6 @@ from __future__ import annotations
 from pydantic import Field
 
 from dag import StageConfig, stage
-from stages.common.frames import grow_mask
 from stages.temporal.smooth_bracelet import NoSmoothCfg
 
 
@@ -40,6 +39,7 @@ def shadow_ratio(enh, src, bg, m, eps: float, grow: int):
     import numpy as np
 
     from stages.common.colour import to_linear
+    from stages.common.frames import grow_mask
 
     r = np.minimum((to_linear(enh) + eps) / (to_linear(src) + eps), 1.0)
     r[bg.astype(bool) | grow_mask(m > 0.01, grow)] = 1.0
@@ -56,6 +56,7 @@ def carried_frame(src, enh, bg, m, r_carried, r_own, cfg: FlowCfg):
     import numpy as np
 
     from stages.common.colour import to_linear, to_srgb, to_u8
+    from stages.common.frames import grow_mask
 
     support = grow_mask((r_own < 1.0 - 1e-3).any(axis=2), cfg.support_grow)
     r = np.clip(r_carried, r_own - cfg.max_change, r_own + cfg.max_change)
