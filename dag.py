@@ -435,7 +435,9 @@ def read_yaml(path: Path, what: str = "config"):
     if not path.exists():
         raise ConfigError(f"{what} file not found: {path}")
     try:
-        return yaml.safe_load(path.read_text()) or {}
+        # libyaml's loader where the wheel has it (4x faster; the same documents)
+        return yaml.load(path.read_text(), Loader=getattr(yaml, "CSafeLoader",
+                                                          yaml.SafeLoader)) or {}
     except yaml.YAMLError as e:
         raise ConfigError(f"{what} error: {path}: not valid YAML: {str(e).splitlines()[0]}") from None
 

@@ -592,7 +592,9 @@ class _Run:
             return
         art = self.p.store.artifact(node.name, node.key)
         hashes = art.done_info().get("file_hash", {})
-        fh = FileHashCache(None)
+        # an export already there is checked by its hash, memoised by path / size / mtime in
+        # the store (a cached run does not read the videos again)
+        fh = FileHashCache(self.p.store.root / "filehash.json")
         for fname, dest in exports.items():
             if not dest:
                 continue
@@ -609,6 +611,7 @@ class _Run:
                 raise FlowError(f"{node.name}: cannot write {d}: {e.strerror or e}; the result "
                                 f"is in the store ({art.dir / 'files' / fname})") from None
             self.log(f"{node.name}: wrote {d}")
+        fh.save()
 
 
 def export_path(dest: str, p: Plan) -> Path:
