@@ -93,11 +93,15 @@ def _cast(data: np.ndarray, dtype) -> np.ndarray:
 
 
 def array_digest(a: np.ndarray) -> str:
-    """sha256 of an array's dtype, shape and C-order bytes."""
+    """xxh3-128 of an array's dtype, shape and C-order bytes: what identifies a chunk's
+    values (chunk reuse, content addressing, content hashes). Not a cryptographic hash (the
+    values are the user's own; an accidental collision is ~2^-64), 20x faster than sha256
+    here (29 vs 1.5 GB/s on one core), which every output chunk pays."""
     import numpy as np
+    import xxhash
 
     a = np.ascontiguousarray(a)
-    h = hashlib.sha256(a.dtype.str.encode() + repr(a.shape).encode())
+    h = xxhash.xxh3_128(a.dtype.str.encode() + repr(a.shape).encode())
     h.update(memoryview(a).cast("B"))
     return h.hexdigest()
 
