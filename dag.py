@@ -605,10 +605,10 @@ def plan(cfg: Config, *, until: str | None = None, store: str | os.PathLike | No
             targets = [n for n in targets if not _closure(graph, [n]) & set(cfg.deferred)]
     order = _topo(graph, _closure(graph, targets))
     st = Store(store if store is not None else cfg.store)
-    if st.root.exists() and not st.root.is_dir():
+    if st.io.local and st.root.exists() and not st.root.is_dir():
         raise ConfigError(f"config error: store: {st.root} is a file, not a folder; give a "
                           "folder (it is made if missing)")
-    fh = FileHashCache(st.root / "filehash.json" if keys else None)
+    fh = FileHashCache(st.filehash_path() if keys else None)
     nodes: dict[str, Node] = {}
     engine = engine_fingerprint() if keys else ""
     for name in order:

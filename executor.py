@@ -13,7 +13,6 @@ import os
 import re
 import shutil
 import sys
-import tempfile
 import threading
 import time
 import traceback
@@ -25,7 +24,7 @@ from dag import (REGISTRY, ConfigError, FlowError, Node, Plan, StageImpl, SweepS
                  _apply_set,
                  _model_error,
                  default_config_path, load_config, load_modules, plan, read_yaml)
-from store import ArraySpec, ArtifactLock, FileHashCache, LockTimeout, Store
+from store import ArraySpec, FileHashCache, LockTimeout, Store
 
 
 class Inputs:
@@ -53,7 +52,8 @@ class Inputs:
         return dict(self.group.attrs)
 
     def file(self, name: str) -> Path:
-        return self.artifact.dir / "files" / name
+        """A local path of the file output `name` (downloaded from a remote store)."""
+        return self.artifact.file_path(name)
 
 
 def _open_inputs(store: Store, input_keys: dict[str, tuple[str, str]]) -> dict[str, Inputs]:
@@ -385,7 +385,7 @@ class _Run:
             self.debug(f"{node.name}: cached {node.key} ({art.dir})")
             return {**base, "status": "cached", "seconds": 0.0}
         self.debug(f"{node.name}: key {node.key} impl {node.impl.impl} inputs {base['inputs']}")
-        lock = ArtifactLock(art.lock_path(), self.run_id, timeout=self.lock_timeout,
+        lock = p.store.lock(art.lock_path(), self.run_id, timeout=self.lock_timeout,
                             on_wait=self.log)
         try:
             lock.acquire()
@@ -465,7 +465,7 @@ class _Run:
             todo = kept
         payloads = [{"modules": list(self.p.config.values.get("modules", [])), "quiet": self.quiet,
                      "stage": node.name, "impl": si.impl,
-                     "cfg": node.cfg.model_dump(mode="python"), "store": str(self.p.store.root),
+                     "cfg": node.cfg.model_dump(mode="python"), "store": self.p.store.url,
                      "key": node.key, "inputs": input_keys, "index": i, "t0": t0, "t1": t1,
                      "sig": sigs[i] if sigs else None}
                     for i, t0, t1 in todo]
@@ -548,8 +548,7 @@ class _Run:
         kwargs = dict(views)
         tmp_files = None
         if si.files:  # written aside, moved in once the artifact folder is laid out
-            (self.p.store.root / "tmp").mkdir(parents=True, exist_ok=True)
-            tmp_files = Path(tempfile.mkdtemp(prefix=f"{node.name}-", dir=self.p.store.root / "tmp"))
+            tmp_files = self.p.store.io.tmp_dir(f"{node.name}-")
             kwargs["out_dir"] = tmp_files
         bar = self.bar(node.name, 1, unit="step")
         try:
@@ -575,7 +574,7 @@ class _Run:
                     dims.setdefault(d, n)
             art.prepare(_specs(si, dims, chunk, views), attrs, 1)
             if tmp_files is not None:
-                shutil.move(str(tmp_files), str(art.dir / "files"))
+                art.take_files(tmp_files)
                 tmp_files = None
             art.write_chunk(0, 0, dims.get("T", 1), arrays, time.perf_counter() - start)
             bar.update(1)
@@ -604,7 +603,7 @@ class _Run:
             tmp = d.with_name(f".{d.name}.partial")
             try:
                 d.parent.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(art.dir / "files" / fname, tmp)
+                art.copy_file(fname, tmp)
                 os.replace(tmp, d)
             except OSError as e:         # a full disk, no permission, a file where a folder is
                 tmp.unlink(missing_ok=True)
@@ -644,7 +643,7 @@ def export_stage_video(p: Plan, stage: str) -> Path | None:
     if arr.dtype != "uint8" or arr.ndim != 4 or arr.shape[-1] != 3:
         return None
     dest = export_path(f"out/{{name}}/{stage}.mp4", p)
-    if dest.exists() and dest.stat().st_mtime >= art.done_path.stat().st_mtime:
+    if dest.exists() and dest.stat().st_mtime >= art.done_mtime():
         return dest
     from stages.io._video_out import encode_mp4
 
@@ -755,7 +754,7 @@ def run(p: Plan, *, force: str | None = None, workers: int | None = None,
     # read, and the run's lock says it is live, so gc keeps all of it (also what it finished
     # before a crash: the manifest is rewritten after each stage).
     manifest.update(status="running", planned={n: node.key for n, node in p.nodes.items()})
-    live = ArtifactLock(p.store.run_lock_path(r.run_id), r.run_id)
+    live = p.store.lock(p.store.run_lock_path(r.run_id), r.run_id)
     try:
         live.acquire()
         with p.store.gc_lock(exclusive=False, on_wait=r.log):
@@ -789,7 +788,7 @@ def run(p: Plan, *, force: str | None = None, workers: int | None = None,
                 interrupt.manifest_path = path   # the CLI says where it is
         finally:
             live.release()
-            p.store.run_lock_path(r.run_id).unlink(missing_ok=True)
+            p.store.io.unlink(p.store.run_lock_path(r.run_id))
             r.close()
     return RunResult(manifest, ran, cached, path)
 

@@ -129,14 +129,12 @@ def build(plan, out_path: Path, *, frames: int = 3) -> Path:
         if name == "metrics":
             for k in ("warp_preview", "warp_enhanced", "warp_final"):
                 arrays[k] = np.asarray(g[k][...])
-            mf = art.dir / "files" / "metrics.json"
-            if mf.exists():
-                metrics = json.loads(mf.read_text())
+            if "metrics.json" in info.get("files", []):
+                metrics = json.loads(art.file_path("metrics.json").read_text())
         if name == "encode":
             for f in ("video.mp4", "side_by_side.mp4"):
-                p = art.dir / "files" / f
-                if p.exists():
-                    videos.append((f, _uri(p.read_bytes(), "video/mp4")))
+                if f in info.get("files", []):
+                    videos.append((f, _uri(art.file_path(f).read_bytes(), "video/mp4")))
             continue
         outs = [o for o, spec in node.impl.outputs.items()
                 if spec.per_t and len(spec.dims) in (3, 4)]

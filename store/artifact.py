@@ -36,36 +36,20 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from .hashing import hash_file, tokenize
+from .backend import LocalIO, is_url
+from .hashing import tokenize
 
 if TYPE_CHECKING:
     import numpy as np
 
 SCHEMA = 1
 _HASHER = ThreadPoolExecutor(max_workers=2, thread_name_prefix="wf-hash")
-
-
-def _atomic_json(path: Path, obj, sync: bool = True) -> None:
-    """Write JSON to a temp file and rename it into place (a reader sees the old file or the
-    new one, never half of one). sync: fsync it first. Chunk markers skip that: the zarr chunk
-    files they vouch for are not fsynced either (zarr does not), so a marker's fsync would
-    promise nothing after a power cut; after a killed process both are in the page cache.
-    done.json is fsynced, once per artifact."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{time.monotonic_ns()}.partial")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=True, default=str)
-        if sync:
-            f.flush()
-            os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def _cast(data: np.ndarray, dtype) -> np.ndarray:
@@ -199,33 +183,6 @@ class _ReadGroup:
         return getattr(self._g, name)
 
 
-def _link_tree(src: Path, dst: Path) -> None:
-    """Hard-link every file under src to the same place under dst (a copy where a link
-    fails: another file system). zarr replaces a chunk file by renaming a new one over it, so
-    a link is never written through."""
-    for root, _dirs, files in os.walk(src):
-        out = dst / Path(root).relative_to(src)
-        out.mkdir(parents=True, exist_ok=True)
-        for f in files:
-            (out / f).unlink(missing_ok=True)
-            try:
-                os.link(Path(root) / f, out / f)
-            except OSError:
-                shutil.copy2(Path(root) / f, out / f)
-
-
-def _dir_size(p: Path, own: bool = False) -> int:
-    total = 0
-    for root, _dirs, files in os.walk(p):
-        for f in files:
-            try:
-                st = os.lstat(os.path.join(root, f))
-            except OSError:
-                continue
-            total += st.st_size // max(1, st.st_nlink) if own else st.st_size
-    return total
-
-
 class Artifact:
     """One (stage, key) artifact in the store."""
 
@@ -234,6 +191,7 @@ class Artifact:
         self.stage = stage
         self.key = key
         self.dir = store.root / "artifacts" / stage / key
+        self.io = store.io
 
     # -- state --------------------------------------------------------------------------------
     @property
@@ -242,12 +200,12 @@ class Artifact:
 
     def is_done(self) -> bool:
         """done.json is there and so is every array and file it lists."""
-        return self.done_path.exists() and self._intact()
+        return self.io.exists(self.done_path) and self._intact()
 
     def damaged(self) -> bool:
         """done.json is there but an array or file it lists is gone (not done, and not a
         partial write to resume: it is recomputed from scratch)."""
-        return self.done_path.exists() and not self._intact()
+        return self.io.exists(self.done_path) and not self._intact()
 
     def _intact(self) -> bool:
         try:
@@ -255,30 +213,29 @@ class Artifact:
         except (OSError, ValueError):
             return False
         data = self.dir / "data"
-        return ((data / "zarr.json").is_file()
-                and all((data / name / "zarr.json").is_file() for name in info.get("outputs", []))
-                and all((self.dir / "files" / f).is_file() for f in info.get("files", [])))
+        is_file = self.io.is_file
+        return (is_file(data / "zarr.json")
+                and all(is_file(data / name / "zarr.json") for name in info.get("outputs", []))
+                and all(is_file(self.dir / "files" / f) for f in info.get("files", [])))
 
     def done_info(self) -> dict:
-        return json.loads(self.done_path.read_text())
+        return json.loads(self.io.read_text(self.done_path))
 
     def exists(self) -> bool:
-        return self.dir.exists()
+        return self.io.exists(self.dir)
 
     def chunks_done(self) -> dict[int, dict]:
-        d = self.dir / "chunks"
         out = {}
-        if d.exists():
-            for f in d.glob("*.json"):
-                try:
-                    out[int(f.stem)] = json.loads(f.read_text())
-                except (ValueError, OSError):
-                    pass  # unreadable marker: the chunk is redone
+        for stem, text in self.io.read_jsons(self.dir / "chunks").items():
+            try:
+                out[int(stem)] = json.loads(text)
+            except ValueError:
+                pass  # unreadable marker: the chunk is redone
         return out
 
     def plan_info(self) -> dict | None:
         p = self.dir / "plan.json"
-        return json.loads(p.read_text()) if p.exists() else None
+        return json.loads(self.io.read_text(p)) if self.io.exists(p) else None
 
     def plan_info_safe(self) -> dict:
         """plan.json, or {} when it is missing or unreadable."""
@@ -290,7 +247,7 @@ class Artifact:
     def size_bytes(self, own: bool = False) -> int:
         """Bytes under the folder (own: counting a hard-linked chunk file shared with another
         artifact once per link, i.e. as 1/links of its size: what this artifact adds)."""
-        return _dir_size(self.dir, own) if self.dir.exists() else 0
+        return self.io.tree_size(self.dir, own)
 
     def lock_path(self) -> Path:
         return self.store.root / "locks" / f"{self.stage}-{self.key}.lock"
@@ -315,24 +272,24 @@ class Artifact:
         if bases:
             plan["bases"] = bases
         old = self.plan_info()
-        if old == plan and (self.dir / "data" / "zarr.json").exists():
+        if old == plan and self.io.exists(self.dir / "data" / "zarr.json"):
             return True
         self.reset()
         self.store.mark()
-        self.dir.mkdir(parents=True)
-        g = zarr.open_group(self.dir / "data", mode="w", zarr_format=3)
+        self.io.mkdir(self.dir)
+        g = zarr.open_group(self.io.zarr_store(self.dir / "data", "w"), mode="w", zarr_format=3)
         g.attrs.update(attrs)
         for s in specs:
             create_array(g, s)
-        _atomic_json(self.dir / "plan.json", plan)
+        self.io.write_json(self.dir / "plan.json", plan)
         return False
 
     def attrs(self) -> dict:
         """The group's attrs, read from its zarr.json without importing zarr (a no-op run
         that only reads attrs stays cheap)."""
         try:
-            return json.loads((self.dir / "data" / "zarr.json").read_text()).get("attributes",
-                                                                                 {})
+            return json.loads(self.io.read_text(self.dir / "data" / "zarr.json")).get(
+                "attributes", {})
         except (OSError, ValueError):
             return {}
 
@@ -341,7 +298,8 @@ class Artifact:
         other mode gives the stored arrays as they are (for writing)."""
         import zarr
 
-        g = zarr.open_group(self.dir / "data", mode=mode, zarr_format=3)
+        g = zarr.open_group(self.io.zarr_store(self.dir / "data", mode), mode=mode,
+                            zarr_format=3)
         return _ReadGroup(self, g) if mode == "r" else g
 
     def array(self, name: str):
@@ -355,9 +313,30 @@ class Artifact:
         return DeltaArray(arr, self.store.artifact(d["stage"], d["key"]).array(d["name"]))
 
     def files_dir(self) -> Path:
-        d = self.dir / "files"
-        d.mkdir(parents=True, exist_ok=True)
-        return d
+        """The local folder a stage writes its file outputs into (a remote store's: a local
+        one, uploaded at finalize)."""
+        return self.io.files_dir(self.dir / "files")
+
+    def take_files(self, folder: Path) -> None:
+        """Make the finished local `folder` this artifact's file outputs (moved in locally,
+        uploaded at finalize on a remote store)."""
+        self.io.take_files(folder, self.dir / "files")
+
+    def file_path(self, name: str) -> Path:
+        """A local path of file output `name` (a remote store's is downloaded once into a local
+        cache named by its content hash)."""
+        p = self.dir / "files" / name
+        if self.io.local:
+            return p
+        return self.io.local_file(p, self.done_info().get("file_hash", {}).get(name))
+
+    def copy_file(self, name: str, dest: Path) -> None:
+        """Copy file output `name` to the local path `dest`."""
+        self.io.get_file(self.dir / "files" / name, dest)
+
+    def done_mtime(self) -> float:
+        """When done.json was written (seconds since the epoch)."""
+        return self.io.mtime(self.done_path)
 
     def link_chunk(self, src: "Artifact", src_name: str, name: str, index: int, t0: int,
                    t1: int) -> list[str] | None:
@@ -368,17 +347,17 @@ class Artifact:
         keys = ("shape", "data_type", "chunk_grid", "chunk_key_encoding", "codecs",
                 "fill_value")
         try:
-            a = json.loads((src.dir / "data" / src_name / "zarr.json").read_text())
-            b = json.loads((self.dir / "data" / name / "zarr.json").read_text())
-            m = json.loads((src.dir / "chunks" / f"{index}.json").read_text())
+            a = json.loads(self.io.read_text(src.dir / "data" / src_name / "zarr.json"))
+            b = json.loads(self.io.read_text(self.dir / "data" / name / "zarr.json"))
+            m = json.loads(self.io.read_text(src.dir / "chunks" / f"{index}.json"))
         except (OSError, ValueError):
             return None
         parts = m.get("parts", {}).get(src_name)
         if any(a.get(k) != b.get(k) for k in keys) or (m.get("t0"), m.get("t1")) != (t0, t1) \
                 or not parts or any(z.get("attributes", {}).get("delta") for z in (a, b)):
             return None                        # (a delta's stored bytes are not its values)
-        _link_tree(src.dir / "data" / src_name / "c" / str(index),
-                   self.dir / "data" / name / "c" / str(index))
+        self.io.link_tree(src.dir / "data" / src_name / "c" / str(index),
+                          self.dir / "data" / name / "c" / str(index))
         return list(parts)
 
     def write_chunk(self, index: int, t0: int, t1: int, arrays: dict[str, np.ndarray],
@@ -432,9 +411,9 @@ class Artifact:
         parts.update(linked or {})            # outputs stored as links (link_chunk)
         hashes.update({name: ps[0] if len(ps) == 1 else tokenize(ps)
                        for name, ps in parts.items()})
-        _atomic_json(self.dir / "chunks" / f"{index}.json",
-                     {"t0": t0, "t1": t1, "hashes": hashes, "parts": parts, "seconds": seconds,
-                      **(extra or {})}, sync=False)
+        self.io.write_json(self.dir / "chunks" / f"{index}.json",
+                           {"t0": t0, "t1": t1, "hashes": hashes, "parts": parts,
+                            "seconds": seconds, **(extra or {})}, sync=False)
 
     def _share(self, name: str, chunks: list[tuple[int, str]]) -> None:
         """Store zarr chunks with the same values once (content addressing): for each
@@ -443,7 +422,10 @@ class Artifact:
         The index entry records the file's inode, size and mtime, and is trusted only while
         they hold (zarr replaces a chunk file by renaming a new one over it). Delta outputs
         are not shared (their stored bytes depend on their base). Files under 4 KiB, and
-        chunks zarr did not write (all fill value), are left alone."""
+        chunks zarr did not write (all fill value), are left alone. A remote store has no
+        links: each artifact keeps its own objects."""
+        if not self.io.local:
+            return
         try:
             meta = json.loads((self.dir / "data" / name / "zarr.json").read_text())
         except (OSError, ValueError):
@@ -478,8 +460,9 @@ class Artifact:
                     except OSError:          # another file system: keep the copy
                         tmp.unlink(missing_ok=True)
                 continue
-            _atomic_json(entry, {"path": str(f.relative_to(root)),
-                                 "stat": [st.st_ino, st.st_size, st.st_mtime_ns]}, sync=False)
+            self.io.write_json(entry, {"path": str(f.relative_to(root)),
+                                       "stat": [st.st_ino, st.st_size, st.st_mtime_ns]},
+                               sync=False)
 
     def adopt_chunk(self, donor: "Artifact", index: int, marker: dict, extra: dict) -> None:
         """Take chunk `index` of `donor` (same plan: same arrays, shapes, chunking) as this
@@ -493,20 +476,14 @@ class Artifact:
             src = donor.dir / "data" / name / "c"
             src, dst = (src / str(index), self.dir / "data" / name / "c" / str(index)) if is_t \
                 else (src, self.dir / "data" / name / "c")
-            _link_tree(src, dst)
-        _atomic_json(self.dir / "chunks" / f"{index}.json",
-                     {"t0": marker["t0"], "t1": marker["t1"], "hashes": marker["hashes"],
-                      "parts": marker.get("parts", {}), "seconds": 0.0,
-                      "reused_from": donor.key, **extra}, sync=False)
+            self.io.link_tree(src, dst)
+        self.io.write_json(self.dir / "chunks" / f"{index}.json",
+                           {"t0": marker["t0"], "t1": marker["t1"], "hashes": marker["hashes"],
+                            "parts": marker.get("parts", {}), "seconds": 0.0,
+                            "reused_from": donor.key, **extra}, sync=False)
 
     def write_files_hashes(self) -> dict[str, str]:
-        d = self.dir / "files"
-        out = {}
-        if d.exists():
-            for f in sorted(d.iterdir()):
-                if f.is_file() and not f.name.startswith("."):
-                    out[f.name] = hash_file(f)
-        return out
+        return self.io.hash_files(self.dir / "files")
 
     def finalize(self, attrs: dict, seconds: float) -> dict:
         """Compute each output's content hash from the chunk markers, write attrs, mark done."""
@@ -518,6 +495,7 @@ class Artifact:
                      if name in markers[i]["hashes"]]
             content[name] = tokenize([dtype, shape, parts])
         files = self.write_files_hashes()
+        self.io.upload_files(self.dir / "files")       # a remote store's: before done.json
         g = self.group("r+")
         full = dict(attrs)
         full.update({"content_hash": content, "file_hash": files, "seconds": seconds,
@@ -532,7 +510,7 @@ class Artifact:
                 "chunks": len(markers), "chunks_reused": reused,
                 "bytes": self.size_bytes(own=True),
                 "refs": sorted({(b[0], b[1]) for b in plan.get("bases", {}).values()})}
-        _atomic_json(self.done_path, info)
+        self.io.write_json(self.done_path, info)
         return info
 
 
@@ -540,16 +518,40 @@ MARKER = "store.json"
 
 
 class Store:
-    """Root folder of the artifact store."""
+    """Root of the artifact store: a local folder (the fast path) or an fsspec URL such as
+    s3://bucket/path (store/remote.py)."""
 
     def __init__(self, root: str | os.PathLike):
-        self.root = Path(root).resolve()
+        if is_url(root):
+            from .remote import FsspecIO
+
+            self.io = FsspecIO(str(root))
+            self.root = self.io.root
+        else:
+            self.root = Path(root).resolve()
+            self.io = LocalIO(self.root)
+
+    @property
+    def url(self) -> str:
+        """Where the store is, as `Store(url)` opens it again (a dask worker, say)."""
+        return self.io.url(self.root)
+
+    def filehash_path(self) -> Path:
+        """The memo of external files' hashes (a remote store's is kept on this machine)."""
+        if self.io.local:
+            return self.root / "filehash.json"
+        from .remote import cache_dir
+
+        return cache_dir() / "filehash.json"
 
     def writable(self) -> bool:
         """Whether runs can write here: the folder (or the first existing one above it, where
-        it would be made) takes a new file."""
+        it would be made) takes a new file. A remote store is taken to be writable (a denied
+        write fails the run with the server's error)."""
         import tempfile
 
+        if not self.io.local:
+            return True
         d = self.root
         while not d.exists() and d != d.parent:
             d = d.parent
@@ -564,83 +566,71 @@ class Store:
     def mark(self) -> None:
         """Write store.json once: what tells gc that this folder is a store."""
         m = self.root / MARKER
-        if not m.exists():
-            _atomic_json(m, {"wristflow_store": SCHEMA})
+        if not self.io.exists(m):
+            self.io.write_json(m, {"wristflow_store": SCHEMA})
 
     def is_store(self) -> bool:
         """store.json is there, or (a store from before the marker) an artifacts/ folder that
         is not a link."""
         a = self.root / "artifacts"
+        if not self.io.local:
+            return self.io.exists(self.root / MARKER) or self.io.exists(a)
         return (self.root / MARKER).is_file() or (a.is_dir() and not a.is_symlink())
 
     def delete_dir(self, d: Path) -> None:
-        """Remove folder d of this store without ever following a link out of it: renamed
-        into tmp/gc-* first (atomic), then removed. A link is unlinked, not followed."""
-        if d.is_symlink():
-            d.unlink()
-            return
-        if not d.exists():
-            return
-        tmp = self.root / "tmp"
-        tmp.mkdir(parents=True, exist_ok=True)
-        aside = tmp / f"gc-{d.parent.name}-{d.name}-{os.getpid()}-{time.monotonic_ns()}"
-        try:
-            os.replace(d, aside)
-        except OSError:          # another file system (a stage folder linked elsewhere)
-            (d / "done.json").unlink(missing_ok=True)   # first: no longer looks done
-            shutil.rmtree(d, ignore_errors=True)
-            return
-        shutil.rmtree(aside, ignore_errors=True)
+        """Remove folder d of this store so that it is never half there and looking done (see
+        the backends' delete_tree)."""
+        self.io.delete_tree(d)
 
     def artifact(self, stage: str, key: str) -> Artifact:
         return Artifact(self, stage, key)
 
     def stage_keys(self, stage: str) -> list[str]:
-        d = self.root / "artifacts" / stage
-        return sorted(p.name for p in d.iterdir() if p.is_dir()) if d.exists() else []
+        return self.io.subdirs(self.root / "artifacts" / stage)
 
     def all_artifacts(self) -> list[Artifact]:
         d = self.root / "artifacts"
-        if not d.exists():
-            return []
-        return [Artifact(self, s.name, k.name)
-                for s in sorted(d.iterdir()) if s.is_dir() and not s.is_symlink()
-                for k in sorted(s.iterdir()) if k.is_dir() and not k.is_symlink()]
+        return [Artifact(self, s, k) for s in self.io.subdirs(d, links=False)
+                for k in self.io.subdirs(d / s, links=False)]
 
     # -- live runs and gc ---------------------------------------------------------------------
+    def lock(self, path: Path, run_id: str, *, timeout: float | None = None, on_wait=None):
+        """An exclusive lock at `path` (an flock'ed file, or a lease on a remote store)."""
+        return self.io.lock(path, run_id, timeout=timeout, on_wait=on_wait)
+
     def run_lock_path(self, run_id: str) -> Path:
         return self.root / "locks" / f"run-{run_id}.lock"
 
     def run_is_live(self, run_id: str) -> bool:
         """Some process holds the run's lock: it is running now."""
-        from .lock import is_locked
-
-        return is_locked(self.run_lock_path(run_id))
+        return self.io.is_locked(self.run_lock_path(run_id))
 
     def gc_lock(self, *, exclusive: bool, timeout: float | None = None, on_wait=None):
         """gc holds it exclusively; a run holds it shared while it writes its first manifest."""
-        from .lock import StoreLock
-
-        return StoreLock(self.root / "locks" / "gc.lock", exclusive=exclusive, timeout=timeout,
-                         on_wait=on_wait, what="flow gc" if not exclusive else "runs registering")
+        return self.io.store_lock(self.root / "locks" / "gc.lock", exclusive=exclusive,
+                                  timeout=timeout, on_wait=on_wait,
+                                  what="flow gc" if not exclusive else "runs registering")
 
     # -- run manifests ------------------------------------------------------------------------
     def write_manifest(self, run_id: str, manifest: dict) -> Path:
         t = manifest.get("started", time.time())
         stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime(t)) + f".{int(t * 1e6) % 1000000:06d}"
         path = self.root / "runs" / f"{stamp}-{run_id}.json"
-        _atomic_json(path, manifest)
+        self.io.write_json(path, manifest)
         return path
 
     def manifests(self) -> list[dict]:
+        """Every readable run manifest, oldest first; m["_path"] is where it is."""
         d = self.root / "runs"
         out = []
-        if d.exists():
-            for p in sorted(d.glob("*.json")):
-                try:
-                    m = json.loads(p.read_text())
-                except (OSError, ValueError):
-                    continue
-                m["_path"] = str(p)
-                out.append(m)
+        for stem, text in sorted(self.io.read_jsons(d).items()):
+            try:
+                m = json.loads(text)
+            except ValueError:
+                continue
+            m["_path"] = str(d / f"{stem}.json")
+            out.append(m)
         return out
+
+    def remove_manifest(self, m: dict) -> None:
+        self.io.unlink(type(self.root)(m["_path"]))

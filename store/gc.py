@@ -55,7 +55,7 @@ def collect(store: Store, *, keep_runs: int | None = None, dry_run: bool = False
     pairs to keep in any case (what the configs a user names need). dry_run: change nothing,
     report what would go. lock_timeout: seconds to wait for runs that are registering.
     """
-    if not store.root.exists():
+    if not store.io.exists(store.root):
         return GcReport()
     if not store.is_store():
         raise NotAStore(f"{store.root} is not a wristflow store (no store.json or artifacts/ "
@@ -78,11 +78,11 @@ def _collect(store: Store, keep_runs, dry_run, keep_keys) -> GcReport:
         for m in old:
             rep.manifests_removed += 1
             if not dry_run:
-                Path(m["_path"]).unlink(missing_ok=True)
+                store.remove_manifest(m)
     live_keys = {k for m in live for k in _keys(m)}
     referenced = live_keys | keep_keys | {k for m in ended for k in _keys(m)}
     arts = store.all_artifacts()
-    busy = {a.dir for a in arts if is_locked(a.lock_path())}   # being written now
+    busy = {a.dir for a in arts if store.io.is_locked(a.lock_path())}   # being written now
     referenced = _with_bases(store, referenced | {(a.stage, a.key) for a in arts
                                                   if a.dir in busy})
     for art in arts:
@@ -95,11 +95,12 @@ def _collect(store: Store, keep_runs, dry_run, keep_keys) -> GcReport:
         rep.bytes_freed += size
         if not dry_run:
             store.delete_dir(art.dir)
-            art.lock_path().unlink(missing_ok=True)
-    _partials(store, busy, rep, dry_run)
-    _tmp_leftovers(store, rep, dry_run)
-    if not dry_run:
-        _stale_objects(store)
+            store.io.unlink(art.lock_path())
+    if store.io.local:      # a remote store has none of these: objects are whole, tmp/ is
+        _partials(store, busy, rep, dry_run)      # local, and chunks are not content-linked
+        _tmp_leftovers(store, rep, dry_run)
+        if not dry_run:
+            _stale_objects(store)
     return rep
 
 
