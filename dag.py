@@ -604,7 +604,10 @@ def plan(cfg: Config, *, until: str | None = None, store: str | os.PathLike | No
         if lenient:
             targets = [n for n in targets if not _closure(graph, [n]) & set(cfg.deferred)]
     order = _topo(graph, _closure(graph, targets))
-    st = Store(store if store is not None else cfg.store)
+    try:
+        st = Store(store if store is not None else cfg.store)
+    except ValueError as e:            # a URL whose protocol or bucket does not answer
+        raise ConfigError(f"config error: store: {e}") from None
     if st.io.local and st.root.exists() and not st.root.is_dir():
         raise ConfigError(f"config error: store: {st.root} is a file, not a folder; give a "
                           "folder (it is made if missing)")

@@ -213,10 +213,9 @@ class Artifact:
         except (OSError, ValueError):
             return False
         data = self.dir / "data"
-        is_file = self.io.is_file
-        return (is_file(data / "zarr.json")
-                and all(is_file(data / name / "zarr.json") for name in info.get("outputs", []))
-                and all(is_file(self.dir / "files" / f) for f in info.get("files", [])))
+        return self.io.are_files([data / "zarr.json"]
+                                 + [data / name / "zarr.json" for name in info.get("outputs", [])]
+                                 + [self.dir / "files" / f for f in info.get("files", [])])
 
     def done_info(self) -> dict:
         return json.loads(self.io.read_text(self.done_path))
@@ -523,9 +522,9 @@ class Store:
 
     def __init__(self, root: str | os.PathLike):
         if is_url(root):
-            from .remote import FsspecIO
+            from .remote import open_io
 
-            self.io = FsspecIO(str(root))
+            self.io = open_io(str(root))
             self.root = self.io.root
         else:
             self.root = Path(root).resolve()

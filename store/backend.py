@@ -85,6 +85,9 @@ class LocalIO:
     def is_file(self, path: Path) -> bool:
         return path.is_file()
 
+    def are_files(self, paths) -> bool:
+        return all(p.is_file() for p in paths)
+
     def mkdir(self, path: Path) -> None:
         path.mkdir(parents=True)
 

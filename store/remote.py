@@ -59,10 +59,17 @@ class FsspecIO:
         self.options = {"use_listings_cache": False}
         try:
             self.fs, path = url_to_fs(url, **self.options)
-        except ImportError as e:
-            raise ValueError(f"store {url}: {e}") from None
+        except (ImportError, ValueError) as e:
+            raise ValueError(f"{url}: {e}") from None
         self.root = PurePosixPath(path.rstrip("/"))
         self._staged: dict[str, Path] = {}      # artifact files folder -> local folder
+        bucket = str(self.root).split("/", 1)[0]
+        try:
+            ok = self.fs.exists(bucket)
+        except OSError as e:
+            raise ValueError(f"cannot reach {url}: {e}") from None
+        if not ok:
+            raise ValueError(f"{url}: bucket {bucket!r} does not exist; create it first")
 
     def url(self, path) -> str:
         return f"{self.protocol}://{path}"
@@ -76,10 +83,33 @@ class FsspecIO:
                                                 default=str).encode())
 
     def exists(self, path) -> bool:
+        """An object (a name with a suffix: one HEAD) or a prefix with objects under it."""
+        if PurePosixPath(str(path)).suffix:
+            return self.is_file(path)
         return self.fs.exists(str(path))
 
     def is_file(self, path) -> bool:
-        return self.fs.isfile(str(path))
+        return self.are_files([path])
+
+    def are_files(self, paths) -> bool:
+        """Whether every one of `paths` is an object (HEADs sent concurrently)."""
+        import asyncio
+
+        from fsspec.asyn import sync
+
+        async def head(p):
+            bucket, key, _ = self.fs.split_path(str(p))
+            try:
+                await self.fs._call_s3("head_object", Bucket=bucket, Key=key)
+                return True
+            except FileNotFoundError:
+                return False
+
+        async def heads():
+            return await asyncio.gather(*(head(p) for p in paths))
+        if not hasattr(self.fs, "_call_s3"):
+            return all(self.fs.isfile(str(p)) for p in paths)
+        return all(sync(self.fs.loop, heads)) if paths else True
 
     def mkdir(self, path) -> None:
         """Nothing to do: object stores have no folders."""
@@ -437,3 +467,17 @@ class LeaseStoreLock:
             self._held.release()
             self._held = None
 
+
+
+_OPEN: dict[str, FsspecIO] = {}
+_OPEN_LOCK = threading.Lock()
+
+
+def open_io(url: str) -> FsspecIO:
+    """The FsspecIO of `url`, made once per process (a dask worker opens the store for every
+    chunk it runs; the bucket is checked the first time)."""
+    with _OPEN_LOCK:
+        io = _OPEN.get(url)
+        if io is None:
+            io = _OPEN[url] = FsspecIO(url)
+        return io
