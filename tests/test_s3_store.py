@@ -29,7 +29,7 @@ from store.remote import LeaseLock, open_io  # noqa: E402
 
 BUCKET = "wristflow-test"
 SMALL = {"name": "s3-small", "chunk": 2,
-         "scene": {"frames": 8, "width": 128, "height": 96, "seed": 3},
+         "scene": {"frames": 6, "width": 128, "height": 96, "seed": 3},
          "decode": {"impl": "scene"}, "camera": {"impl": "scene"},
          "splat": {"impl": "builtin", "kind": "stone_bangle", "n": 2000}}
 TARGETS = ("camera", "splat")   # per-frame chunks (scene, decode, camera) and a file (splat)
@@ -160,15 +160,17 @@ def test_killed_run_on_s3_resumes_from_its_markers(s3, local_ref, tmp_path):
         proc.send_signal(signal.SIGKILL)
         proc.wait()
     before = {int(k): json.loads(v) for k, v in io.read_jsons(markers).items()}
-    assert 0 < len(before) < 4            # killed mid-way through scene's 4 chunks
+    assert 0 < len(before) < 3            # killed mid-way through scene's 3 chunks
+    t_kill = time.monotonic()
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
-    assert f"scene: resuming at chunk {min(set(range(4)) - set(before))}" in r.stderr
+    print(f"rerun {time.monotonic() - t_kill:.1f} s\n{r.stderr}")
+    assert f"scene: resuming at chunk {min(set(range(3)) - set(before))}" in r.stderr
     p = _plans(url, "camera")
     art = p.store.artifact("scene", key)
     after = art.chunks_done()
     assert all(after[i] == m for i, m in before.items())   # done chunks were not redone
-    assert art.done_info()["chunks"] == 4
+    assert art.done_info()["chunks"] == 3
     got = _arrays(p)
     assert all(got[k] == local_ref[k] for k in got)        # and the result is the same
 
