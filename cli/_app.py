@@ -25,7 +25,8 @@ SET_OPT = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
                        help="Override a config key, e.g. --set scene.frames=16 (repeatable; "
                             "in $FLOW_SET separated by spaces).")
 STORE_OPT = click.option("--store", envvar="FLOW_STORE", type=click.Path(file_okay=False),
-                         help="Artifact store folder (default: the config's `store`, .flow).")
+                         help="Artifact store: a folder or s3://bucket/path (default: the "
+                              "config's `store`, .flow).")
 QUIET_OPT = click.option("--quiet", "-q", is_flag=True, envvar="FLOW_QUIET",
                          help="No progress bars or logs.")
 

@@ -29,6 +29,10 @@ vouch for is on disk, so an artifact that looks complete is complete. An artifac
 by renaming its folder into tmp/ first (one atomic step) and removing it there, so a delete
 that is killed midway leaves the artifact either whole or absent; one whose done.json outlived
 its arrays (a store damaged by hand, or by an older gc) reads as not done.
+
+All of this goes through the store's backend (store/backend.py): a local folder as described,
+or an fsspec URL (store/remote.py: the same layout as objects, leases for locks, server-side
+copies for links, file outputs staged locally and uploaded before done.json).
 """
 
 from __future__ import annotations

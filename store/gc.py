@@ -12,6 +12,11 @@ Safety rules (each has a test in tests/test_gc.py):
   killed gc leaves it whole or absent, never "done" without its data.
 * Links are never followed: a linked stage or artifact folder is not the store's to delete,
   and a folder that is not a store is refused.
+
+On a remote store (s3://) the locks are leases (store/remote.py) and an artifact is deleted
+done.json first, then its chunk markers, then the rest: a killed gc leaves it absent or
+partial (its chunks are redone), never done without its data. It has no `*.partial` files
+and no tmp/ (whole-clip stages stage their files locally).
 """
 
 from __future__ import annotations

@@ -161,10 +161,9 @@ def test_killed_run_on_s3_resumes_from_its_markers(s3, local_ref, tmp_path):
         proc.wait()
     before = {int(k): json.loads(v) for k, v in io.read_jsons(markers).items()}
     assert 0 < len(before) < 3            # killed mid-way through scene's 3 chunks
-    t_kill = time.monotonic()
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
-    print(f"rerun {time.monotonic() - t_kill:.1f} s\n{r.stderr}")
+    assert "waiting for scene-" in r.stderr      # the dead run's lease, until it expired
     assert f"scene: resuming at chunk {min(set(range(3)) - set(before))}" in r.stderr
     p = _plans(url, "camera")
     art = p.store.artifact("scene", key)
