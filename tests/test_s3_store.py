@@ -138,7 +138,7 @@ def test_noop_rerun_status_and_dry_run_on_s3(s3_demo, s3, tmp_path):
     assert [ln.split()[3] for ln in status.stdout.splitlines()[2:]] == ["done"] * 3
 
 
-def test_killed_run_on_s3_resumes_from_its_markers(s3, local_ref, tmp_path):
+def test_killed_run_on_s3_resumes_from_its_markers(s3, local_ref, tmp_path, capsys):
     url = f"s3://{BUCKET}/killed"
     cfg = tmp_path / "c.yaml"
     cfg.write_text(json.dumps({**SMALL, "store": url}))
@@ -159,11 +159,12 @@ def test_killed_run_on_s3_resumes_from_its_markers(s3, local_ref, tmp_path):
         proc.wait()
     before = {int(k): json.loads(v) for k, v in io.read_jsons(markers).items()}
     assert 0 < len(before) < 3            # killed mid-way through scene's 3 chunks
-    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
-    assert "waiting for scene-" in r.stderr      # the dead run's lease, until it expired
-    assert f"scene: resuming at chunk {min(set(range(3)) - set(before))}" in r.stderr
+    capsys.readouterr()
     p = _plans(url, "camera")
+    executor.run(p, workers=1)                   # the rerun, in this process
+    err = capsys.readouterr().err
+    assert "waiting for scene-" in err           # the dead run's lease, until it expired
+    assert f"scene: resuming at chunk {min(set(range(3)) - set(before))}" in err
     art = p.store.artifact("scene", key)
     after = art.chunks_done()
     assert all(after[i] == m for i, m in before.items())   # done chunks were not redone
