@@ -13,6 +13,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -60,8 +61,11 @@ def s3(tmp_path_factory):
         server.stop()
 
 
-def _plans(store: str, until: str) -> dag.Plan:
-    return dag.plan(dag.load_config(values={**SMALL, "store": store}), until=until)
+def _plans(store: str, until: str, export: Path | None = None) -> dag.Plan:
+    """The small demo's plan; export: where splat also copies its PLY (not in its key)."""
+    splat = {**SMALL["splat"], **({"export": str(export)} if export else {})}
+    return dag.plan(dag.load_config(values={**SMALL, "splat": splat, "store": store}),
+                    until=until)
 
 
 def _arrays(p: dag.Plan) -> dict:
@@ -91,22 +95,23 @@ def local_ref(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def s3_demo(s3, local_ref):
+def s3_demo(s3, local_ref, tmp_path_factory):
     """The small demo on S3, per-frame chunks on a LocalCluster of 2 worker processes that
     share no folder with this one (they open the store from its URL)."""
     distributed = pytest.importorskip("distributed")
     url = f"s3://{BUCKET}/demo"
-    runs, t0 = [], time.perf_counter()
+    export = tmp_path_factory.mktemp("export") / "bracelet.ply"
+    runs = []
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                   dashboard_address=None) as cluster:
         for until in TARGETS:
-            p = _plans(url, until)
+            p = _plans(url, until, export)
             runs.append(executor.run(p, scheduler=cluster.scheduler_address, quiet=True))
-    return url, runs, time.perf_counter() - t0
+    return url, runs, export
 
 
 def test_demo_on_s3_cluster_is_byte_identical_to_local(s3_demo, local_ref):
-    url, runs, _ = s3_demo
+    url, runs, export = s3_demo
     assert runs[0].ran == ["scene", "decode", "camera"] and runs[1].ran == ["splat"]
     got = {}
     for until in TARGETS:
@@ -116,15 +121,20 @@ def test_demo_on_s3_cluster_is_byte_identical_to_local(s3_demo, local_ref):
         assert got[k][0] == info, k               # content and file hashes in done.json
         assert got[k][1] == arrays, k             # every output's bytes
         assert got[k][2] == files, k              # the file outputs (splat's bracelet.ply)
+    splat = next(k for k in local_ref if k[0] == "splat")
+    assert export.read_bytes() == local_ref[splat][2]["bracelet.ply"]   # exported from S3
     io = open_io(url)
     assert not io.fs.find(f"{BUCKET}/demo/tmp")   # nothing staged in the bucket
 
 
-def test_noop_rerun_status_and_dry_run_on_s3(s3_demo, s3, tmp_path):
+def test_noop_rerun_status_and_dry_run_on_s3(s3_demo, s3, tmp_path, monkeypatch):
     url, _, _ = s3_demo
     for until in TARGETS:
         r = executor.run(_plans(url, until), quiet=True)
         assert r.ran == [] and set(r.cached) == set(_plans(url, until).nodes)
+    monkeypatch.chdir(tmp_path)
+    video = executor.export_stage_video(_plans(url, "camera"), "camera")   # --until camera
+    assert video is not None and video.stat().st_size > 0
     cfg = tmp_path / "c.yaml"
     cfg.write_text(json.dumps({**SMALL, "store": url}))
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
