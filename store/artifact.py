@@ -204,7 +204,7 @@ class Artifact:
 
     def is_done(self) -> bool:
         """done.json is there and so is every array and file it lists."""
-        return self.io.exists(self.done_path) and self._intact()
+        return self._intact()          # False when done.json is missing (one request less)
 
     def damaged(self) -> bool:
         """done.json is there but an array or file it lists is gone (not done, and not a
@@ -237,8 +237,10 @@ class Artifact:
         return out
 
     def plan_info(self) -> dict | None:
-        p = self.dir / "plan.json"
-        return json.loads(self.io.read_text(p)) if self.io.exists(p) else None
+        try:
+            return json.loads(self.io.read_text(self.dir / "plan.json"))
+        except FileNotFoundError:
+            return None
 
     def plan_info_safe(self) -> dict:
         """plan.json, or {} when it is missing or unreadable."""
@@ -281,7 +283,7 @@ class Artifact:
         self.store.mark()
         self.io.mkdir(self.dir)
         g = zarr.open_group(self.io.zarr_store(self.dir / "data", "w"), mode="w", zarr_format=3)
-        g.attrs.update(attrs)
+        g.update_attributes(attrs)     # one write of zarr.json (attrs.update: one per key)
         for s in specs:
             create_array(g, s)
         self.io.write_json(self.dir / "plan.json", plan)
@@ -503,7 +505,7 @@ class Artifact:
         full = dict(attrs)
         full.update({"content_hash": content, "file_hash": files, "seconds": seconds,
                      "finished": time.time()})
-        g.attrs.update(full)
+        g.update_attributes(full)
         chunk_seconds = sum(m.get("seconds", 0.0) for m in markers.values())
         reused = sum(1 for m in markers.values() if "reused_from" in m)
         info = {"stage": self.stage, "key": self.key, "content_hash": content,

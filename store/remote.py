@@ -57,6 +57,9 @@ class FsspecIO:
         self.protocol = url.split("://", 1)[0]
         # no listing cache: markers and leases are written by other processes and machines
         self.options = {"use_listings_cache": False}
+        if self.protocol in ("s3", "s3a"):
+            # max_concurrency 1: a GET is one request (more makes s3fs HEAD first for the size)
+            self.options["max_concurrency"] = 1
         try:
             self.fs, path = url_to_fs(url, **self.options)
         except (ImportError, ValueError) as e:
