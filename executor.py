@@ -423,6 +423,9 @@ class _Run:
                     traceback.print_exc()
                 raise FlowError(f"stage {node.name} ({si.impl}): {e}") from e
             seconds = time.perf_counter() - t_start
+            if lock.lost:           # a remote store's lease expired and was taken over
+                raise FlowError(f"stage {node.name}: another run took over its lock on the "
+                                "store (this one stalled past the lease); run again")
             art.finalize(attrs, seconds)
             frames = _frames_of(art)
             rate = f" ({frames / seconds:.1f} frames/s)" if frames and seconds > 0 else ""

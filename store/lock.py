@@ -58,6 +58,8 @@ class ArtifactLock:
     `timeout` seconds (None: forever), after which LockTimeout says who holds it.
     """
 
+    lost = False        # an flock is held until released (a remote lease can be lost)
+
     def __init__(self, path: Path, run_id: str, *, timeout: float | None = None, on_wait=None):
         self.path = path
         self.run_id = run_id

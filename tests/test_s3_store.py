@@ -219,6 +219,14 @@ def test_leases_exclude_time_out_and_are_taken_over_once_expired(s3):
     for lk, r in zip(takers, results):
         if r is None:
             lk.release()
+    # a holder whose lease was taken over (it stalled past its expiry) learns so at its next
+    # heartbeat, and its release leaves the new holder's lease alone
+    c = LeaseLock(io, path, "run-c", ttl=1.5).acquire()
+    io.write_json(path, {"owner": "other", "run": "other", "expires": time.time() + 60})
+    time.sleep(1.2)
+    assert c.lost
+    c.release()
+    assert json.loads(io.read_text(path))["run"] == "other"
 
 
 def test_gc_lock_on_s3_waits_for_a_registering_run(s3):
