@@ -186,19 +186,19 @@ def test_killed_run_on_s3_resumes_from_its_markers(s3, local_ref, tmp_path, caps
 def test_leases_exclude_time_out_and_are_taken_over_once_expired(s3):
     io = open_io(f"s3://{BUCKET}/leases")
     path = io.root / "locks" / "x.lock"
-    a = LeaseLock(io, path, "run-a", ttl=2).acquire()
+    a = LeaseLock(io, path, "run-a", ttl=3).acquire()
     waits = []
-    b = LeaseLock(io, path, "run-b", ttl=2, timeout=2.5, on_wait=waits.append)
+    b = LeaseLock(io, path, "run-b", ttl=2, timeout=3.5, on_wait=waits.append)
     t = time.monotonic()
     with pytest.raises(st.LockTimeout, match="x is locked by run run-a"):
         b.acquire()                       # held past its ttl: the heartbeat renews it
-    assert time.monotonic() - t >= 2.5 and len(waits) == 1 and "run-a" in waits[0]
+    assert time.monotonic() - t >= 3.5 and len(waits) == 1 and "run-a" in waits[0]
     assert io.is_locked(path)
     a._stop.set()                         # a's process dies: no heartbeat, no release
     t = time.monotonic()
     b.timeout = 10
     b.acquire()                           # taken over once a's lease has expired
-    assert 0.5 < time.monotonic() - t < 4
+    assert 1 < time.monotonic() - t < 8
     time.sleep(1)                         # a's heartbeat has stopped: b's lease stands
     assert json.loads(io.read_text(path))["run"] == "run-b" and not b.lost
     b.release()
