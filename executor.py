@@ -596,7 +596,7 @@ class _Run:
         hashes = art.done_info().get("file_hash", {})
         # an export already there is checked by its hash, memoised by path / size / mtime in
         # the store (a cached run does not read the videos again)
-        fh = FileHashCache(self.p.store.root / "filehash.json")
+        fh = FileHashCache(self.p.store.filehash_path())
         for fname, dest in exports.items():
             if not dest:
                 continue
