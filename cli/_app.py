@@ -249,10 +249,14 @@ def gc(configs, store, config, keep_runs, dry_run, yes):
     src = config or (configs[0] if configs else None)
     root = store or (dag.load_config(src).store if src else dag.GLOBAL_DEFAULTS["store"])
     keep = _config_keys(list(configs), root)
+    try:
+        where = st.Store(root)
+    except ValueError as e:         # an s3:// store whose bucket does not answer
+        raise dag.FlowError(f"gc: {e}") from None
 
     def collect(dry: bool):
         try:
-            return st.collect(st.Store(root), keep_runs=keep_runs, dry_run=dry, keep_keys=keep,
+            return st.collect(where, keep_runs=keep_runs, dry_run=dry, keep_keys=keep,
                               on_wait=lambda m: click.echo(f"gc: {m}", err=True))
         except st.GcRefused as e:
             raise dag.FlowError(str(e)) from None
