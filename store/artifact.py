@@ -40,6 +40,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -185,6 +186,40 @@ class _ReadGroup:
 
     def __getattr__(self, name):
         return getattr(self._g, name)
+
+
+class _Writing:
+    """What chunk writes of one artifact share in a process (Artifact._writing)."""
+
+    def __init__(self, art: "Artifact", stamp):
+        self.art, self.stamp = art, stamp
+        self.plan = art.plan_info() or {}
+        self._lock = threading.Lock()
+        self._group, self._arrays, self._layouts = None, {}, {}
+
+    def array(self, name: str):
+        with self._lock:
+            if name not in self._arrays:
+                if self._group is None:
+                    self._group = self.art.group("r+")
+                self._arrays[name] = self._group[name]
+            return self._arrays[name]
+
+    def layout(self, name: str) -> str | None:
+        """The array's zarr.json without its attributes (what content addressing keys on)."""
+        with self._lock:
+            if name not in self._layouts:
+                try:
+                    meta = json.loads((self.art.dir / "data" / name / "zarr.json").read_text())
+                    meta.pop("attributes", None)
+                    self._layouts[name] = json.dumps(meta, sort_keys=True)
+                except (OSError, ValueError):
+                    self._layouts[name] = None
+            return self._layouts[name]
+
+
+_WRITING: dict[str, _Writing] = {}
+_WRITING_LOCK = threading.Lock()
 
 
 class Artifact:
@@ -378,12 +413,13 @@ class Artifact:
         """
         import numpy as np
 
-        g = group if group is not None else self.group("r+")
+        w = self._writing()
+        g = group if group is not None or w is not None else self.group("r+")
         pending, parts = {}, {}
-        bases = (self.plan_info() or {}).get("bases", {})
+        bases = (w.plan if w is not None else self.plan_info() or {}).get("bases", {})
         arrs = {}
         for name, data in arrays.items():
-            arr = arrs[name] = g[name]
+            arr = arrs[name] = w.array(name) if w is not None else g[name]
             data = np.asarray(data)
             if not np.can_cast(data.dtype, arr.dtype, "same_kind"):
                 raise TypeError(f"{self.stage}.{name}: stage returned {data.dtype}, the output "
@@ -429,14 +465,12 @@ class Artifact:
         are not shared (their stored bytes depend on their base). Files under 4 KiB, and
         chunks zarr did not write (all fill value), are left alone. A remote store has no
         links: each artifact keeps its own objects."""
-        if not self.io.local:
+        w = self._writing()
+        if w is None:
             return
-        try:
-            meta = json.loads((self.dir / "data" / name / "zarr.json").read_text())
-        except (OSError, ValueError):
+        layout = w.layout(name)
+        if layout is None:
             return
-        meta.pop("attributes", None)
-        layout = json.dumps(meta, sort_keys=True)
         root = self.store.root
         for j, value_hash in chunks:
             d = self.dir / "data" / name / "c" / str(j)
@@ -465,9 +499,32 @@ class Artifact:
                     except OSError:          # another file system: keep the copy
                         tmp.unlink(missing_ok=True)
                 continue
-            self.io.write_json(entry, {"path": str(f.relative_to(root)),
-                                       "stat": [st.st_ino, st.st_size, st.st_mtime_ns]},
-                               sync=False)
+            try:                        # not atomic: a torn entry reads as none, is redone
+                entry.parent.mkdir(parents=True, exist_ok=True)
+                entry.write_text(json.dumps({"path": str(f.relative_to(root)),
+                                             "stat": [st.st_ino, st.st_size, st.st_mtime_ns]}))
+            except OSError:
+                pass
+
+    def _writing(self) -> "_Writing | None":
+        """This artifact's plan, open output arrays and layouts, kept in this process for as
+        long as its plan.json is the same file (a reset and a new prepare make a new one):
+        a chunk write does not open the group and its arrays again. None on a remote store."""
+        if not self.io.local:
+            return None
+        try:
+            st = os.stat(self.dir / "plan.json")
+        except OSError:
+            return None
+        stamp = (st.st_ino, st.st_mtime_ns, st.st_size)
+        key = str(self.dir)
+        with _WRITING_LOCK:
+            w = _WRITING.get(key)
+            if w is None or w.stamp != stamp:
+                if len(_WRITING) >= 64:
+                    _WRITING.clear()
+                w = _WRITING[key] = _Writing(self, stamp)
+        return w
 
     def adopt_chunk(self, donor: "Artifact", index: int, marker: dict, extra: dict) -> None:
         """Take chunk `index` of `donor` (same plan: same arrays, shapes, chunking) as this
