@@ -162,7 +162,25 @@ class DeltaArray:
         return self.shape[0]
 
     def __getitem__(self, sel):
-        return _xor(self.stored[sel], self.base[sel])
+        """The values at `sel`: the chain of stored XORs folded into the root base's values
+        in place (one array of the selection's size in memory beside the one being read,
+        however long the chain: blend -> smooth-shadow -> srgb -> preview -> camera)."""
+        import numpy as np
+
+        chain, a = [], self
+        while isinstance(a, DeltaArray):
+            chain.append(a.stored)
+            a = a.base
+        out = np.array(a[sel])                   # the root's values, a writable copy
+        u = np.dtype(f"u{out.dtype.itemsize}")
+        acc = out.view(u)
+        for stored in chain:
+            part = np.asarray(stored[sel])
+            if part.dtype != out.dtype or part.shape != out.shape:
+                raise ValueError(f"delta: {part.dtype}{list(part.shape)} against a base of "
+                                 f"{out.dtype}{list(out.shape)}")
+            np.bitwise_xor(acc, part.view(u), out=acc)
+        return out
 
     def __array__(self, dtype=None, copy=None):
         import numpy as np
