@@ -131,19 +131,6 @@ def create_array(g, s: ArraySpec):
     return a
 
 
-def _xor(a, b):
-    """a XOR b bit for bit (same dtype and shape): how a delta output is stored and read
-    back (x ^ base ^ base == x exactly, for floats too, NaN payloads and -0.0 included)."""
-    import numpy as np
-
-    a, b = np.asarray(a), np.asarray(b)
-    if a.dtype != b.dtype or a.shape != b.shape:
-        raise ValueError(f"delta: {a.dtype}{list(a.shape)} against a base of "
-                         f"{b.dtype}{list(b.shape)}")
-    u = np.dtype(f"u{a.dtype.itemsize}")
-    return np.bitwise_xor(a.view(u), b.view(u)).view(a.dtype)
-
-
 class DeltaArray:
     """Read view of an output stored as its XOR with a base array (another artifact's
     output, itself maybe one): indexing gives the values. Has what stages use of a zarr array
@@ -452,7 +439,14 @@ class Artifact:
             if name in bases:
                 b_stage, b_key, b_name = bases[name]
                 base = self.store.artifact(b_stage, b_key).array(b_name)
-                stored = _xor(data, base[t0:t1] if is_t else base[...])
+                stored = np.asarray(base[t0:t1] if is_t else base[...])   # a fresh array:
+                if stored.shape != data.shape or stored.dtype != data.dtype:  # XORed in place
+                    raise ValueError(f"{self.stage}.{name}: delta against a base of "
+                                     f"{stored.dtype}{list(stored.shape)}")
+                if not stored.flags.writeable:
+                    stored = stored.copy()
+                u = np.dtype(f"u{data.dtype.itemsize}")
+                np.bitwise_xor(stored.view(u), data.view(u), out=stored.view(u))
             if is_t:
                 c = int(arr.chunks[0])
                 parts[name] = [_HASHER.submit(array_digest, data[j:j + c])
