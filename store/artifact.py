@@ -131,6 +131,20 @@ def create_array(g, s: ArraySpec):
     return a
 
 
+def _xor_into(out, other) -> None:
+    """out ^= other bit for bit (same dtype and shape), in place: how a delta output is
+    stored and read back (x ^ base ^ base == x exactly, for floats too, -0.0 and NaN
+    payloads included)."""
+    import numpy as np
+
+    other = np.asarray(other)
+    if other.dtype != out.dtype or other.shape != out.shape:
+        raise ValueError(f"delta: {other.dtype}{list(other.shape)} against a base of "
+                         f"{out.dtype}{list(out.shape)}")
+    u = np.dtype(f"u{out.dtype.itemsize}")
+    np.bitwise_xor(out.view(u), other.view(u), out=out.view(u))
+
+
 class DeltaArray:
     """Read view of an output stored as its XOR with a base array (another artifact's
     output, itself maybe one): indexing gives the values. Has what stages use of a zarr array
@@ -159,14 +173,8 @@ class DeltaArray:
             chain.append(a.stored)
             a = a.base
         out = np.array(a[sel])                   # the root's values, a writable copy
-        u = np.dtype(f"u{out.dtype.itemsize}")
-        acc = out.view(u)
         for stored in chain:
-            part = np.asarray(stored[sel])
-            if part.dtype != out.dtype or part.shape != out.shape:
-                raise ValueError(f"delta: {part.dtype}{list(part.shape)} against a base of "
-                                 f"{out.dtype}{list(out.shape)}")
-            np.bitwise_xor(acc, part.view(u), out=acc)
+            _xor_into(out, stored[sel])
         return out
 
     def __array__(self, dtype=None, copy=None):
@@ -436,17 +444,16 @@ class Artifact:
                 raise ValueError(f"{self.stage}.{name}: chunk {index} has shape {data.shape}, "
                                  f"expected {want}")
             stored = data
-            if name in bases:
+            if name in bases:                     # stored XOR the base's frames
                 b_stage, b_key, b_name = bases[name]
                 base = self.store.artifact(b_stage, b_key).array(b_name)
-                stored = np.asarray(base[t0:t1] if is_t else base[...])   # a fresh array:
-                if stored.shape != data.shape or stored.dtype != data.dtype:  # XORed in place
-                    raise ValueError(f"{self.stage}.{name}: delta against a base of "
-                                     f"{stored.dtype}{list(stored.shape)}")
-                if not stored.flags.writeable:
+                stored = np.asarray(base[t0:t1] if is_t else base[...])   # read fresh:
+                if not stored.flags.writeable:                               # XORed in place
                     stored = stored.copy()
-                u = np.dtype(f"u{data.dtype.itemsize}")
-                np.bitwise_xor(stored.view(u), data.view(u), out=stored.view(u))
+                try:
+                    _xor_into(stored, data)
+                except ValueError as e:
+                    raise ValueError(f"{self.stage}.{name}: {e}") from None
             if is_t:
                 c = int(arr.chunks[0])
                 parts[name] = [_HASHER.submit(array_digest, data[j:j + c])
