@@ -105,6 +105,7 @@ class StageImpl:
     module: str = ""
     window: int | None = None  # per-frame: frames either side of a chunk its output reads
     delta: dict[str, tuple[str, str]] = field(default_factory=dict)  # output -> (role, output)
+    settle: dict[str, float] = field(default_factory=dict)  # output (or "attrs") -> tolerance
 
     @property
     def per_frame(self) -> bool:
@@ -166,7 +167,8 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
           files: tuple[str, ...] = (), exports: Callable | None = None,
           nokey: tuple[str, ...] = (), version: int = 1, default: bool = False,
           auto: bool = True, available: Callable | None = None, aliases: tuple[str, ...] = (),
-          window: int | None = None, delta: dict[str, str] | None = None):
+          window: int | None = None, delta: dict[str, str] | None = None,
+          settle: dict[str, float] | None = None):
     """Register `fn` as implementation `impl` of stage `name`.
 
     kind: "per_frame" (mapped over frame chunks, resumable chunk by chunk: the function gets
@@ -191,6 +193,15 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
     a region (the composites, relit shading): unchanged values are stored as zeros, which
     compress to almost nothing. Readers get the values (`Artifact.array`); nothing else
     changes for the stage.
+    settle: for a whole-clip stage, {output: absolute tolerance, "attrs": relative tolerance}:
+    the precision of its results. When the stage runs again under a new key (its inputs
+    changed somewhere) and a frame chunk of a T output (or a whole non-T output, or its
+    numeric attrs) is within that tolerance of the previous artifact of the same identity,
+    the previous values are kept there, so that a change below the stage's own precision (a
+    whole-clip solver's last digits moving everywhere after an edit of one frame) does not
+    invalidate every chunk downstream. Values stay within the tolerance of the fresh result:
+    they are always compared with it. Outputs not named are stored as computed.
+    The global key `settle: false` turns it off (the artifact is then the fresh result).
     """
     if kind not in KINDS:
         raise StageError(f"stage {name}/{impl}: kind must be one of {', '.join(KINDS)}, got {kind!r}")
@@ -207,6 +218,14 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
             raise StageError(f"stage {name}/{impl}: delta {out_name!r}: {src!r} must be "
                              "'role.output' for one of the stage's outputs")
         deltas[out_name] = (d_role, d_name)
+    for out_name, tol in (settle or {}).items():
+        if out_name != "attrs" and out_name not in (outputs or {}):
+            raise StageError(f"stage {name}/{impl}: settle {out_name!r} is not an output")
+        if not isinstance(tol, (int, float)) or tol < 0:
+            raise StageError(f"stage {name}/{impl}: settle {out_name!r}: tolerance must be a "
+                             f"number >= 0, got {tol!r}")
+    if settle and kind != "whole":
+        raise StageError(f"stage {name}/{impl}: settle is for whole-clip stages (kind whole)")
 
     def deco(fn):
         inp = inputs if callable(inputs) else _const(dict(inputs or {}))
@@ -216,7 +235,8 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
                        external=external or _const({}), files=tuple(files),
                        exports=exports or _const({}), nokey=tuple(nokey), version=version,
                        available=available or _const(None), aliases=tuple(aliases),
-                       module=fn.__module__, window=window, delta=deltas)
+                       module=fn.__module__, window=window, delta=deltas,
+                       settle={k: float(v) for k, v in (settle or {}).items()})
         with _REG_LOCK:
             sd = REGISTRY.get(name)
             if sd is None:
@@ -294,6 +314,9 @@ class GlobalConfig(BaseModel):
     chunk: int = Field(8, ge=1, description="frames per chunk of per-frame artifacts")
     modules: list[str] = Field(default_factory=list,
                                description="extra Python modules that register stages")
+    settle: bool = Field(True, description="a rerun of a whole-clip stage that declares its "
+                         "precision keeps the previous values where the new ones are within it "
+                         "(false: every artifact is its inputs' fresh result, bit for bit)")
 
 
 GLOBAL_KEYS = tuple(GlobalConfig.model_fields)
@@ -363,6 +386,10 @@ class Config:
     @property
     def chunk(self) -> int:
         return self.values.get("chunk", GLOBAL_DEFAULTS["chunk"])
+
+    @property
+    def settle(self) -> bool:
+        return bool(self.values.get("settle", GLOBAL_DEFAULTS["settle"]))
 
     def resolved(self) -> dict:
         out = {k: self.values.get(k, GLOBAL_DEFAULTS[k]) for k in GLOBAL_KEYS}
@@ -649,6 +676,8 @@ def _node_key(node: Node, done: dict[str, Node], cfg: Config, fh: FileHashCache,
                 "code": fingerprint(si.module, si.fn.__name__), "version": si.version,
                 "params": params, "chunk": cfg.chunk if (si.per_frame or si.streaming) else None,
                 "window": si.window, "delta": {k: list(v) for k, v in si.delta.items()}}
+        if si.settle:     # settled values differ from fresh ones (within the tolerances)
+            what["settle"] = sorted(si.settle.items()) if cfg.settle else None
         node.identity = tokenize(what)[:32]
         return tokenize({**what, "inputs": {role: done[up].key
                                             for role, up in node.inputs.items()}})[:32]

@@ -233,7 +233,46 @@ def chunk_signatures(p: Plan, node: Node, bounds) -> dict[int, str] | None:
 # what the engine writes into an artifact's attrs; the rest came from the stage (e.g. place's
 # proxy) and is read by stages downstream, so it enters chunk signatures
 _ENGINE_ATTRS = {"stage", "impl", "key", "identity", "params", "inputs", "external",
-                 "content_hash", "file_hash", "seconds", "finished", "log"}
+                 "content_hash", "file_hash", "seconds", "finished", "log", "settled"}
+
+
+def _within(a, b, tol: float) -> bool:
+    """a and b (same shape and dtype) agree within tol: the same NaNs, |a - b| <= tol
+    elsewhere (integers and booleans: equal, or within tol)."""
+    import numpy as np
+
+    if a.dtype.kind in "fc":
+        nan = np.isnan(a)
+        if not np.array_equal(nan, np.isnan(b)):
+            return False
+        a, b = a[~nan], b[~nan]
+        inf = ~np.isfinite(a) | ~np.isfinite(b)
+        if inf.any() and not np.array_equal(a[inf], b[inf]):
+            return False
+        a, b = a[~inf], b[~inf]
+        return bool(np.all(np.abs(a.astype(np.float64) - b.astype(np.float64)) <= tol))
+    if a.dtype.kind in "iub":
+        return bool(np.all(np.abs(a.astype(np.int64) - b.astype(np.int64)) <= tol))
+    return bool(np.array_equal(a, b))
+
+
+def _attrs_within(a, b, rtol: float) -> bool:
+    """Two attrs trees agree: same structure and values, numbers within rtol of each other."""
+    import math
+    import numbers
+
+    if isinstance(a, bool) or isinstance(b, bool) or a is None or b is None:
+        return a == b
+    if isinstance(a, numbers.Real) and isinstance(b, numbers.Real):
+        a, b = float(a), float(b)
+        if math.isnan(a) or math.isnan(b):
+            return math.isnan(a) and math.isnan(b)
+        return a == b or abs(a - b) <= rtol * max(abs(a), abs(b))
+    if isinstance(a, dict) and isinstance(b, dict):
+        return set(a) == set(b) and all(_attrs_within(a[k], b[k], rtol) for k in a)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_attrs_within(x, y, rtol) for x, y in zip(a, b))
+    return a == b
 
 
 def _stage_attrs(art) -> str:
@@ -563,7 +602,7 @@ class _Run:
             finally:
                 if "progress" in helpers:
                     helpers["progress"].close()
-            attrs.update(out.pop("attrs", {}))
+            own = out.pop("attrs", {}) or {}
             missing = set(si.outputs) - set(out)
             if missing:
                 raise FlowError(f"stage {node.name}: did not return outputs {sorted(missing)}")
@@ -575,6 +614,9 @@ class _Run:
                                     f"declared {len(o.dims)} ({' '.join(o.dims)})")
                 for d, n in zip(o.dims, arrays[k].shape):
                     dims.setdefault(d, n)
+            if si.settle and self.p.config.settle:
+                own = self._settle(node, arrays, own, attrs)
+            attrs.update(own)
             art.prepare(_specs(si, dims, chunk, views), attrs, 1)
             if tmp_files is not None:
                 art.take_files(tmp_files)
@@ -586,6 +628,48 @@ class _Run:
             if tmp_files is not None:
                 shutil.rmtree(tmp_files, ignore_errors=True)
         return "ran", 1
+
+    def _settle(self, node: Node, arrays: dict, own: dict, attrs: dict) -> dict:
+        """Where the new outputs of a whole-clip stage declaring `settle` are within its
+        tolerances of the previous artifact of the same identity (per frame chunk of a T
+        output, whole for the others, numeric attrs relatively), keep the previous values
+        (arrays is changed in place); the stage's attrs, settled or not, are returned. The
+        counts go into attrs["settled"] and one line."""
+        import numpy as np
+
+        donor = find_donor(self.p, node)
+        if donor is None:
+            return own
+        d, chunk = donor[0], self.p.config.chunk
+        kept, of = {}, {}
+        for name, tol in node.impl.settle.items():
+            if name == "attrs":
+                continue
+            a = arrays[name]
+            try:
+                old = np.asarray(d.array(name)[...])
+            except (KeyError, OSError, ValueError):
+                continue
+            if old.shape != a.shape or old.dtype != a.dtype:
+                continue
+            per_t = node.impl.outputs[name].per_t
+            blocks = ([slice(t0, t0 + chunk) for t0 in range(0, len(a), chunk)] if per_t
+                      else [slice(None)])
+            n = 0
+            for sl in blocks:
+                if _within(a[sl], old[sl], tol):
+                    a[sl] = old[sl]
+                    n += 1
+            kept[name], of[name] = n, len(blocks)
+        if "attrs" in node.impl.settle:
+            prev = {k: v for k, v in d.attrs().items() if k in own}
+            if set(prev) == set(own) and _attrs_within(own, prev, node.impl.settle["attrs"]):
+                own = prev
+                kept["attrs"], of["attrs"] = 1, 1
+        attrs["settled"] = {"from": d.key, "kept": kept, "of": of}
+        self.line(node.name, "kept the previous values within its precision: " + ", ".join(
+            f"{k} {kept[k]}/{of[k]}" for k in kept))
+        return own
 
     def export(self, node: Node) -> None:
         """Copy a stage's file outputs to the destinations its config names (outside the store)."""

@@ -135,8 +135,16 @@ def _outputs(p: dict, poses, confidence, shown, attrs: dict) -> dict:
                       "median_inliers": float(np.median(res["inliers"])), **attrs}}
 
 
+# The precision of the poses (see dag.stage's settle): below it a rerun keeps the previous
+# values, so that an edit of one frame does not move every frame's pose in its last digits
+# (the solvers stop at steps under 1e-7 rad / m, the LK refinement at 0.005 px).
+SETTLE = {"poses": 1e-6, "raw_poses": 1e-6, "anchors_obj": 1e-6, "tracks": 5e-3,
+          "reproj_px": 5e-3, "confidence": 1e-4, "shown": 1e-4, "attrs": 1e-4}
+
+
 @stage("pose", impl="pnp", config=PnpCfg, outputs=POSES,
-       inputs={"track": "track", "place": "place", "camera": "camera"}, version=2)
+       inputs={"track": "track", "place": "place", "camera": "camera"}, settle=SETTLE,
+       version=2)
 def pose_pnp(track, place, camera, *, cfg: PnpCfg, log, progress) -> dict:
     """PnP + RANSAC per frame, interpolation of failed frames, bilateral smoothing."""
     import numpy as np
@@ -195,7 +203,7 @@ def _inputs_joint(c) -> dict:
 
 
 @stage("pose", impl="joint", config=JointCfg, outputs=POSES, inputs=_inputs_joint,
-       default=True, version=1)
+       settle=SETTLE, default=True, version=1)
 def pose_joint(track, place, camera, landmarks=None, *, cfg: JointCfg, log, progress) -> dict:
     """Whole-clip robust least squares on SE(3): anchors, landmarks, constant velocity."""
     from stages.geometry._safe import joint_pose
