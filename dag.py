@@ -106,6 +106,8 @@ class StageImpl:
     window: int | None = None  # per-frame: frames either side of a chunk its output reads
     delta: dict[str, tuple[str, str]] = field(default_factory=dict)  # output -> (role, output)
     settle: dict[str, float] = field(default_factory=dict)  # output (or "attrs") -> tolerance
+    spread: Callable[[Any], tuple[str, int]] = lambda _c: ("all", 0)  # whole-clip: dry runs
+    predict: Callable | None = None  # (cfg, previous artifact) -> changed frames | None
 
     @property
     def per_frame(self) -> bool:
@@ -168,7 +170,7 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
           nokey: tuple[str, ...] = (), version: int = 1, default: bool = False,
           auto: bool = True, available: Callable | None = None, aliases: tuple[str, ...] = (),
           window: int | None = None, delta: dict[str, str] | None = None,
-          settle: dict[str, float] | None = None):
+          settle: dict[str, float] | None = None, spread=None, predict: Callable | None = None):
     """Register `fn` as implementation `impl` of stage `name`.
 
     kind: "per_frame" (mapped over frame chunks, resumable chunk by chunk: the function gets
@@ -181,7 +183,9 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
     **inputs) -> {"dims": ..., "attrs": ...} for anything else. Stages with files get `out_dir`
     (a Path) to write them in. A stage function that takes `log` or `progress` keyword
     arguments gets the engine's: `log(msg)` (one line, kept in the artifact) and
-    `progress(total, what) -> update(n=1)`; stages never print or draw bars themselves.
+    `progress(total, what) -> update(n=1)`; stages never print or draw bars themselves. A
+    per-frame stage function that takes `attrs` gets its artifact's attrs (what its prepare()
+    found about the whole clip; they enter every chunk's signature).
     aliases: other names for `--until`.
     window: for a per-frame stage, how many frames either side of a chunk the chunk's outputs
     depend on (0: only its own frames). With it, a run whose key changed only because inputs
@@ -202,6 +206,12 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
     invalidate every chunk downstream. Values stay within the tolerance of the fresh result:
     they are always compared with it. Outputs not named are stored as computed.
     The global key `settle: false` turns it off (the artifact is then the fresh result).
+    spread: for a whole-clip or streaming stage, how far a change of input frames spreads in
+    its outputs, for `flow run -n`'s predictions: "all" (the default: a solve over the clip),
+    "causal" (the changed frames and every later one), ("causal", W) (from W frames before),
+    an int W (W frames either side), or a function of the config giving one of these.
+    predict: for a stage without inputs, (cfg, previous artifact) -> the set of frames whose
+    source changed since it (None: unknown, all), e.g. the edited images of a frames folder.
     """
     if kind not in KINDS:
         raise StageError(f"stage {name}/{impl}: kind must be one of {', '.join(KINDS)}, got {kind!r}")
@@ -224,6 +234,10 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
         if not isinstance(tol, (int, float)) or tol < 0:
             raise StageError(f"stage {name}/{impl}: settle {out_name!r}: tolerance must be a "
                              f"number >= 0, got {tol!r}")
+    spread_fn = spread if callable(spread) else _const(spread)
+    if not callable(spread):
+        _spread_of(name, impl, spread)            # refused here, not at the first dry run
+
     if settle and kind != "whole":
         raise StageError(f"stage {name}/{impl}: settle is for whole-clip stages (kind whole)")
 
@@ -236,7 +250,8 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
                        exports=exports or _const({}), nokey=tuple(nokey), version=version,
                        available=available or _const(None), aliases=tuple(aliases),
                        module=fn.__module__, window=window, delta=deltas,
-                       settle={k: float(v) for k, v in (settle or {}).items()})
+                       settle={k: float(v) for k, v in (settle or {}).items()},
+                       spread=lambda c: _spread_of(name, impl, spread_fn(c)), predict=predict)
         with _REG_LOCK:
             sd = REGISTRY.get(name)
             if sd is None:
@@ -261,6 +276,21 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
                 ALIASES[a] = name
         return fn
     return deco
+
+
+def _spread_of(name: str, impl: str, v) -> tuple[str, int]:
+    """A declared spread as (kind, reach): ("all", 0), ("causal", W) or ("window", W)."""
+    if v is None or v == "all":
+        return ("all", 0)
+    if v == "causal":
+        return ("causal", 0)
+    if isinstance(v, int) and not isinstance(v, bool) and v >= 0:
+        return ("window", v)
+    if (isinstance(v, (tuple, list)) and len(v) == 2 and v[0] == "causal"
+            and isinstance(v[1], int) and v[1] >= 0):
+        return ("causal", int(v[1]))
+    raise StageError(f"stage {name}/{impl}: spread must be 'all', 'causal', ('causal', W) or "
+                     f"a window W >= 0, got {v!r}")
 
 
 def load_modules(extra: tuple[str, ...] | list[str] = ()) -> None:
@@ -663,6 +693,7 @@ def _node_key(node: Node, done: dict[str, Node], cfg: Config, fh: FileHashCache,
     params = c.model_dump(mode="python")
     for k in si.nokey:
         params.pop(k, None)
+    plain = dict(params)     # the identity names external files, the key their contents
     for pname, path in si.external(c).items():
         if path is None:
             continue
@@ -678,7 +709,9 @@ def _node_key(node: Node, done: dict[str, Node], cfg: Config, fh: FileHashCache,
                 "window": si.window, "delta": {k: list(v) for k, v in si.delta.items()}}
         if si.settle:     # settled values differ from fresh ones (within the tolerances)
             what["settle"] = sorted(si.settle.items()) if cfg.settle else None
-        node.identity = tokenize(what)[:32]
+        # identity: the same computation on other data (other inputs, other contents of
+        # its external files): what chunk reuse and settle take a previous artifact from
+        node.identity = tokenize({**what, "params": plain})[:32]
         return tokenize({**what, "inputs": {role: done[up].key
                                             for role, up in node.inputs.items()}})[:32]
     except UnhashableError as e:

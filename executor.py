@@ -110,7 +110,7 @@ def _wants(fn) -> set[str]:
         params = inspect.signature(fn).parameters
     except (TypeError, ValueError):
         return set()
-    return {n for n in ("log", "progress") if n in params}
+    return {n for n in ("log", "progress", "attrs") if n in params}
 
 
 class StageLog:
@@ -168,6 +168,8 @@ def _run_chunk(payload: dict) -> int:
                                 None if quiet else (lambda line: print(line, file=sys.stderr)))
     if "progress" in wants:  # per-frame progress is the engine's bar of chunks
         extra["progress"] = lambda total, what="": (lambda n=1: None)
+    if "attrs" in wants:     # what the stage's prepare() found about the whole clip
+        extra["attrs"] = art.attrs()
     out = si.fn(cfg=cfg, t=slice(t0, t1), **views, **extra)
     wanted = [k for k, o in si.outputs.items() if o.per_t or idx == 0]
     missing = [k for k in wanted if k not in out]
@@ -193,12 +195,14 @@ def _run_chunk(payload: dict) -> int:
 # chunk reuse: a per-frame stage with a declared window whose key changed only because its
 # inputs changed in some frames recomputes only the chunks whose inputs changed
 # ---------------------------------------------------------------------------------------------
-def chunk_signatures(p: Plan, node: Node, bounds) -> dict[int, str] | None:
+def chunk_signatures(p: Plan, node: Node, bounds, prepared: dict | None = None
+                     ) -> dict[int, str] | None:
     """Per chunk i of `bounds` [(i, t0, t1)], a digest of everything the chunk's outputs may
     depend on: for each input, the content hashes of its T outputs' zarr chunks that overlap
-    [t0 - window, t1 + window), of its other outputs, and of the attrs its stage wrote. None
-    when the stage declares no window or an input lacks per-chunk hashes (not done, or from
-    before they were kept)."""
+    [t0 - window, t1 + window), of its other outputs, and of the attrs its stage wrote; and
+    the attrs the stage's own prepare() gave (clip-level facts its chunks read). None when
+    the stage declares no window or an input lacks per-chunk hashes (not done, or from before
+    they were kept)."""
     from store import tokenize
 
     w = node.impl.window
@@ -222,6 +226,10 @@ def chunk_signatures(p: Plan, node: Node, bounds) -> dict[int, str] | None:
                 whole[name] = next((m["hashes"][name] for m in markers
                                     if name in m.get("hashes", {})), None)
         ins.append((role, tables, sorted(whole.items()), _stage_attrs(art)))
+    if prepared:
+        ins.append(("(prepared)", {}, [], tokenize(prepared)))
+    if node.external_hashes:            # the contents of the files the stage reads itself
+        ins.append(("(external)", {}, sorted(node.external_hashes.items()), ""))
     out = {}
     for i, t0, t1 in bounds:
         lo, hi = max(0, t0 - w), t1 + w
@@ -276,9 +284,21 @@ def _attrs_within(a, b, rtol: float) -> bool:
 
 
 def _stage_attrs(art) -> str:
+    """The attrs a stage wrote that stages downstream may read (not the engine's, not those
+    whose names start with "_": a stage's own bookkeeping, such as decode's source digests)."""
     from store import tokenize
 
-    return tokenize({k: v for k, v in sorted(art.attrs().items()) if k not in _ENGINE_ATTRS})
+    return tokenize({k: v for k, v in sorted(art.attrs().items())
+                     if k not in _ENGINE_ATTRS and not k.startswith("_")})
+
+
+def _layout(plan: dict | None) -> dict | None:
+    """An artifact's plan without the keys of the artifacts its delta outputs are stored
+    against: a delta's stored chunk may be taken by an artifact whose base is another key of
+    the same stage, where the chunk signature vouches that the base's frames are the same."""
+    if not plan or "bases" not in plan:
+        return plan
+    return {**plan, "bases": {n: [b[0], b[2]] for n, b in plan["bases"].items()}}
 
 
 def find_donor(p: Plan, node: Node, plan_info: dict | None = None):
@@ -295,7 +315,7 @@ def find_donor(p: Plan, node: Node, plan_info: dict | None = None):
         except (OSError, ValueError):
             info = None
         if not info or info.get("identity") != node.identity or (
-                plan_info is not None and d.plan_info() != plan_info):
+                plan_info is not None and _layout(d.plan_info()) != _layout(plan_info)):
             continue
         if best is None or info.get("finished", 0) > best[1]:
             best = (d, info.get("finished", 0))
@@ -303,39 +323,113 @@ def find_donor(p: Plan, node: Node, plan_info: dict | None = None):
 
 
 def dry_run(p: Plan, force: str | None = None) -> list[list[str]]:
-    """What `flow run -n` prints: per stage, whether it is cached or would run, and for a
-    per-frame stage with a window whose inputs are computed, how many chunks would run."""
+    """What `flow run -n` prints: per stage, whether it is cached or would run, why, and how
+    much of it: for a per-frame stage whose inputs are computed, how many chunks would run
+    (their signatures against the previous artifact's); past stages that have not run yet, a
+    prediction from how far a change spreads through each (a per-frame stage's window, a
+    whole-clip stage's declared spread, which frames of a frames folder changed). "at most":
+    a stage upstream keeps values within its precision (settle), so fewer may run."""
     forced = p.downstream(force) if force else set()
     chunk = p.config.chunk
     rows = []
     pending: set[str] = set()
+    # per stage: (frames whose values may change, or None for all; exact) for those that run
+    change: dict[str, tuple[set[int] | None, bool]] = {}
     for name, node in p.nodes.items():
         art = p.store.artifact(name, node.key)
         if art.is_done() and name not in forced:
             rows.append([name, "cached", ""])
+            change[name] = (set(), True)
             continue
         pending.add(name)
         si = node.impl
         why = ("forced" if name in forced else "damaged" if art.damaged() else
                "inputs change first" if set(node.inputs.values()) & pending else
                "new key" if p.store.stage_keys(name) else "never computed")
-        detail = "whole clip" if not si.per_frame else "every chunk"
+        donor = None if name in forced else find_donor(p, node)
+        T = _frames_of(donor[0]) if donor else None
+        frames, exact, detail = None, True, None
         if si.per_frame and not set(node.inputs.values()) & pending:
             T = next((n for up in node.inputs.values()
-                      if (n := _frames_of(p.store.artifact(up, p.nodes[up].key)))), None)
+                      if (n := _frames_of(p.store.artifact(up, p.nodes[up].key)))), T)
             if T:
                 bounds = [(i, t0, min(T, t0 + chunk)) for i, t0 in enumerate(range(0, T, chunk))]
-                sigs = chunk_signatures(p, node, bounds)
-                donor = find_donor(p, node) if sigs else None
+                prepared = None
+                if si.prepare is not None and si.window is not None:
+                    views = _open_inputs(p.store, {r: (up, p.nodes[up].key)
+                                                   for r, up in node.inputs.items()})
+                    prepared = _prepare(si, node.cfg, views).get("attrs")
+                sigs = chunk_signatures(p, node, bounds, prepared)
                 if sigs and donor is not None:
-                    same = sum(1 for i, t0, t1 in bounds
-                               if (m := donor[1].get(i)) and m.get("sig") == sigs[i])
-                    detail = (f"{len(bounds) - same} of {len(bounds)} chunks "
-                              f"({same} reused from {donor[0].key[:12]})")
-                elif si.window is None:
-                    detail = "every chunk (no declared window: no chunk reuse)"
+                    run = [(t0, t1) for i, t0, t1 in bounds
+                           if not ((m := donor[1].get(i)) and m.get("sig") == sigs[i])]
+                    frames = {t for t0, t1 in run for t in range(t0, t1)}
+                    detail = (f"{len(run)} of {len(bounds)} chunks "
+                              f"({len(bounds) - len(run)} reused from {donor[0].key[:12]})")
+        if detail is None:
+            frames, exact, how, run = _predict(p, node, donor, change, T)
+            detail = _described(si, frames, exact, how, T, chunk, donor, run)
+        # a stage that settles may change fewer frames than predicted: downstream, at most
+        change[name] = (frames, exact and not si.settle)
         rows.append([name, "would run", f"{why}; {detail}"])
     return rows
+
+
+def _predict(p: Plan, node: Node, donor, change: dict, T: int | None):
+    """(frames of `node` that may change, exact, how) before its inputs are computed: from
+    its inputs' predicted changes spread by its window or declared spread; all frames when it
+    has no previous artifact of its identity to reuse or compare."""
+    si = node.impl
+    if donor is None or not T:
+        return None, True, "no previous artifact with these parameters", None
+    if si.predict is not None and not node.inputs:
+        try:
+            got = si.predict(node.cfg, donor[0])
+        except (OSError, ValueError):
+            got = None
+        return (got, True, "changed source frames" if got is not None else "its source changed",
+                None)
+    ups = [change.get(up, (None, True)) for up in node.inputs.values()]
+    exact = all(e for _f, e in ups)
+    if any(f is None for f, _e in ups):
+        return None, exact, "an input may change every frame", None
+    changed = set().union(*[f for f, _e in ups]) if ups else set()
+    if not changed:
+        return set(), exact, "inputs unchanged", set()
+    if si.per_frame:
+        if si.window is None:
+            return None, exact, "no declared window", None
+        # its outputs change within the window of a changed frame; but a chunk reruns where
+        # its window reaches an input chunk holding one (chunk signatures see chunks)
+        c, w = p.config.chunk, si.window
+        held = {f // c for f in changed}
+        run = {i for i in range(-(-T // c))
+               if any(j in held for j in range(max(0, i * c - w) // c,
+                                               (min(T, i * c + c + w) - 1) // c + 1))}
+        out = {t for f in changed for t in range(max(0, f - w), min(T, f + w + 1))}
+        return out, exact, f"window {w}", run
+    kind, reach = si.spread(node.cfg)
+    if kind == "window":
+        return ({t for c in changed for t in range(max(0, c - reach), min(T, c + reach + 1))},
+                exact, f"declared spread: window {reach}", None)
+    if kind == "causal":
+        return (set(range(max(0, min(changed) - reach), T)), exact, "declared spread: causal",
+                None)
+    return None, exact, "declared spread: all frames", None
+
+
+def _described(si, frames, exact, how, T, chunk, donor, run) -> str:
+    """A dry-run row's detail from a prediction (see _predict)."""
+    if frames is None:
+        n = "every chunk" if si.per_frame or si.streaming else "whole clip"
+        return f"{n} ({how}{'; at most' if not exact else ''})"
+    verb = "at most " if not exact else ""
+    if si.per_frame:
+        return (f"{verb}{len(run)} of {-(-T // chunk)} chunks ({how}; the rest reused from "
+                f"{donor[0].key[:12]})")
+    what = (f"frames {min(frames)}..{max(frames)} may change" if frames else
+            "no frame changes")
+    return f"whole clip; {verb}{what} ({how})"
 
 
 def _frames_of(art) -> int | None:
@@ -490,7 +584,7 @@ class _Run:
         if done:
             self.log(f"{node.name}: resuming at chunk {todo[0][0] if todo else len(bounds)} "
                      f"({len(done)} of {len(bounds)} chunks already done)")
-        sigs = chunk_signatures(self.p, node, bounds)
+        sigs = chunk_signatures(self.p, node, bounds, prep.get("attrs"))
         donor = find_donor(self.p, node, art.plan_info()) if sigs and todo else None
         if donor is not None:
             kept = []

@@ -32,5 +32,6 @@ BUILTIN = (
     "stages.temporal.smooth_shadow",
     "stages.temporal.blend",
     "stages.io.encode",
+    "stages.evaluate.scores",
     "stages.evaluate.metrics",
 )

@@ -17,6 +17,7 @@ class SrcCfg(StageConfig):
     size: int = 16
     value: float = 1.0
     sleep: float = 0.0  # seconds per chunk, to let a test kill a run midway
+    edit: int = -1      # t_noise: this frame is black
 
 
 @stage("t_src", impl="gen", config=SrcCfg, kind="per_frame", auto=False,
@@ -156,7 +157,10 @@ def t_noise(*, cfg, t):
     """Incompressible frames and map: what a stored copy of them costs is their size."""
     rng = np.random.default_rng(t.start)
     n = t.stop - t.start
-    return {"frames": rng.integers(0, 256, (n, cfg.size, cfg.size, 3), dtype=np.uint8),
+    frames = rng.integers(0, 256, (n, cfg.size, cfg.size, 3), dtype=np.uint8)
+    if t.start <= cfg.edit < t.stop:
+        frames[cfg.edit - t.start] = 0
+    return {"frames": frames,
             "map": rng.standard_normal((n, cfg.size, cfg.size)).astype(np.float16)}
 
 
@@ -214,3 +218,46 @@ def t_same(src, *, cfg, t):
 def t_bad_delta(src, *, cfg, t):
     """Declares a delta against an array of another dtype and shape."""
     return {"frames": np.asarray(src["frames"][t])}
+
+
+# -- settle: a whole-clip "solver" whose last digits move everywhere when one frame changes --
+@stage("t_solve", impl="np", config=MapCfg, auto=False, inputs={"src": "t_loc"},
+       outputs={"x": "f64[T] a.u.", "c": "f64[2] a.u.", "n": "i64[T] a.u."},
+       settle={"x": 1e-6, "c": 1e-6, "attrs": 1e-6})
+def t_solve(src, *, cfg):
+    """x[t] = frame t's mean plus 1e-9 of the clip's total: an edit of one frame moves x
+    there by its change and everywhere else by ~1e-9 (below the declared 1e-6)."""
+    a = np.asarray(src["img"][...], np.float64)
+    total = float(a.sum())
+    x = a.mean(axis=(1, 2)) + 1e-9 * total
+    return {"x": x, "c": np.array([1e-9 * total, 1.0]), "n": np.arange(len(x)),
+            "attrs": {"total_e9": 1.0 + 1e-9 * total, "frames": len(x)}}
+
+
+@stage("t_after", impl="np", config=MapCfg, kind="per_frame", auto=False,
+       inputs={"s": "t_solve"}, outputs={"y": "f64[T] a.u."}, window=0)
+def t_after(s, *, cfg, t):
+    """Frame-local use of the solver's output (and its whole output c)."""
+    _logged("t_after", t)
+    return {"y": np.asarray(s["x"][t]) * cfg.gain + float(s["c"][0])}
+
+
+# -- declared spread (flow run -n's predictions past a stage that has not run) ---------------
+@stage("t_run", impl="np", config=NoCfg, auto=False, inputs={"cam": "camera"},
+       outputs={"m": "f64[T] a.u."}, spread=("causal", 1))
+def t_run(cam, *, cfg):
+    """A running mean of the frames' means (a change reaches every later frame), smoothed
+    over one frame either side (and the frame before a change)."""
+    f = np.asarray(cam["frames"][...], np.float64).mean(axis=(1, 2, 3))
+    run = np.cumsum(f) / np.arange(1, len(f) + 1)
+    return {"m": np.convolve(np.pad(run, 1, mode="edge"), np.ones(3) / 3, mode="valid")}
+
+
+@stage("t_near", impl="np", config=NoCfg, kind="per_frame", auto=False, window=1,
+       inputs={"r": "t_run"}, outputs={"y": "f64[T] a.u."},
+       prepare=lambda c, r: {"dims": {"T": r["m"].shape[0]}})
+def t_near(r, *, cfg, t):
+    m = np.asarray(r["m"][...])
+    lo, hi = max(0, t.start - 1), min(len(m), t.stop + 1)
+    return {"y": np.array([m[max(lo, i - 1):min(hi, i + 2)].mean() for i in range(t.start,
+                                                                                   t.stop)])}

@@ -127,6 +127,9 @@ def test_an_edited_png_of_a_folder_reruns_one_chunk_of_the_camera(tmp_path):
     cv2.imwrite(str(folder / "f010.png"), img)
     os.utime(folder / "f010.png", None)
     p = dag.plan(dag.load_config(values=values), until="camera")
+    rows = {r[0]: r[2] for r in executor.dry_run(p)}       # predicted before decode runs
+    assert "frames 10..10 may change (changed source frames)" in rows["decode"]
+    assert rows["camera"].startswith("inputs change first; 1 of 6 chunks (window 0")
     r = executor.run(p, quiet=True)
     rec = r.manifest["stages"]
     assert rec["decode"]["status"] == "ran"                # the source is read again
@@ -153,3 +156,99 @@ def test_camera_stores_links_to_decodes_frames_not_a_copy(tmp_path):
            for f in (cam.dir / "data" / "frames" / "c").rglob("*") if f.is_file()}
     assert got == ino and len(got) == 2                   # 8 frames in chunks of 4
     assert cam.done_info()["content_hash"]["frames"] == dec.done_info()["content_hash"]["frames"]
+
+
+def _solved(tmp_path, store, edit, settle=True):
+    p = dag.plan(dag.load_config(values={**_cfg(tmp_path, edit=edit).values, "settle": settle,
+                                         "store": str(tmp_path / store)}), until="t_after")
+    return p
+
+
+def test_a_whole_clip_stage_keeps_values_within_its_precision(tmp_path, monkeypatch):
+    """t_solve (whole clip) moves every frame by ~1e-9 when frame 17 changes; it declares
+    settle 1e-6, so only chunk 4 of its output changes and t_after reruns that chunk alone.
+    The kept values are within the tolerance of a fresh computation, and exactly it where
+    they changed; `settle: false` stores the fresh values (and reruns every chunk)."""
+    log = tmp_path / "log.txt"
+    monkeypatch.setenv("FLOWTEST_LOG", str(log))
+    executor.run(_solved(tmp_path, "store", -1), quiet=True, workers=2)
+    log.write_text("")
+    p = _solved(tmp_path, "store", 17)
+    r = executor.run(p, quiet=True, workers=2)
+    ran = {int(ln.split()[1]) // 4 for ln in log.read_text().splitlines() if "t_after" in ln}
+    assert ran == {4}
+    art = p.store.artifact("t_solve", p.nodes["t_solve"].key)
+    settled = art.attrs()["settled"]
+    assert settled["kept"] == {"x": 9, "c": 1, "attrs": 1} and settled["of"]["x"] == 10
+    assert r.manifest["stages"]["t_after"]["chunks_reused"] == 9
+    fresh = _solved(tmp_path, "fresh", 17)
+    executor.run(fresh, quiet=True, workers=2)
+    fa = fresh.store.artifact("t_solve", fresh.nodes["t_solve"].key)
+    x, fx = np.asarray(art.array("x")[...]), np.asarray(fa.array("x")[...])
+    assert not np.array_equal(x, fx)                      # kept values: not the fresh ones,
+    np.testing.assert_allclose(x, fx, rtol=0, atol=1e-6)  # but within the tolerance of them
+    np.testing.assert_array_equal(x[16:20], fx[16:20])    # the changed chunk: the fresh one
+    assert art.attrs()["total_e9"] != fa.attrs()["total_e9"]
+    # off: the fresh result, under other keys, every chunk downstream again
+    log.write_text("")
+    q = _solved(tmp_path, "store", 17, settle=False)
+    assert q.nodes["t_solve"].key != p.nodes["t_solve"].key
+    executor.run(q, quiet=True, workers=2)
+    qa = q.store.artifact("t_solve", q.nodes["t_solve"].key)
+    np.testing.assert_array_equal(np.asarray(qa.array("x")[...]), fx)
+    assert "settled" not in qa.attrs()
+    ran = {int(ln.split()[1]) // 4 for ln in log.read_text().splitlines() if "t_after" in ln}
+    assert ran == set(range(10))
+
+
+def test_settle_is_refused_where_it_cannot_apply():
+    with pytest.raises(dag.StageError, match="not an output"):
+        dag.stage("t_bad", impl="a", outputs={"x": "f64[T] a.u."}, settle={"y": 1e-6})
+    with pytest.raises(dag.StageError, match="whole-clip"):
+        dag.stage("t_bad", impl="b", kind="per_frame", outputs={"x": "f64[T] a.u."},
+                  settle={"x": 1e-6})
+    with pytest.raises(dag.StageError, match=">= 0"):
+        dag.stage("t_bad", impl="c", outputs={"x": "f64[T] a.u."}, settle={"x": -1})
+
+
+def test_dry_run_predicts_chunks_past_stages_that_have_not_run(tmp_path):
+    """An edited PNG (frame 10 of 24, chunks of 4): `flow run -n` says which source frames
+    changed, and carries them through camera (window 0), t_run (whole clip, declared causal
+    spread from one frame before) and t_near (window 1); the run then does what it said.
+    A calibration file is an input too: its new contents rerun every chunk of camera."""
+    import cv2
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(24):
+        cv2.imwrite(str(folder / f"f{i:03d}.png"), rng.integers(0, 255, (48, 64, 3), np.uint8))
+    values = {"store": str(tmp_path / "s"), "chunk": 4, "modules": ["flowtest_stages"],
+              "decode": {"impl": "file", "path": str(folder)}}
+    executor.run(dag.plan(dag.load_config(values=values), until="t_near"), quiet=True)
+    img = cv2.imread(str(folder / "f010.png"))
+    img[:8, :8] = 255 - img[:8, :8]
+    cv2.imwrite(str(folder / "f010.png"), img)
+    p = dag.plan(dag.load_config(values=values), until="t_near")
+    rows = {r[0]: r[2] for r in executor.dry_run(p)}
+    assert "frames 9..23 may change (declared spread: causal)" in rows["t_run"]
+    # t_run's frames 9..23 are in its chunks 2..5; t_near's chunk 1 (4..7) reads frame 8
+    # through its window: 5 chunks
+    assert "5 of 6 chunks (window 1" in rows["t_near"]
+    r = executor.run(p, quiet=True)
+    rec = r.manifest["stages"]
+    assert rec["camera"]["chunks_run"] == 1
+    assert rec["t_near"]["chunks_run"] == 5 and rec["t_near"]["chunks_reused"] == 1
+    # a changed parameter: nothing to compare with, every chunk
+    q = dag.plan(dag.load_config(values={**values, "chunk": 6}), until="t_near")
+    rows = {r[0]: r[2] for r in executor.dry_run(q)}
+    assert "no previous artifact with these parameters" in rows["camera"]
+    # camera from a calibration file: same identity when the file changes, but no chunk of
+    # it may be reused (the file's contents are part of every chunk's signature)
+    cal = tmp_path / "cam.yaml"
+    cal.write_text("fx: 50\nfy: 50\ncx: 32\ncy: 24\n")
+    values["camera"] = {"impl": "file", "path": str(cal)}
+    executor.run(dag.plan(dag.load_config(values=values), until="camera"), quiet=True)
+    cal.write_text("fx: 60\nfy: 60\ncx: 32\ncy: 24\n")
+    r = executor.run(dag.plan(dag.load_config(values=values), until="camera"), quiet=True)
+    assert r.manifest["stages"]["camera"]["chunks_run"] == 6

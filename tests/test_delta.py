@@ -23,15 +23,15 @@ def _tests_on_path(monkeypatch):
     monkeypatch.syspath_prepend(str(TESTS))
 
 
-def _plan(tmp_path, until):
+def _plan(tmp_path, until, edit=-1):
     cfg = dag.load_config(values={"modules": ["flowtest_stages"], "chunk": 4,
                                   "store": str(tmp_path / "store"),
-                                  "t_noise": {"frames": 12, "size": 64}})
+                                  "t_noise": {"frames": 12, "size": 64, "edit": edit}})
     return dag.plan(cfg, until=until)
 
 
-def _run(tmp_path, until):
-    p = _plan(tmp_path, until)
+def _run(tmp_path, until, edit=-1):
+    p = _plan(tmp_path, until, edit)
     executor.run(p, quiet=True, workers=2)
     return p
 
@@ -136,3 +136,26 @@ def test_chunks_with_the_same_values_are_stored_once_across_keys(tmp_path):
     entries = list((tmp_path / "store" / "objects").glob("*/*.json"))
     assert not [e for e in entries                  # gc dropped those naming removed files
                 if not (tmp_path / "store" / json.loads(e.read_text())["path"]).exists()]
+
+
+def test_a_delta_stage_reuses_its_unchanged_chunks_after_an_edit_upstream(tmp_path):
+    """t_draw is stored against t_noise; frame 5 of t_noise changes (a new key): t_draw
+    recomputes chunk 1 only, and the chunks it took from its previous artifact (XORs against
+    the old t_noise, equal there) read back as a fresh run's values, also after gc removed
+    the old artifacts."""
+    from flowtest_stages import draw
+
+    _run(tmp_path, "t_draw2")
+    r = executor.run(_plan(tmp_path, "t_draw2", edit=5), quiet=True, workers=2)
+    p = _plan(tmp_path, "t_draw2", edit=5)
+    rec = r.manifest["stages"]
+    assert rec["t_draw"]["chunks_run"] == 1 and rec["t_draw"]["chunks_reused"] == 2
+    assert rec["t_draw2"]["chunks_run"] == 1 and rec["t_draw2"]["chunks_reused"] == 2
+    noise = np.asarray(_art(p, "t_noise").array("frames")[...])
+    assert not noise[5].any() and noise[4].any()
+    drawn = draw(noise, 0, 255)
+    np.testing.assert_array_equal(_art(p, "t_draw").array("frames")[...], drawn)
+    np.testing.assert_array_equal(_art(p, "t_draw2").array("frames")[...], draw(drawn, 5, 0))
+    gc.collect(p.store, keep_runs=1)
+    assert len(p.store.stage_keys("t_noise")) == 1 and len(p.store.stage_keys("t_draw")) == 1
+    np.testing.assert_array_equal(_art(p, "t_draw2").array("frames")[...], draw(drawn, 5, 0))

@@ -1,7 +1,9 @@
-"""Metrics of a run (whole clip): warping error (Lai et al. 2018) of the preview, enhanced and
-final videos in the bracelet's region, frame-to-frame consistency, the bracelet's fidelity to
-its plain render; on the demo also pose error and PSNR/SSIM against the oracle. Written as
-metrics.json (and per-frame arrays)."""
+"""Metrics of a run (whole clip): the per-frame scores of the `scores` stage (warping error of
+Lai et al. 2018 of the preview, enhanced and final videos in the bracelet's region,
+frame-to-frame consistency, the bracelet's fidelity to its plain render, ghosts, the contact
+shadow's ring) reduced to the clip's; on the demo also pose error and PSNR/SSIM against the
+oracle, and CLIP scores where a local model is given. Written as metrics.json (and per-frame
+arrays)."""
 
 from __future__ import annotations
 
@@ -29,8 +31,11 @@ class MetricsCfg(StageConfig):
 
 
 def _inputs(c: MetricsCfg) -> dict:
-    d = {"camera": "camera", "preview": "preview", "srgb": "srgb", "blend": "blend",
-         "regions": "regions", "landmarks": "landmarks"}
+    d = {"scores": "scores", "regions": "regions", "landmarks": "landmarks"}
+    if c.clip is not None or c.oracle:
+        d.update({"preview": "preview", "srgb": "srgb", "blend": "blend"})
+    if c.annotations is not None:
+        d["camera"] = "camera"
     if c.truth or c.oracle:
         d.update({"scene": "scene", "pose": "pose", "decode": "decode", "occlude": "occlude",
                   "splat": "splat"})
@@ -46,9 +51,6 @@ def _inputs(c: MetricsCfg) -> dict:
 def _external(c: MetricsCfg) -> dict:
     return {k: v for k, v in (("clip", c.clip), ("clip_reference", c.clip_reference),
                               ("annotations", c.annotations)) if v is not None}
-
-
-RING_WIDTHS = 0.15   # the contact-shadow ring: this share of the wrist's width (~8 mm of skin)
 
 
 def _mean(x):
@@ -73,68 +75,35 @@ def _median(x):
                 "ring_ratio": "f64[T] per frame: enhanced / preview next to the bracelet"},
        files=("metrics.json",), nokey=("output", "clip_device"), external=_external,
        exports=lambda c: {"metrics.json": c.output}, default=True, version=2)
-def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode=None,
-            occlude=None, splat=None, oracle=None, render=None, place=None, landmarks=None, *,
-            cfg: MetricsCfg,
-            out_dir, progress) -> dict:
-    """Warping error, consistency and fidelity of the videos; truth-based scores on the demo."""
+def metrics(scores, regions, landmarks=None, camera=None, preview=None, srgb=None, blend=None,
+            scene=None, pose=None, decode=None, occlude=None, splat=None, oracle=None,
+            render=None, place=None, *, cfg: MetricsCfg, out_dir, progress) -> dict:
+    """The report of the per-frame scores (stages/evaluate/scores.py); CLIP, truth-based and
+    oracle scores on the whole clip where asked."""
     import json
     import math
 
     import numpy as np
 
-    from stages.evaluate._scores import (
-        ghost_pixels,
-        region_scores,
-        ring_darkening,
-        skin_rings,
-        warping_errors,
-    )
+    from stages.evaluate._scores import region_scores
+    from stages.evaluate.scores import RING_WIDTHS, SCORES
 
-    phases = progress(4 + (scene is not None and pose is not None) + (oracle is not None),
-                      "scores")                   # warping, fidelity, ghosts, rings, ...
-    # Every video and mask is read frame by frame through a cache of BLOCK chunks, never
-    # whole: the stage's memory does not grow with the clip's length.
-    src = _blocks(camera["frames"])
-    soft = _Frames(_blocks(regions["bracelet"]), lambda a: np.asarray(a, np.float32))
-    bg = _Frames(_blocks(regions["background"]), lambda a: np.asarray(a, bool))
-    M = _Frames(soft, lambda a: a > 0.5)
-    vids = {"preview": _blocks(preview["frames"]), "enhanced": _blocks(srgb["frames"]),
-            "final": _blocks(blend["frames"])}
-    warp = warping_errors(vids, src, M)
-    phases()
-
-    def consistency_of(v):
-        out = []
-        for t in range(len(v) - 1):
-            both = M[t + 1] & M[t]
-            out.append(np.abs(np.asarray(v[t + 1], np.float32) - np.asarray(v[t], np.float32))
-                       [both].mean() / 255.0 if both.any() else np.nan)
-        return _mean(out)
-
-    consistency = {k: consistency_of(v) for k, v in vids.items()}
-    fidelity = np.array([region_scores(vids["final"][t], vids["preview"][t], M[t])
-                         for t in range(len(src))])
-    phases()
-    ghosts = ghost_pixels(vids["final"], vids["enhanced"], soft)
-    phases()
-    arm = None           # the skin ring: the observed arm, where the landmark stage saw one
-    if landmarks is not None and "mask" in landmarks:
-        arm = _Frames(_blocks(landmarks["mask"]), lambda a: np.asarray(a) > 0)
-        ok = tuple(landmarks["mask"].shape) == tuple(regions["background"].shape)
-        arm = arm if ok and any(arm[t].any() for t in range(len(arm))) else None
-    ring_px = None       # the ring: RING_WIDTHS of the observed wrist width, where observed
-    if arm is not None and "width_px" in landmarks:
-        w = np.asarray(landmarks["width_px"][:], np.float64)
-        if np.isfinite(w).any():
-            ring_px = RING_WIDTHS * np.where(np.isfinite(w), w, np.nanmedian(w))
-    rings = skin_rings(soft, bg, arm=arm, ring_px=ring_px)
-    ring, ring_dark = ring_darkening(vids["enhanced"], vids["preview"], soft, rings=rings)
-    ring_f, ring_dark_f = ring_darkening(vids["final"], vids["preview"], soft, rings=rings)
+    phases = progress(1 + (scene is not None and pose is not None) + (oracle is not None),
+                      "scores")
+    sc = {k: np.asarray(scores[k][:]) for k in SCORES}
+    T = len(sc["psnr"])
+    names = ("preview", "enhanced", "final")
+    warp = {k: sc[f"warp_{k}"][:max(T - 1, 0)] for k in names}
+    consistency = {k: _mean(sc[f"step_{k}"][:max(T - 1, 0)]) for k in names}
+    ghosts = sc["ghost_pixels"].astype(np.int64)
+    ring, ring_f = sc["ring_enhanced"], sc["ring_final"]
+    ring_dark, ring_dark_f = sc["dark_enhanced"], sc["dark_final"]
     drawn = np.isfinite(ring)
+    arm = bool(scores.attrs.get("arm"))
+    ring_px = arm and scores.attrs.get("median_width_px") is not None
     phases()
     report = {
-        "frames": int(len(src)),
+        "frames": int(T),
         "warping_error_in_M": {k: _mean(v) for k, v in warp.items()},
         "ghost_pixels": {"frames_with_any": int((ghosts > 0).sum()), "max": int(ghosts.max(
             initial=0)), "total": int(ghosts.sum()),
@@ -148,18 +117,19 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
                         "darkened_px_per_frame_final": _mean(np.where(drawn, ring_dark_f,
                                                                       np.nan)),
                         "ring": (f"the arm (landmark mask), {RING_WIDTHS} wrist widths wide"
-                                 if ring_px is not None else "the arm (landmark mask), 0.5 % "
-                                 "of the diagonal wide" if arm is not None else
+                                 if ring_px else "the arm (landmark mask), 0.5 % "
+                                 "of the diagonal wide" if arm else
                                  "all pixels outside M_bg (no arm mask), 0.5 % of the "
                                  "diagonal wide"),
                         "what": "luminance ratio to the preview on the ring next to the "
                                 "bracelet (1: no shadow); pixels darkened by 10 % or more"},
         "frame_to_frame_abs_diff_in_M": consistency,
-        "final_vs_plain_render_in_M": {"psnr_db": _mean(fidelity[:, 0]),
-                                       "ssim": _mean(fidelity[:, 1])},
+        "final_vs_plain_render_in_M": {"psnr_db": _mean(sc["psnr"]), "ssim": _mean(sc["ssim"])},
         "clip": ({"skipped": "no local CLIP model given (metrics.clip)"} if cfg.clip is None
-                 else _clip(cfg, {k: v.arr[:] for k, v in vids.items()}, regions, render,
-                            place, progress)),   # CLIP (opt-in) embeds whole videos
+                 else _clip(cfg, {k: v["frames"][:] for k, v in (("preview", preview),
+                                                                 ("enhanced", srgb),
+                                                                 ("final", blend))},
+                            regions, render, place, progress)),  # CLIP embeds whole videos
     }
     if scene is not None and pose is not None:
         from scipy.spatial.transform import Rotation
@@ -182,7 +152,9 @@ def metrics(camera, preview, srgb, blend, regions, scene=None, pose=None, decode
         report["annotations"] = score_run(cfg.annotations, pose, decode, camera, landmarks)
     if oracle is not None:
         orc = _blocks(oracle["frames"])
-        region = _Frames(bg, lambda a: ~a)
+        region = _Frames(_blocks(regions["background"]), lambda a: ~np.asarray(a, bool))
+        vids = {"preview": _blocks(preview["frames"]), "enhanced": _blocks(srgb["frames"]),
+                "final": _blocks(blend["frames"])}
         report["vs_oracle_in_M_and_M_surr"] = {}
         for k, v in vids.items():
             sc = np.array([region_scores(v[t], orc[t], region[t]) for t in range(len(v))])

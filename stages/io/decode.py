@@ -52,16 +52,46 @@ def _probe_cached(path, _stamp, start, end, stride, max_side, allow_short):
 
 def _prepare_file(cfg: DecodeFileCfg) -> dict:
     info = _probe(cfg)
-    return {"dims": {"T": info.frames, "H": info.height, "W": info.width},
-            "attrs": {"fps": info.fps, "source": info.path, "kind": info.kind,
-                      "has_audio": info.has_audio, "src_fps": info.src_fps,
-                      "src_frames": info.src_frames, "indices": list(info.indices),
-                      "src_size": [info.src_width, info.src_height],
-                      "audio_start_s": info.indices[0] / info.src_fps if info.indices else 0.0}}
+    attrs = {"fps": info.fps, "source": info.path, "kind": info.kind,
+             "has_audio": info.has_audio, "src_fps": info.src_fps,
+             "src_frames": info.src_frames, "indices": list(info.indices),
+             "src_size": [info.src_width, info.src_height],
+             "audio_start_s": info.indices[0] / info.src_fps if info.indices else 0.0}
+    if info.kind == "folder":            # bookkeeping ("_": not read downstream)
+        attrs["_frame_digests"] = _frame_digests(info)
+    return {"dims": {"T": info.frames, "H": info.height, "W": info.width}, "attrs": attrs}
+
+
+def _frame_digests(info) -> list[str]:
+    """Per output frame of a frames folder, a digest of its image file's bytes."""
+    from pathlib import Path
+
+    import xxhash
+
+    from stages.io._video import _list_images
+
+    files = _list_images(Path(info.path))
+    return [xxhash.xxh3_128_hexdigest(files[i].read_bytes()) for i in info.indices]
+
+
+def _changed_frames(cfg: DecodeFileCfg, previous) -> set[int] | None:
+    """For `flow run -n`: the frames whose image file differs from those `previous` (an
+    artifact of the same identity) was decoded from; None for a video file (it is decoded
+    whole to know) or another selection."""
+    import os
+
+    if not os.path.isdir(cfg.path):
+        return None
+    old = previous.attrs().get("_frame_digests")
+    new = _frame_digests(_probe(cfg))
+    if old is None or len(old) != len(new):
+        return None
+    return {t for t, (a, b) in enumerate(zip(old, new)) if a != b}
 
 
 @stage("decode", impl="file", config=DecodeFileCfg, outputs=FRAMES, kind="streaming",
-       prepare=_prepare_file, external=lambda c: {"path": c.path}, default=True, version=1)
+       prepare=_prepare_file, external=lambda c: {"path": c.path}, predict=_changed_frames,
+       default=True, version=1)
 def decode_file(*, cfg: DecodeFileCfg, log, chunk: int = 8):
     """Decode a video file or a folder of frames into sRGB frames (streamed chunk by chunk)."""
     import numpy as np

@@ -57,7 +57,8 @@ class _Frames:
        kind="streaming",
        inputs={"splat": "splat", "pose": "pose", "place": "place", "camera": "camera",
                "srgb": "srgb", "regions": "regions"},
-       dims_from="camera", default=True, version=2)
+       dims_from="camera", spread=lambda c: ("causal", c.window // 2), default=True,
+       version=2)
 def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindowCfg,
                      chunk: int = 8, progress):
     """Per frame, the bracelet's SH colours fitted (Adam) to the refined frames of a window;
