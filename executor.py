@@ -102,6 +102,15 @@ def _prepare(si: StageImpl, cfg, views) -> dict:
     return {"dims": _bind_dims(views), "attrs": {}}
 
 
+def _params(fn) -> set[str]:
+    import inspect
+
+    try:
+        return set(inspect.signature(fn).parameters)
+    except (TypeError, ValueError):
+        return set()
+
+
 def _wants(fn) -> set[str]:
     """Which of the engine's helpers (`log`, `progress`) a stage function takes."""
     import inspect
@@ -665,10 +674,26 @@ class _Run:
         g = art.group("r+")
         helpers = self._helpers(node, attrs)
         kwargs.update(helpers)
+        wants = _wants(si.fn) | ({"previous"} if "previous" in _params(si.fn) else set())
+        if "attrs" in wants:
+            kwargs["attrs"] = dict(attrs)
+        if "previous" in wants:       # its own newest artifact of the same identity, or None
+            donor = find_donor(self.p, node, art.plan_info())
+            kwargs["previous"] = (Inputs(self.p.store, node.name, donor[0].key)
+                                  if donor is not None else None)
         try:
             for i, (t0, t1, arrays) in enumerate(si.fn(cfg=node.cfg, chunk=chunk, **kwargs)):
                 if i not in done:
-                    art.write_chunk(i, t0, t1, arrays, 0.0, group=g)
+                    linked = {}
+                    for k, v in list(arrays.items()):
+                        if isinstance(v, Unchanged):   # the same values as that artifact's
+                            parts = art.link_chunk(v.view.artifact, v.name, k, i, t0, t1)
+                            arrays.pop(k)
+                            if parts is not None:
+                                linked[k] = parts
+                            else:
+                                arrays[k] = v.view[v.name][t0:t1]
+                    art.write_chunk(i, t0, t1, arrays, 0.0, group=g, linked=linked or None)
                 bar.update(t1 - t0)
         finally:
             bar.close()

@@ -37,7 +37,15 @@ def _atomic_json(path: Path, obj, sync: bool = True) -> None:
 def _link_tree(src: Path, dst: Path) -> None:
     """Hard-link every file under src to the same place under dst (a copy where a link
     fails: another file system). zarr replaces a chunk file by renaming a new one over it, so
-    a link is never written through."""
+    a link is never written through. src may be one file (the chunk of a 1-D array)."""
+    if src.is_file():
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        dst.unlink(missing_ok=True)
+        try:
+            os.link(src, dst)
+        except OSError:
+            shutil.copy2(src, dst)
+        return
     for root, _dirs, files in os.walk(src):
         out = dst / Path(root).relative_to(src)
         out.mkdir(parents=True, exist_ok=True)

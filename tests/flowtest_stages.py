@@ -100,6 +100,7 @@ class EditCfg(StageConfig):
     frames: int = 40
     size: int = 8
     edit_frame: int = -1   # this frame gets +1 (an edited input frame)
+    corner: bool = False   # only its pixel (size-1, size-1) gets it
 
 
 @stage("t_edit", impl="gen", config=EditCfg, kind="per_frame", auto=False,
@@ -109,7 +110,10 @@ def t_edit(*, cfg, t):
     rng = np.random.default_rng(7)
     base = rng.random((cfg.frames, cfg.size, cfg.size)).astype(np.float32)
     if 0 <= cfg.edit_frame < cfg.frames:
-        base[cfg.edit_frame] += 1.0
+        if cfg.corner:
+            base[cfg.edit_frame, -1, -1] += 1.0
+        else:
+            base[cfg.edit_frame] += 1.0
     return {"img": base[t], "k": np.array([1.0, 2.0])}
 
 
@@ -261,3 +265,34 @@ def t_near(r, *, cfg, t):
     lo, hi = max(0, t.start - 1), min(len(m), t.stop + 1)
     return {"y": np.array([m[max(lo, i - 1):min(hi, i + 2)].mean() for i in range(t.start,
                                                                                    t.stop)])}
+
+
+# -- a streaming stage that takes its previous artifact's chunks where what it reads is equal --
+def _stream_prepare(cfg, src):
+    a = src["img"]
+    return {"dims": {"T": a.shape[0]},
+            "attrs": {"_reads": [np.asarray(a[t, :2, :2]).tobytes().hex()
+                                 for t in range(a.shape[0])]}}
+
+
+@stage("t_stream", impl="np", config=NoCfg, kind="streaming", auto=False,
+       inputs={"src": "t_loc"}, outputs={"s": "f64[T] a.u."}, prepare=_stream_prepare,
+       spread="causal")
+def t_stream(src, *, cfg, chunk=8, attrs=None, previous=None):
+    """A running sum of each frame's top-left 2 x 2 pixels (causal, whole clip); when those
+    pixels are the same in every frame as for `previous`, its chunks are linked."""
+    from dag import unchanged
+
+    T = src["img"].shape[0]
+    if previous is not None and previous.attrs.get("_reads") == attrs["_reads"]:
+        for t0 in range(0, T, chunk):
+            yield t0, min(T, t0 + chunk), {"s": unchanged(previous, "s")}
+        return
+    _logged("t_stream", slice(0, T))
+    total = 0.0
+    for t0 in range(0, T, chunk):
+        vals = []
+        for t in range(t0, min(T, t0 + chunk)):
+            total += float(np.asarray(src["img"][t, :2, :2], np.float64).sum())
+            vals.append(total)
+        yield t0, t0 + len(vals), {"s": np.array(vals)}

@@ -181,6 +181,11 @@ def test_a_whole_clip_stage_keeps_values_within_its_precision(tmp_path, monkeypa
     settled = art.attrs()["settled"]
     assert settled["kept"] == {"x": 9, "c": 1, "attrs": 1} and settled["of"]["x"] == 10
     assert r.manifest["stages"]["t_after"]["chunks_reused"] == 9
+    # the reused chunks of a 1-D output are there (hard links of files, not of folders)
+    after = p.store.artifact("t_after", p.nodes["t_after"].key)
+    x_kept = np.asarray(art.array("x")[...])
+    np.testing.assert_allclose(np.asarray(after.array("y")[...]),
+                               x_kept * 2.0 + float(art.array("c")[0]), rtol=1e-12)
     fresh = _solved(tmp_path, "fresh", 17)
     executor.run(fresh, quiet=True, workers=2)
     fa = fresh.store.artifact("t_solve", fresh.nodes["t_solve"].key)
@@ -252,3 +257,44 @@ def test_dry_run_predicts_chunks_past_stages_that_have_not_run(tmp_path):
     cal.write_text("fx: 60\nfy: 60\ncx: 32\ncy: 24\n")
     r = executor.run(dag.plan(dag.load_config(values=values), until="camera"), quiet=True)
     assert r.manifest["stages"]["camera"]["chunks_run"] == 6
+
+
+def test_a_streaming_stage_takes_its_previous_chunks_where_what_it_reads_is_equal(
+        tmp_path, monkeypatch):
+    """t_stream reads only the top-left pixels of each frame: an edit of another pixel
+    (frame 17's corner) gives it equal reads, and it links its previous artifact's chunks
+    instead of computing; an edit it reads recomputes (and the values are a fresh run's)."""
+    log = tmp_path / "log.txt"
+    monkeypatch.setenv("FLOWTEST_LOG", str(log))
+
+    def plan(store, **edit):
+        v = _cfg(tmp_path, edit=17).values
+        v = {**v, "store": str(tmp_path / store), "t_edit": {**v["t_edit"], **edit}}
+        return dag.plan(dag.load_config(values=v), until="t_stream")
+
+    def values(p):
+        return np.asarray(p.store.artifact("t_stream", p.nodes["t_stream"].key)
+                          .array("s")[...])
+
+    executor.run(plan("s", edit_frame=-1), quiet=True)
+    log.write_text("")
+    p = plan("s", corner=True)
+    executor.run(p, quiet=True)
+    assert "t_stream" not in log.read_text()             # taken, not computed
+    art = p.store.artifact("t_stream", p.nodes["t_stream"].key)
+    old = next(p.store.artifact("t_stream", k) for k in p.store.stage_keys("t_stream")
+               if k != art.key)
+    f_new = art.dir / "data" / "s" / "c" / "0"
+    f_old = old.dir / "data" / "s" / "c" / "0"
+    assert f_new.stat().st_ino == f_old.stat().st_ino    # hard links
+    fresh = plan("fresh", corner=True)
+    executor.run(fresh, quiet=True)
+    np.testing.assert_array_equal(values(p), values(fresh))
+    log.write_text("")
+    q = plan("s")                                         # frame 17 all +1: it reads it
+    executor.run(q, quiet=True)
+    assert "t_stream" in log.read_text()
+    fresh = plan("fresh")
+    executor.run(fresh, quiet=True)
+    np.testing.assert_array_equal(values(q), values(fresh))
+    assert not np.array_equal(values(q), values(p))

@@ -100,7 +100,7 @@ def metrics(scores, regions, landmarks=None, camera=None, preview=None, srgb=Non
     ring_dark, ring_dark_f = sc["dark_enhanced"], sc["dark_final"]
     drawn = np.isfinite(ring)
     arm = bool(scores.attrs.get("arm"))
-    ring_px = arm and scores.attrs.get("median_width_px") is not None
+    ring_px = arm and bool(scores.attrs.get("widths"))
     phases()
     report = {
         "frames": int(T),

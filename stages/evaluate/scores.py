@@ -40,11 +40,16 @@ def _prepare(cfg, camera, regions, landmarks=None, **_views) -> dict:
         if tuple(m.shape) == tuple(regions["background"].shape):
             c = m.chunks[0]
             arm = any(bool(np.asarray(m[t0:t0 + c]).any()) for t0 in range(0, m.shape[0], c))
-    width = None
+    widths, width = False, None
     if arm and "width_px" in landmarks:
         w = np.asarray(landmarks["width_px"][:], np.float64)
-        width = float(np.nanmedian(w)) if np.isfinite(w).any() else None
-    return {"dims": frames_dims(camera), "attrs": {"arm": arm, "median_width_px": width}}
+        fin = np.isfinite(w)
+        widths = bool(fin.any())
+        # the stand-in only where some frame needs one (else one frame's width moving would
+        # change it, and with it every chunk's signature)
+        width = float(np.nanmedian(w)) if widths and not fin.all() else None
+    return {"dims": frames_dims(camera),
+            "attrs": {"arm": arm, "widths": widths, "median_width_px": width}}
 
 
 @stage("scores", impl="default", config=ScoresCfg, kind="per_frame", window=1,
@@ -94,9 +99,11 @@ def scores(camera, preview, srgb, blend, regions, landmarks, *, cfg: ScoresCfg, 
     bg = np.asarray(regions["background"][t0:t1], bool)
     arm = np.asarray(landmarks["mask"][t0:t1]) > 0 if attrs.get("arm") else None
     ring_px = None
-    if arm is not None and attrs.get("median_width_px") is not None:
+    if arm is not None and attrs.get("widths"):
         w = np.asarray(landmarks["width_px"][t0:t1], np.float64)
-        ring_px = RING_WIDTHS * np.where(np.isfinite(w), w, attrs["median_width_px"])
+        stand_in = attrs.get("median_width_px")
+        ring_px = RING_WIDTHS * np.where(np.isfinite(w), w,
+                                         np.nan if stand_in is None else stand_in)
     rings = skin_rings(soft[:n], bg, arm=arm, ring_px=ring_px)
     out["ring_enhanced"], out["dark_enhanced"] = ring_darkening(
         vids["enhanced"][:n], vids["preview"][:n], soft[:n], rings=rings)

@@ -491,8 +491,8 @@ def observe(frames, *, arm: str = "auto", seed=None, seed_frame: int = 0, progre
       axis came from), "source_counts", "wrist_sources" (per frame: "hand" | "pose" | "none"),
       "hands_frames" (frames with a hand matched to the arm), "pose_frames" (frames where Pose
       found a person), "mask_frames", "scale" (model image / input), "size" [W, H],
-      "ms_per_frame" (pose, hands, segment: model time averaged over all T frames; total: pass
-      1; follow: pass 2)}.
+      "_ms_per_frame" (pose, hands, segment: model time averaged over all T frames; total:
+      pass 1; follow: pass 2; "_": timings, not part of what stages downstream depend on)}.
     """
     if not hasattr(frames, "__len__") or not hasattr(frames, "__getitem__"):
         raise ValueError(f"observe: frames must be a sequence with len() (a list or array of "
@@ -551,7 +551,7 @@ def observe(frames, *, arm: str = "auto", seed=None, seed_frame: int = 0, progre
         "pose_frames": pose_found, "mask_frames": int(np.sum(mask.reshape(T, -1).any(axis=1))),
         "skin_frames": skin_frames,
         "scale": float(s), "size": [int(W), int(H)],
-        "ms_per_frame": {k: round(v, 2) for k, v in ms.items()},
+        "_ms_per_frame": {k: round(v, 2) for k, v in ms.items()},
     }
     return out
 

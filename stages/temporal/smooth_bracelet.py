@@ -53,27 +53,80 @@ class _Frames:
         return self.cache[t]
 
 
+def _fit_inputs(cfg, splat, pose, place, camera, srgb, regions, **_views) -> dict:
+    """dims, and per frame a digest of everything the fit reads of that frame (its pose and
+    opacity, the refined frame and bracelet region in the box it fits in), with K, the scale
+    and the splat's content: where a rerun's digests all equal its previous artifact's, the
+    fit would compute the same values, so the stage takes that artifact's chunks."""
+    import numpy as np
+    import xxhash
+
+    from dag import frames_dims
+    from stages.common.frames import FrameCache
+    from stages.splat.gaussians import from_view
+    from stages.splat.raster.weights import fit_box
+
+    dims = frames_dims(camera)
+    T, H, W = dims["T"], dims["H"], dims["W"]
+    g = from_view(splat)
+    K = np.asarray(camera["K"][:], np.float64)
+    scale = float(place.attrs.get("scale", 1.0))
+    poses = np.asarray(pose["poses"][:], np.float64)
+    shown = np.asarray(pose["shown"][:]) if "shown" in pose else np.ones(T)
+    clip = xxhash.xxh3_128()
+    for part in (K.tobytes(), repr(scale).encode(), repr(T).encode(),
+                 repr(sorted((splat.artifact.done_info().get("content_hash") or {}).items()))
+                 .encode()):
+        clip.update(part)
+    SRGB, BR = FrameCache(srgb["frames"]), FrameCache(regions["bracelet"])
+    out = []
+    for t in range(T):
+        h = clip.copy()
+        h.update(poses[t].tobytes())
+        h.update(np.float64(shown[t]).tobytes())
+        box = fit_box(g, viewmat=poses[t], K=K, width=W, height=H, scale=scale) \
+            if shown[t] > 0 else None
+        h.update(repr(box).encode())
+        if box is not None:
+            x0, y0, x1, y1 = box
+            h.update(np.ascontiguousarray(SRGB[t][y0:y1, x0:x1]).tobytes())
+            h.update(np.ascontiguousarray(BR[t][y0:y1, x0:x1]).tobytes())
+        out.append(h.hexdigest())
+    return {"dims": dims, "attrs": {"_fit_digests": out}}
+
+
 @stage("smooth-bracelet", impl="sh-window", config=ShWindowCfg, outputs=REBRACELET,
        kind="streaming",
        inputs={"splat": "splat", "pose": "pose", "place": "place", "camera": "camera",
                "srgb": "srgb", "regions": "regions"},
-       dims_from="camera", spread=lambda c: ("causal", c.window // 2), default=True,
+       prepare=_fit_inputs, spread=lambda c: ("causal", c.window // 2), default=True,
        version=2)
 def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindowCfg,
-                     chunk: int = 8, progress):
+                     chunk: int = 8, progress, attrs=None, previous=None):
     """Per frame, the bracelet's SH colours fitted (Adam) to the refined frames of a window;
-    each frame re-rendered as soon as its fit is done and written chunk by chunk."""
+    each frame re-rendered as soon as its fit is done and written chunk by chunk. Where what
+    the fit reads is the same in every frame as for `previous` (the engine's: this stage's
+    newest artifact of the same identity), its chunks are taken instead (a change away from
+    the bracelet does not refit the clip)."""
     import numpy as np
+
+    from dag import unchanged
 
     from stages.common.frames import FrameCache
     from stages.splat.gaussians import from_view, sh_basis
     from stages.splat.raster.weights import composite, weights
     from stages.temporal._smooth import iter_optimise_sh
 
+    T, H, W, _ = camera["frames"].shape
+    digests = (attrs or {}).get("_fit_digests")
+    if previous is not None and digests is not None and \
+            previous.attrs.get("_fit_digests") == digests:
+        for t0 in range(0, T, chunk):
+            yield t0, min(T, t0 + chunk), {"rgb": unchanged(previous, "rgb")}
+        return
     g = from_view(splat)
     SRGB, BR = FrameCache(srgb["frames"]), FrameCache(regions["bracelet"])
     K = np.asarray(camera["K"][:], np.float64)
-    T, H, W, _ = camera["frames"].shape
     scale = float(place.attrs.get("scale", 1.0))
     poses = pose["poses"][:]
     shown = np.asarray(pose["shown"][:]) if "shown" in pose else np.ones(T)

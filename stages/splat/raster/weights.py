@@ -34,6 +34,15 @@ class Weights:
         return y1 - y0, x1 - x0
 
 
+def fit_box(g, *, viewmat, K, width, height, scale=1.0, near=0.01,
+            far=100.0) -> tuple[int, int, int, int] | None:
+    """The box `weights` (and `render`) work in, (x0, y0, x1, y1), from the projection
+    alone (None if the bracelet is not on screen)."""
+    cam = _camera(viewmat, K, width, height, scale, near, far)
+    p = _project_numba(g.means, g.log_scales, g.quats, g.opacity_logit, g.sh, cam)
+    return _box_from_bbox(p.bbox, cam, 1)
+
+
 def weights(g, *, viewmat, K, width, height, scale=1.0, near=0.01, far=100.0,
             tile=16) -> Weights | None:
     """The compositing weights of `render(g, ...)` over its auto box (None if the
