@@ -103,7 +103,7 @@ class StageImpl:
     available: Callable[[], str | None]  # None if usable, else why not
     aliases: tuple[str, ...] = ()
     module: str = ""
-    window: int | None = None  # per-frame: frames either side of a chunk its output reads
+    window: Any = None  # per-frame: frames either side of a chunk its output reads (or cfg ->)
     delta: dict[str, tuple[str, str]] = field(default_factory=dict)  # output -> (role, output)
     settle: dict[str, float] = field(default_factory=dict)  # output (or "attrs") -> tolerance
     spread: Callable[[Any], tuple[str, int]] = lambda _c: ("all", 0)  # whole-clip: dry runs
@@ -112,6 +112,10 @@ class StageImpl:
     @property
     def per_frame(self) -> bool:
         return self.kind == "per_frame"
+
+    def window_of(self, cfg) -> int | None:
+        """The declared window for a config (a function of it, e.g. a keyframe spacing)."""
+        return self.window(cfg) if callable(self.window) else self.window
 
     @property
     def streaming(self) -> bool:
@@ -169,7 +173,7 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
           files: tuple[str, ...] = (), exports: Callable | None = None,
           nokey: tuple[str, ...] = (), version: int = 1, default: bool = False,
           auto: bool = True, available: Callable | None = None, aliases: tuple[str, ...] = (),
-          window: int | None = None, delta: dict[str, str] | None = None,
+          window: int | Callable | None = None, delta: dict[str, str] | None = None,
           settle: dict[str, float] | None = None, spread=None, predict: Callable | None = None):
     """Register `fn` as implementation `impl` of stage `name`.
 
@@ -188,7 +192,7 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
     found about the whole clip; they enter every chunk's signature).
     aliases: other names for `--until`.
     window: for a per-frame stage, how many frames either side of a chunk the chunk's outputs
-    depend on (0: only its own frames). With it, a run whose key changed only because inputs
+    depend on (0: only its own frames), or a function of the config giving it. With it, a run whose key changed only because inputs
     changed in some frames reuses the previous artifact's chunks whose inputs are unchanged
     (executor: chunk reuse). None (the default): the stage may read any frame, so every chunk
     is recomputed.
@@ -197,7 +201,8 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
     a region (the composites, relit shading): unchanged values are stored as zeros, which
     compress to almost nothing. Readers get the values (`Artifact.array`); nothing else
     changes for the stage.
-    settle: for a whole-clip stage, {output: absolute tolerance, "attrs": relative tolerance}:
+    settle: for a whole-clip or streaming stage, {output: absolute tolerance, "attrs":
+    relative tolerance (whole only)}:
     the precision of its results. When the stage runs again under a new key (its inputs
     changed somewhere) and a frame chunk of a T output (or a whole non-T output, or its
     numeric attrs) is within that tolerance of the previous artifact of the same identity,
@@ -238,8 +243,11 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
     if not callable(spread):
         _spread_of(name, impl, spread)            # refused here, not at the first dry run
 
-    if settle and kind != "whole":
-        raise StageError(f"stage {name}/{impl}: settle is for whole-clip stages (kind whole)")
+    if settle and kind == "per_frame":
+        raise StageError(f"stage {name}/{impl}: settle is for whole-clip stages (kind whole or "
+                         "streaming)")
+    if settle and kind == "streaming" and "attrs" in settle:
+        raise StageError(f"stage {name}/{impl}: a streaming stage's attrs cannot settle")
 
     def deco(fn):
         inp = inputs if callable(inputs) else _const(dict(inputs or {}))
@@ -706,7 +714,7 @@ def _node_key(node: Node, done: dict[str, Node], cfg: Config, fh: FileHashCache,
         what = {"engine": engine, "stage": node.name, "impl": si.impl,
                 "code": fingerprint(si.module, si.fn.__name__), "version": si.version,
                 "params": params, "chunk": cfg.chunk if (si.per_frame or si.streaming) else None,
-                "window": si.window, "delta": {k: list(v) for k, v in si.delta.items()}}
+                "window": si.window_of(c), "delta": {k: list(v) for k, v in si.delta.items()}}
         if si.settle:     # settled values differ from fresh ones (within the tolerances)
             what["settle"] = sorted(si.settle.items()) if cfg.settle else None
         # identity: the same computation on other data (other inputs, other contents of

@@ -214,7 +214,7 @@ def chunk_signatures(p: Plan, node: Node, bounds, prepared: dict | None = None
     they were kept)."""
     from store import tokenize
 
-    w = node.impl.window
+    w = node.impl.window_of(node.cfg)
     if w is None or not node.impl.per_frame:
         return None
     ins = []
@@ -389,8 +389,10 @@ def _predict(p: Plan, node: Node, donor, change: dict, T: int | None):
     its inputs' predicted changes spread by its window or declared spread; all frames when it
     has no previous artifact of its identity to reuse or compare."""
     si = node.impl
-    if donor is None or not T:
+    if donor is None:
         return None, True, "no previous artifact with these parameters", None
+    if not T:
+        return None, True, "no frame axis", None
     if si.predict is not None and not node.inputs:
         try:
             got = si.predict(node.cfg, donor[0])
@@ -410,7 +412,7 @@ def _predict(p: Plan, node: Node, donor, change: dict, T: int | None):
             return None, exact, "no declared window", None
         # its outputs change within the window of a changed frame; but a chunk reruns where
         # its window reaches an input chunk holding one (chunk signatures see chunks)
-        c, w = p.config.chunk, si.window
+        c, w = p.config.chunk, si.window_of(node.cfg)
         held = {f // c for f in changed}
         run = {i for i in range(-(-T // c))
                if any(j in held for j in range(max(0, i * c - w) // c,
@@ -659,6 +661,8 @@ class _Run:
 
     def _streaming(self, node, art, views, attrs):
         """A whole-clip generator of (t0, t1, arrays): chunks are written as they come."""
+        import numpy as np
+
         si, chunk = node.impl, self.p.config.chunk
         prep = _prepare(si, node.cfg, views)
         dims = prep.get("dims", {})
@@ -677,13 +681,27 @@ class _Run:
         wants = _wants(si.fn) | ({"previous"} if "previous" in _params(si.fn) else set())
         if "attrs" in wants:
             kwargs["attrs"] = dict(attrs)
+        settle = si.settle if self.p.config.settle else {}
+        donor = find_donor(self.p, node, art.plan_info()) if "previous" in wants or settle \
+            else None
+        prev = Inputs(self.p.store, node.name, donor[0].key) if donor is not None else None
         if "previous" in wants:       # its own newest artifact of the same identity, or None
-            donor = find_donor(self.p, node, art.plan_info())
-            kwargs["previous"] = (Inputs(self.p.store, node.name, donor[0].key)
-                                  if donor is not None else None)
+            kwargs["previous"] = prev
+        kept = {k: 0 for k in settle if k != "attrs"}
         try:
             for i, (t0, t1, arrays) in enumerate(si.fn(cfg=node.cfg, chunk=chunk, **kwargs)):
                 if i not in done:
+                    if prev is not None:          # within its precision of the previous
+                        for k in kept:            # chunk: that chunk, linked (see settle)
+                            v = arrays.get(k)
+                            if isinstance(v, Unchanged) or v is None:
+                                continue
+                            old = np.asarray(prev[k][t0:t1])
+                            v = np.asarray(v)
+                            if old.shape == v.shape and old.dtype == v.dtype and \
+                                    _within(v, old, settle[k]):
+                                arrays[k] = Unchanged(prev, k)
+                                kept[k] += 1
                     linked = {}
                     for k, v in list(arrays.items()):
                         if isinstance(v, Unchanged):   # the same values as that artifact's
@@ -699,6 +717,11 @@ class _Run:
             bar.close()
             if "progress" in helpers:
                 helpers["progress"].close()
+        if prev is not None and kept:
+            attrs["settled"] = {"from": prev.key, "kept": kept,
+                                "of": {k: n_chunks for k in kept}}
+            self.line(node.name, "kept the previous values within its precision: " + ", ".join(
+                f"{k} {kept[k]}/{n_chunks}" for k in kept))
         return ("resumed" if done else "ran"), n_chunks - len(done)
 
     def _whole(self, node, art, views, attrs):

@@ -296,3 +296,20 @@ def t_stream(src, *, cfg, chunk=8, attrs=None, previous=None):
             total += float(np.asarray(src["img"][t, :2, :2], np.float64).sum())
             vals.append(total)
         yield t0, t0 + len(vals), {"s": np.array(vals)}
+
+
+@stage("t_ema", impl="np", config=NoCfg, kind="streaming", auto=False,
+       inputs={"src": "t_loc"}, outputs={"e": "f64[T] a.u."},
+       prepare=lambda c, src: {"dims": {"T": src["img"].shape[0]}},
+       spread="causal", settle={"e": 1e-6})
+def t_ema(src, *, cfg, chunk=8):
+    """A running average of the frames' means (a tenth of the past kept per frame): a change
+    fades through later frames and is below 1e-6 some 6 frames on."""
+    T = src["img"].shape[0]
+    _logged("t_ema", slice(0, T))
+    e, out = 0.0, []
+    for t in range(T):
+        e = 0.1 * e + 0.9 * float(np.asarray(src["img"][t], np.float64).mean())
+        out.append(e)
+    for t0 in range(0, T, chunk):
+        yield t0, min(T, t0 + chunk), {"e": np.array(out[t0:t0 + chunk])}

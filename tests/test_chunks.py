@@ -298,3 +298,30 @@ def test_a_streaming_stage_takes_its_previous_chunks_where_what_it_reads_is_equa
     executor.run(fresh, quiet=True)
     np.testing.assert_array_equal(values(q), values(fresh))
     assert not np.array_equal(values(q), values(p))
+
+
+def test_a_streaming_stage_settles_the_chunks_its_change_has_faded_from(tmp_path):
+    """t_ema (streaming, causal, settle 1e-6): frame 17's change fades tenfold a frame; the
+    chunks where it is below 1e-6 keep the previous values (links), the others are fresh."""
+    def plan(store, edit):
+        return dag.plan(dag.load_config(values={**_cfg(tmp_path, edit=edit).values,
+                                                "store": str(tmp_path / store)}), until="t_ema")
+
+    def values(p):
+        return np.asarray(p.store.artifact("t_ema", p.nodes["t_ema"].key).array("e")[...])
+
+    executor.run(plan("s", -1), quiet=True)
+    old = values(plan("s", -1))
+    p = plan("s", 17)
+    executor.run(p, quiet=True)
+    fresh = plan("fresh", 17)
+    executor.run(fresh, quiet=True)
+    got, want = values(p), values(fresh)
+    settled = p.store.artifact("t_ema", p.nodes["t_ema"].key).attrs()["settled"]
+    k = settled["kept"]["e"]
+    moved = np.abs(want - old).reshape(10, 4).max(axis=1)
+    assert k == int((moved <= 1e-6).sum()) and 5 <= k < 10   # chunks 0..3 and the faded ones
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
+    for i in np.flatnonzero(moved > 1e-6):                    # changed chunks: fresh values
+        np.testing.assert_array_equal(got[4 * i:4 * i + 4], want[4 * i:4 * i + 4])
+    assert not np.array_equal(got, want)

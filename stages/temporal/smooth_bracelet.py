@@ -99,8 +99,10 @@ def _fit_inputs(cfg, splat, pose, place, camera, srgb, regions, **_views) -> dic
        kind="streaming",
        inputs={"splat": "splat", "pose": "pose", "place": "place", "camera": "camera",
                "srgb": "srgb", "regions": "regions"},
-       prepare=_fit_inputs, spread=lambda c: ("causal", c.window // 2), default=True,
-       version=2)
+       prepare=_fit_inputs, spread=lambda c: ("causal", c.window // 2),
+       # half an 8-bit level: a warm-started fit's change that fades through the clip after
+       # an edit stops at the chunks where it no longer shows in the video
+       settle={"rgb": 0.5 / 255}, default=True, version=2)
 def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindowCfg,
                      chunk: int = 8, progress, attrs=None, previous=None):
     """Per frame, the bracelet's SH colours fitted (Adam) to the refined frames of a window;

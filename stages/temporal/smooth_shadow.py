@@ -74,6 +74,7 @@ def carried_frame(src, enh, bg, m, r_carried, r_own, cfg: FlowCfg):
 
 
 @stage("smooth-shadow", impl="flow", config=FlowCfg, kind="per_frame",
+       window=lambda c: c.every,          # a frame reads the keyframes on either side of it
        outputs={"frames": "u8[T,H,W,3] sRGB, I_interp"},
        inputs={"srgb": "srgb", "preview": "preview", "regions": "regions"},
        dims_from="preview", delta={"frames": "srgb.frames"}, default=True, version=3)
