@@ -189,7 +189,11 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
     arguments gets the engine's: `log(msg)` (one line, kept in the artifact) and
     `progress(total, what) -> update(n=1)`; stages never print or draw bars themselves. A
     per-frame stage function that takes `attrs` gets its artifact's attrs (what its prepare()
-    found about the whole clip; they enter every chunk's signature).
+    found about the whole clip; they enter every chunk's signature); a streaming one gets
+    them too. A whole-clip or streaming stage function that takes `previous` gets its own
+    newest other artifact of the same identity (an `Inputs` view, or None), to take what it
+    would compute the same from it: a streaming stage may yield `unchanged(previous, name)`
+    for a chunk (stored as links), a whole-clip one may link its files (encode's segments).
     aliases: other names for `--until`.
     window: for a per-frame stage, how many frames either side of a chunk the chunk's outputs
     depend on (0: only its own frames), or a function of the config giving it. With it, a run whose key changed only because inputs

@@ -475,6 +475,7 @@ class _Run:
         self.verbose = False
         self.stop_now = False       # a second Ctrl-C: the CLI exits without waiting
         self.reused: dict[str, tuple[int, str]] = {}   # stage -> (chunks reused, donor key)
+        self.filehash = None        # the store's file-hash memo, loaded by the first export
 
     def say(self, msg: str) -> None:
         """A line the user must see even with --quiet (an interrupt)."""
@@ -739,6 +740,10 @@ class _Run:
             start = time.perf_counter()
             helpers = self._helpers(node, attrs)
             kwargs.update(helpers)
+            if "previous" in _params(si.fn):    # its newest artifact of the same identity
+                donor = find_donor(self.p, node)
+                kwargs["previous"] = (Inputs(self.p.store, node.name, donor[0].key)
+                                      if donor is not None else None)
             try:
                 out = dict(si.fn(cfg=node.cfg, **kwargs) or {})
             finally:
@@ -822,7 +827,9 @@ class _Run:
         hashes = art.done_info().get("file_hash", {})
         # an export already there is checked by its hash, memoised by path / size / mtime in
         # the store (a cached run does not read the videos again)
-        fh = FileHashCache(self.p.store.filehash_path())
+        if self.filehash is None:       # one memo per run, read once
+            self.filehash = FileHashCache(self.p.store.filehash_path())
+        fh = self.filehash
         for fname, dest in exports.items():
             if not dest:
                 continue

@@ -29,6 +29,22 @@ CLIP = ROOT.parent / "shared" / "data" / "videos" / "handpose3d_cam1_test.mp4"
 START = 230
 
 
+def _inodes(path: Path) -> set[int]:
+    return {os.lstat(os.path.join(r, f)).st_ino for r, _d, fs in os.walk(path) for f in fs}
+
+
+def _new_bytes(path: Path, old: set[int]) -> int:
+    """Bytes under path in files (each inode once) that were not in the store before."""
+    seen, total = set(), 0
+    for root, _dirs, files in os.walk(path):
+        for f in files:
+            st = os.lstat(os.path.join(root, f))
+            if st.st_ino not in old and st.st_ino not in seen:
+                seen.add(st.st_ino)
+                total += st.st_size
+    return total
+
+
 def _du(path: Path) -> int:
     """Bytes on disk under path, each hard-linked file once (as `du` counts)."""
     seen, total = set(), 0
@@ -73,6 +89,7 @@ def main() -> None:
 
         full, _ = run()
         size0 = _du(tmp / "store")
+        before = _inodes(tmp / "store")
         img = cv2.imread(str(folder / f"f{a.edit:04d}.png"))
         img[8:16, 8:16] = 255 - img[8:16, 8:16]
         cv2.imwrite(str(folder / f"f{a.edit:04d}.png"), img)
@@ -81,15 +98,19 @@ def main() -> None:
                              capture_output=True, text=True).stdout
         edit, r = run()
         size1 = _du(tmp / "store")
+        grew = {name: _new_bytes(tmp / "store" / "artifacts" / name / st["key"], before)
+                for name, st in r.manifest["stages"].items()}
     print(f"handpose3d cam1, {a.frames} frames 640x640, frame {a.edit} edited (8x8 patch), "
           f"workers={a.workers}")
     print(f"full run {full:.1f} s; rerun after the edit {edit:.1f} s ({edit / full:.2f}x)")
     print(f"store {size0 / 2**20:.0f} MiB -> {size1 / 2**20:.0f} MiB "
           f"(+{(size1 - size0) / max(size0, 1):.1%} of the first run's store)")
-    print(f"{'stage':>16} {'status':>8} {'chunks run':>11} {'reused':>7} {'s':>7}")
+    print(f"{'stage':>16} {'status':>8} {'chunks run':>11} {'reused':>7} {'s':>7} "
+          f"{'new MiB':>8}")
     for name, st in r.manifest["stages"].items():
         print(f"{name:>16} {st['status']:>8} {str(st.get('chunks_run', '')):>11} "
-              f"{str(st.get('chunks_reused', '')):>7} {st['seconds']:7.2f}")
+              f"{str(st.get('chunks_reused', '')):>7} {st['seconds']:7.2f} "
+              f"{grew[name] / 2**20:8.2f}")
     print("\nflow run -n before the rerun said:\n" + dry)
 
 

@@ -235,6 +235,22 @@ _WRITING: dict[str, _Writing] = {}
 _WRITING_LOCK = threading.Lock()
 
 
+def _stamp(st) -> list[int]:
+    return [st.st_ino, st.st_size, st.st_mtime_ns]
+
+
+def object_entry_holds(root: Path, entry: Path):
+    """(path, stat) of the chunk file a content-addressing index entry names, while it is
+    still the file the entry was written for (same inode, size and mtime); else None."""
+    try:
+        e = json.loads(entry.read_text())
+        q = root / e["path"]
+        sq = q.stat()
+        return (q, sq) if _stamp(sq) == e["stat"] else None
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 class Artifact:
     """One (stage, key) artifact in the store."""
 
@@ -502,14 +518,9 @@ class Artifact:
                 continue
             key = hashlib.sha256((layout + value_hash).encode()).hexdigest()
             entry = root / "objects" / key[:2] / f"{key[2:]}.json"
-            try:
-                e = json.loads(entry.read_text())
-                q = root / e["path"]
-                sq = q.stat()
-                ok = [sq.st_ino, sq.st_size, sq.st_mtime_ns] == e["stat"]
-            except (OSError, ValueError, KeyError, TypeError):
-                ok = False
-            if ok:
+            held = object_entry_holds(root, entry)
+            if held is not None:
+                q, sq = held
                 if sq.st_ino != st.st_ino:
                     tmp = f.with_name(f".{f.name}.{os.getpid()}.{time.monotonic_ns()}.partial")
                     try:
@@ -521,7 +532,7 @@ class Artifact:
             try:                        # not atomic: a torn entry reads as none, is redone
                 entry.parent.mkdir(parents=True, exist_ok=True)
                 entry.write_text(json.dumps({"path": str(f.relative_to(root)),
-                                             "stat": [st.st_ino, st.st_size, st.st_mtime_ns]}))
+                                             "stat": _stamp(st)}))
             except OSError:
                 pass
 

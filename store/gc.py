@@ -21,7 +21,6 @@ and no tmp/ (whole-clip stages stage their files locally).
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -115,15 +114,11 @@ def _stale_objects(store: Store) -> None:
     d = store.root / "objects"
     if not d.is_dir() or d.is_symlink():
         return
+    from .artifact import object_entry_holds
+
     for entry in d.glob("*/*.json"):
-        try:
-            e = json.loads(entry.read_text())
-            st = (store.root / e["path"]).stat()
-            if [st.st_ino, st.st_size, st.st_mtime_ns] == e["stat"]:
-                continue
-        except (OSError, ValueError, KeyError, TypeError):
-            pass
-        entry.unlink(missing_ok=True)
+        if object_entry_holds(store.root, entry) is None:
+            entry.unlink(missing_ok=True)
 
 
 def _with_bases(store: Store, keys: set) -> set:

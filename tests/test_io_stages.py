@@ -133,3 +133,39 @@ def test_decode_says_when_end_is_past_the_clip(tmp_path):
     assert g["frames"].shape[0] == 7                      # 80..86: clamped, and said
     assert any("end=500 is past the clip's end" in ln and "87 frames" in ln
                for ln in g.attrs["log"])
+
+
+def test_encode_reencodes_only_the_segments_an_edit_touched(tmp_path):
+    """40 frames in chunks of 8: two segments (0..31, 32..39). An edited PNG in frame 35
+    re-encodes the second; the first is the previous artifact's file (a hard link), so the
+    new video's frames 0..31 decode exactly as before; the joined video has every frame at
+    the source rate and shows the edit."""
+    import cv2
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    rng = np.random.default_rng(3)
+    base = rng.integers(0, 255, (48, 64, 3), np.uint8)
+    for i in range(40):
+        cv2.imwrite(str(folder / f"f{i:03d}.png"), np.roll(base, i, axis=1))
+    sections = dict(decode={"impl": "file", "path": str(folder)},
+                    encode={"input": "decode", "output": str(tmp_path / "a.mp4"),
+                            "contact_sheet": None})
+    _, p = _run(tmp_path, "encode", **sections)
+    art0 = p.store.artifact("encode", p.nodes["encode"].key)
+    segs0 = sorted(f for f in art0.done_info()["files"] if f.startswith("seg-video-"))
+    assert len(segs0) == 2
+    img = np.roll(base, 35, axis=1)
+    img[10:30, 10:40] = 255
+    cv2.imwrite(str(folder / "f035.png"), img)
+    sections["encode"]["output"] = str(tmp_path / "b.mp4")
+    _, q = _run(tmp_path, "encode", **sections)
+    art1 = q.store.artifact("encode", q.nodes["encode"].key)
+    segs1 = sorted(f for f in art1.done_info()["files"] if f.startswith("seg-video-"))
+    assert segs1[0] == segs0[0] and segs1[1] != segs0[1]
+    assert (art1.file_path(segs1[0]).stat().st_ino == art0.file_path(segs0[0]).stat().st_ino)
+    a, b = (list(_video.iter_frames(_video.probe(tmp_path / n))) for n in ("a.mp4", "b.mp4"))
+    assert len(a) == len(b) == 40 and abs(_video.probe(tmp_path / "b.mp4").src_fps - 30) < 0.01
+    assert all(np.array_equal(x, y) for x, y in zip(a[:32], b[:32]))
+    assert np.abs(b[35].astype(int) - a[35].astype(int)).max() > 100      # the edit shows
+    assert b[35][14:26, 14:36].mean() > 240                                 # (lossy edges)

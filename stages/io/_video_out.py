@@ -195,6 +195,43 @@ def encode_mp4(frames: Iterable[np.ndarray], path, *, fps: float, audio_from: st
             t.unlink(missing_ok=True)
 
 
+def concat_mp4(parts: list, path, *, fps: float, frames: int, audio_from: str | None = None,
+               audio_start_s: float = 0.0) -> None:
+    """Join H.264 mp4 segments made by encode_mp4 with the same settings (each starts with a
+    key frame) into one mp4 at ``path`` without re-encoding (ffmpeg's concat demuxer, stream
+    copy), then add the audio as encode_mp4 does, cut to ``frames`` at ``fps``. Written to a
+    temporary file renamed into place. Raises VideoError on failure."""
+    out = Path(os.path.abspath(Path(os.fspath(path)).expanduser()))
+    if not parts:
+        raise _err(out, "no segments to join")
+    codec = None
+    if audio_from is not None:
+        codec, _dur = _audio_source(audio_from)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tag = f".{out.stem}.{uuid.uuid4().hex[:8]}"
+    lst, tmp_v = out.with_name(tag + ".list.txt"), out.with_name(tag + ".video.mp4")
+    tmp_av = out.with_name(tag + ".partial.mp4")
+    try:
+        lst.write_text("".join("file '" + str(Path(p).resolve()).replace("'", "'\\''") + "'\n"
+                               for p in parts))
+        rc, log = _run_ffmpeg(["-loglevel", "error", "-y", "-f", "concat", "-safe", "0",
+                               "-i", str(lst), "-map", "0:v:0", "-c", "copy",
+                               *(["-movflags", "+faststart"] if codec is None else []),
+                               "-f", "mp4", str(tmp_v)], 600)
+        if rc != 0:
+            tail = " | ".join(log.strip().splitlines()[-3:])
+            raise _err(out, f"ffmpeg failed joining {len(parts)} segments: {tail}")
+        if codec is not None:
+            _mux_audio(tmp_v, str(audio_from), codec, float(audio_start_s),
+                       (frames + 0.5) / float(fps), tmp_av, out)
+            os.replace(tmp_av, out)
+        else:
+            os.replace(tmp_v, out)
+    finally:
+        for t in (lst, tmp_v, tmp_av):
+            t.unlink(missing_ok=True)
+
+
 # --------------------------------------------------------------------------- images
 
 

@@ -30,16 +30,24 @@ def _encode_inputs(c: EncodeCfg) -> dict:
             **{f"side{i}": name for i, name in enumerate(c.sides)}}
 
 
+SEGMENT_CHUNKS = 4   # the videos are encoded in segments of this many frame chunks
+
+
 @stage("encode", impl="ffmpeg", config=EncodeCfg, inputs=_encode_inputs,
        files=("video.mp4", "contact.png", "side_by_side.mp4"),
        nokey=("output", "contact_sheet", "side_by_side"),
        exports=lambda c: {"video.mp4": c.output, "contact.png": c.contact_sheet,
-                          "side_by_side.mp4": c.side_by_side if c.sides else None}, version=1)
-def encode(frames, source, *, cfg: EncodeCfg, out_dir, progress, **sides) -> dict:
-    """Encode frames as H.264 mp4 at the source fps, with the source audio, and a contact sheet."""
+                          "side_by_side.mp4": c.side_by_side if c.sides else None}, version=2)
+def encode(frames, source, *, cfg: EncodeCfg, out_dir, progress, previous=None,
+           **sides) -> dict:
+    """Encode frames as H.264 mp4 at the source fps, with the source audio, and a contact
+    sheet. The videos are encoded in segments (SEGMENT_CHUNKS frame chunks, each from a key
+    frame) joined without re-encoding; a segment whose frames are the same as one of
+    `previous` (the engine's: this stage's newest artifact of the same identity) is taken
+    from it (a hard link), so an edit re-encodes the segments it touched."""
     import numpy as np
 
-    from stages.io._video_out import contact_sheet, encode_mp4
+    from stages.io._video_out import concat_mp4, contact_sheet
 
     arr = frames["frames"]
     T = arr.shape[0]
@@ -47,46 +55,94 @@ def encode(frames, source, *, cfg: EncodeCfg, out_dir, progress, **sides) -> dic
     fps = float(sattrs.get("fps", 30.0))
     chunk = arr.chunks[0]
     tick = progress(T * (2 if cfg.sides else 1), "encode")
+    audio = sattrs.get("source") if cfg.audio and sattrs.get("has_audio") else None
+    old = set(previous.artifact.done_info().get("files", [])) if previous is not None else set()
 
-    def gen():
-        for t0 in range(0, T, chunk):
-            part = arr[t0:min(T, t0 + chunk)]
+    def read_frames(t0, t1):
+        for c0 in range(t0, t1, chunk):
+            part = arr[c0:min(t1, c0 + chunk)]
             yield from part
             tick(len(part))
 
-    audio = sattrs.get("source") if cfg.audio and sattrs.get("has_audio") else None
-    encode_mp4(gen(), out_dir / "video.mp4", fps=fps, audio_from=audio,
-               audio_start_s=float(sattrs.get("audio_start_s", 0.0)), crf=cfg.crf)
+    parts = _segments("video", [frames], T, chunk, (cfg.crf, "medium", fps), read_frames,
+                      out_dir, previous, old, cfg.crf, fps, "medium", tick)
+    concat_mp4(parts, out_dir / "video.mp4", fps=fps, frames=T, audio_from=audio,
+               audio_start_s=float(sattrs.get("audio_start_s", 0.0)))
     if cfg.sides:
-        _side_by_side([sides[f"side{i}"]["frames"] for i in range(len(cfg.sides))] + [arr],
-                      cfg.sides + [cfg.input], out_dir / "side_by_side.mp4", fps, cfg.crf, tick)
+        views = [sides[f"side{i}"] for i in range(len(cfg.sides))] + [frames]
+        labels = cfg.sides + [cfg.input]
+        Ts = min(v["frames"].shape[0] for v in views)
+        parts = _segments("sides", views, Ts, chunk, (cfg.crf, "veryfast", fps, labels),
+                          lambda t0, t1: _panels([v["frames"] for v in views], labels, t0, t1,
+                                                 chunk, tick),
+                          out_dir, previous, old, cfg.crf, fps, "veryfast", tick)
+        concat_mp4(parts, out_dir / "side_by_side.mp4", fps=fps, frames=Ts)
     picks = np.unique(np.linspace(0, T - 1, min(cfg.sheet_frames, T)).round().astype(int))
     contact_sheet([arr[int(i)] for i in picks], out_dir / "contact.png",
                   labels=[f"frame {int(i)}" for i in picks])
     return {"attrs": {"fps": fps, "frames": T, "audio": bool(audio)}}
 
 
-def _side_by_side(arrays, labels, path, fps: float, crf: int, tick=lambda n: None) -> None:
-    """Panels of several frame arrays (same T, H, W) in one mp4, each labelled."""
-    import cv2
-    import numpy as np
+def _segments(what, views, T, chunk, settings, read, out_dir, previous, old, crf, fps,
+              preset, tick) -> list:
+    """The segment files of one video, in order: seg-WHAT-T0-DIGEST.mp4, the digest naming
+    the settings and the content hashes of the frame chunks it shows (the inputs' chunk
+    markers); one already in `previous` is hard-linked, the others encoded."""
+    import os
+    import shutil
+
+    import xxhash
 
     from stages.io._video_out import encode_mp4
 
-    T = min(a.shape[0] for a in arrays)
-    chunk = arrays[-1].chunks[0]
+    tables = [_chunk_hashes(v) for v in views]
+    seg = chunk * SEGMENT_CHUNKS
+    out = []
+    for t0 in range(0, T, seg):
+        t1 = min(T, t0 + seg)
+        name = None
+        if all(h is not None for h in tables):
+            d = xxhash.xxh3_128(repr((what, settings, t0, t1)).encode())
+            for h in tables:
+                d.update(repr(h[t0 // chunk:-(-t1 // chunk)]).encode())
+            name = f"seg-{what}-{t0:06d}-{d.hexdigest()[:20]}.mp4"
+        path = out_dir / (name or f"seg-{what}-{t0:06d}.mp4")
+        if name is not None and name in old:
+            src = previous.artifact.file_path(name)
+            try:
+                os.link(src, path)
+            except OSError:
+                shutil.copyfile(src, path)
+            tick(t1 - t0)
+        else:
+            encode_mp4(read(t0, t1), path, fps=fps, crf=crf, preset=preset)
+        out.append(path)
+    return out
 
-    def gen():
-        for t0 in range(0, T, chunk):
-            parts = [np.asarray(a[t0:min(T, t0 + chunk)]) for a in arrays]
-            for i in range(parts[0].shape[0]):
-                panels = []
-                for lab, p in zip(labels, parts):
-                    im = np.ascontiguousarray(p[i])
-                    cv2.putText(im, lab, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255),
-                                2, cv2.LINE_AA)
-                    panels.append(im)
-                yield np.hstack(panels)
-            tick(parts[0].shape[0])
 
-    encode_mp4(gen(), path, fps=fps, crf=crf, preset="veryfast")   # a viewing aid: speed first
+def _chunk_hashes(view) -> list | None:
+    """The content hash of each zarr chunk of a frames input (its chunk markers' parts), or
+    None where they are not all known."""
+    art = view.artifact
+    parts = [h for _i, m in sorted(art.chunks_done().items())
+             for h in m.get("parts", {}).get("frames", [])]
+    n = -(-int(view["frames"].shape[0]) // int(view["frames"].chunks[0]))
+    return parts if len(parts) == n else None
+
+
+def _panels(arrays, labels, t0, t1, chunk, tick):
+    """The side-by-side frames t0..t1: the arrays' frames next to each other, labelled."""
+    import cv2
+    import numpy as np
+
+    for c0 in range(t0, t1, chunk):
+        parts = [np.asarray(a[c0:min(t1, c0 + chunk)]) for a in arrays]
+        for i in range(parts[0].shape[0]):
+            panels = []
+            for lab, p in zip(labels, parts):
+                im = np.ascontiguousarray(p[i])
+                cv2.putText(im, lab, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255),
+                            2, cv2.LINE_AA)
+                panels.append(im)
+            yield np.hstack(panels)
+        tick(parts[0].shape[0])
