@@ -28,7 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from store import FileHashCache, Store, tokenize
 from store.hashing import UnhashableError
 
-ENGINE_VERSION = 1
+ENGINE_VERSION = 2   # 2: arrays of frames and maps stored a frame per zarr chunk
 HERE = Path(__file__).resolve().parent
 
 

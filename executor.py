@@ -25,6 +25,7 @@ from dag import (REGISTRY, ConfigError, FlowError, Node, Plan, StageImpl, SweepS
                  _model_error,
                  default_config_path, load_config, load_modules, plan, read_yaml)
 from store import ArraySpec, FileHashCache, LockTimeout, Store
+from store.artifact import frames_per_chunk
 
 
 class Inputs:
@@ -90,8 +91,10 @@ def _specs(si: StageImpl, dims: dict[str, int], chunk: int,
                                 f"of {role}.{src}, which is not an input array of "
                                 f"{o.dtype}{list(shape)}")
             base = (v.stage, v.key, src)
-        out.append(ArraySpec(name, o.dtype, shape, o.dims, o.units, chunk if o.per_t else None,
-                             base))
+        ct = frames_per_chunk(shape, o.dtype, chunk) if o.per_t else None
+        if base is not None:          # stored XOR its base: chunked as the base is
+            ct = v[src].chunks[0]
+        out.append(ArraySpec(name, o.dtype, shape, o.dims, o.units, ct, base))
     return out
 
 
@@ -887,7 +890,7 @@ def export_stage_video(p: Plan, stage: str) -> Path | None:
     if "decode" in p.nodes:
         fps = float(p.store.artifact("decode", p.nodes["decode"].key).group().attrs.get("fps",
                                                                                         fps))
-    T, step = arr.shape[0], arr.chunks[0]
+    T, step = arr.shape[0], max(8, arr.chunks[0])
     encode_mp4((f for t0 in range(0, T, step) for f in arr[t0:min(T, t0 + step)]), dest,
                fps=fps)             # written aside and renamed into place
     return dest

@@ -108,6 +108,28 @@ class ArraySpec:
     base: tuple[str, str, str] | None = None  # (stage, key, output): stored XOR that array
 
 
+FRAME_CHUNK_BYTES = 64 * 1024   # a T array this big per frame is stored a frame per chunk
+
+
+def frames_per_chunk(shape, dtype: str, chunk: int) -> int:
+    """Frames per zarr chunk of a T output computed `chunk` frames at a time: one for arrays
+    of frames and maps (so that a chunk recomputed after an edit of one frame stores that
+    frame anew, and its other frames, being equal, once: content addressing), `chunk` for
+    small per-frame values (one file of a few bytes per frame would cost a disk block)."""
+    import numpy as np
+
+    per_frame = int(np.prod(shape[1:], dtype=np.int64)) * np.dtype(dtype).itemsize
+    return 1 if per_frame >= FRAME_CHUNK_BYTES else chunk
+
+
+def _zarr_chunks(index: int, t0: int, t1: int, ct: int | None) -> list[int]:
+    """The zarr chunk indices along T holding frames [t0, t1) (task chunk `index` when the
+    array is chunked like the tasks)."""
+    if not ct:
+        return [index]
+    return list(range(t0 // ct, -(-t1 // ct)))
+
+
 def create_array(g, s: ArraySpec):
     """The zarr array of one output in group g: its chunking (chunk_t frames along T) and
     codec. With `_cast` this decides the bytes a store holds, so both enter every stage's key
@@ -425,8 +447,13 @@ class Artifact:
         if any(a.get(k) != b.get(k) for k in keys) or (m.get("t0"), m.get("t1")) != (t0, t1) \
                 or not parts or any(z.get("attributes", {}).get("delta") for z in (a, b)):
             return None                        # (a delta's stored bytes are not its values)
-        self.io.link_tree(src.dir / "data" / src_name / "c" / str(index),
-                          self.dir / "data" / name / "c" / str(index))
+        try:
+            ct = int(b["chunk_grid"]["configuration"]["chunk_shape"][0])
+        except (KeyError, IndexError, TypeError, ValueError):
+            return None
+        for j in _zarr_chunks(index, t0, t1, ct):
+            self.io.link_tree(src.dir / "data" / src_name / "c" / str(j),
+                              self.dir / "data" / name / "c" / str(j))
         return list(parts)
 
     def write_chunk(self, index: int, t0: int, t1: int, arrays: dict[str, np.ndarray],
@@ -561,14 +588,17 @@ class Artifact:
         artifact's own: its zarr chunk files are hard-linked (no bytes copied or stored twice;
         copied where links fail), then the marker is written with the donor's hashes."""
         plan = self.plan_info() or {"arrays": []}
-        for name, _dtype, _shape, dims, _units, _ct in plan["arrays"]:
+        for name, _dtype, shape, dims, _units, ct in plan["arrays"]:
             is_t = dims[:1] == ["T"]
             if not is_t and index != 0:
                 continue
-            src = donor.dir / "data" / name / "c"
-            src, dst = (src / str(index), self.dir / "data" / name / "c" / str(index)) if is_t \
-                else (src, self.dir / "data" / name / "c")
-            self.io.link_tree(src, dst)
+            src, dst = donor.dir / "data" / name / "c", self.dir / "data" / name / "c"
+            if not is_t:
+                self.io.link_tree(src, dst)
+                continue
+            c = max(1, min(int(ct or shape[0] or 1), int(shape[0]) or 1))
+            for j in _zarr_chunks(index, int(marker["t0"]), int(marker["t1"]), c):
+                self.io.link_tree(src / str(j), dst / str(j))
         self.io.write_json(self.dir / "chunks" / f"{index}.json",
                            {"t0": marker["t0"], "t1": marker["t1"], "hashes": marker["hashes"],
                             "parts": marker.get("parts", {}), "seconds": 0.0,

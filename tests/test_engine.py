@@ -326,7 +326,7 @@ def test_sweep_runs_shared_stages_once_and_resumes(tmp_path):
     ({"t_map": {"gian": 2}}, r"t_map\.gian: unknown key; valid keys: impl, gain"),
     ({"t_map": {"gain": "lots"}}, r"t_map\.gain: expected float"),
     ({"t_map": {"impl": "nope"}}, r"t_map\.impl: unknown implementation 'nope'; available: mul"),
-    ({"nonsense": 1}, r"nonsense: unknown key; valid keys: chunk, modules, name, store"),
+    ({"nonsense": 1}, r"nonsense: unknown key; valid keys: chunk, modules, name, settle, store"),
     ({"chunk": "eight"}, r"chunk: expected integer"),
 ])
 def test_bad_configs_fail_with_one_clear_line(tmp_path, section, match):

@@ -94,12 +94,16 @@ class Resized:
         return (np.asarray(pts, np.float32) + 0.5) / self.s - 0.5
 
 
+READ = 8   # frames per zarr call at least
+
+
 class FrameCache:
     """frames[t] over a chunked zarr array, reading each chunk once (`blocks` zarr chunks at
     a time: each zarr call costs ~10 ms beside the data's own)."""
 
     def __init__(self, arr, blocks: int = 1):
-        self.arr, self.c = arr, arr.chunks[0] * blocks
+        # at least READ frames a call (arrays of frames are stored a frame per zarr chunk)
+        self.arr, self.c = arr, max(arr.chunks[0], READ) * blocks
         self._k, self._buf = None, None
 
     def __len__(self):

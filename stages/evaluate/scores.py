@@ -38,7 +38,7 @@ def _prepare(cfg, camera, regions, landmarks=None, **_views) -> dict:
     if landmarks is not None and "mask" in landmarks:
         m = landmarks["mask"]
         if tuple(m.shape) == tuple(regions["background"].shape):
-            c = m.chunks[0]
+            c = max(8, m.chunks[0])
             arm = any(bool(np.asarray(m[t0:t0 + c]).any()) for t0 in range(0, m.shape[0], c))
     widths, width = False, None
     if arm and "width_px" in landmarks:

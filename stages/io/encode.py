@@ -30,7 +30,8 @@ def _encode_inputs(c: EncodeCfg) -> dict:
             **{f"side{i}": name for i, name in enumerate(c.sides)}}
 
 
-SEGMENT_CHUNKS = 4   # the videos are encoded in segments of this many frame chunks
+SEGMENT = 32   # frames per segment the videos are encoded in (each from a key frame)
+READ = 8       # frames per read
 
 
 @stage("encode", impl="ffmpeg", config=EncodeCfg, inputs=_encode_inputs,
@@ -41,8 +42,8 @@ SEGMENT_CHUNKS = 4   # the videos are encoded in segments of this many frame chu
 def encode(frames, source, *, cfg: EncodeCfg, out_dir, progress, previous=None,
            **sides) -> dict:
     """Encode frames as H.264 mp4 at the source fps, with the source audio, and a contact
-    sheet. The videos are encoded in segments (SEGMENT_CHUNKS frame chunks, each from a key
-    frame) joined without re-encoding; a segment whose frames are the same as one of
+    sheet. The videos are encoded in segments (SEGMENT frames, each from a key frame) joined
+    without re-encoding; a segment whose frames are the same as one of
     `previous` (the engine's: this stage's newest artifact of the same identity) is taken
     from it (a hard link), so an edit re-encodes the segments it touched."""
     import numpy as np
@@ -53,7 +54,7 @@ def encode(frames, source, *, cfg: EncodeCfg, out_dir, progress, previous=None,
     T = arr.shape[0]
     sattrs = source.attrs
     fps = float(sattrs.get("fps", 30.0))
-    chunk = arr.chunks[0]
+    chunk = READ
     tick = progress(T * (2 if cfg.sides else 1), "encode")
     audio = sattrs.get("source") if cfg.audio and sattrs.get("has_audio") else None
     old = set(previous.artifact.done_info().get("files", [])) if previous is not None else set()
@@ -64,7 +65,7 @@ def encode(frames, source, *, cfg: EncodeCfg, out_dir, progress, previous=None,
             yield from part
             tick(len(part))
 
-    parts = _segments("video", [frames], T, chunk, (cfg.crf, "medium", fps), read_frames,
+    parts = _segments("video", [frames], T, (cfg.crf, "medium", fps), read_frames,
                       out_dir, previous, old, cfg.crf, fps, "medium", tick)
     concat_mp4(parts, out_dir / "video.mp4", fps=fps, frames=T, audio_from=audio,
                audio_start_s=float(sattrs.get("audio_start_s", 0.0)))
@@ -72,7 +73,7 @@ def encode(frames, source, *, cfg: EncodeCfg, out_dir, progress, previous=None,
         views = [sides[f"side{i}"] for i in range(len(cfg.sides))] + [frames]
         labels = cfg.sides + [cfg.input]
         Ts = min(v["frames"].shape[0] for v in views)
-        parts = _segments("sides", views, Ts, chunk, (cfg.crf, "veryfast", fps, labels),
+        parts = _segments("sides", views, Ts, (cfg.crf, "veryfast", fps, labels),
                           lambda t0, t1: _panels([v["frames"] for v in views], labels, t0, t1,
                                                  chunk, tick),
                           out_dir, previous, old, cfg.crf, fps, "veryfast", tick)
@@ -83,11 +84,11 @@ def encode(frames, source, *, cfg: EncodeCfg, out_dir, progress, previous=None,
     return {"attrs": {"fps": fps, "frames": T, "audio": bool(audio)}}
 
 
-def _segments(what, views, T, chunk, settings, read, out_dir, previous, old, crf, fps,
+def _segments(what, views, T, settings, read, out_dir, previous, old, crf, fps,
               preset, tick) -> list:
     """The segment files of one video, in order: seg-WHAT-T0-DIGEST.mp4, the digest naming
-    the settings and the content hashes of the frame chunks it shows (the inputs' chunk
-    markers); one already in `previous` is hard-linked, the others encoded."""
+    the settings and the content hashes of the zarr chunks of frames it shows (the inputs'
+    chunk markers); one already in `previous` is hard-linked, the others encoded."""
     import os
     import shutil
 
@@ -96,15 +97,14 @@ def _segments(what, views, T, chunk, settings, read, out_dir, previous, old, crf
     from stages.io._video_out import encode_mp4
 
     tables = [_chunk_hashes(v) for v in views]
-    seg = chunk * SEGMENT_CHUNKS
     out = []
-    for t0 in range(0, T, seg):
-        t1 = min(T, t0 + seg)
+    for t0 in range(0, T, SEGMENT):
+        t1 = min(T, t0 + SEGMENT)
         name = None
         if all(h is not None for h in tables):
             d = xxhash.xxh3_128(repr((what, settings, t0, t1)).encode())
-            for h in tables:
-                d.update(repr(h[t0 // chunk:-(-t1 // chunk)]).encode())
+            for c, h in tables:
+                d.update(repr(h[t0 // c:-(-t1 // c)]).encode())
             name = f"seg-{what}-{t0:06d}-{d.hexdigest()[:20]}.mp4"
         path = out_dir / (name or f"seg-{what}-{t0:06d}.mp4")
         if name is not None and name in old:
@@ -120,14 +120,14 @@ def _segments(what, views, T, chunk, settings, read, out_dir, previous, old, crf
     return out
 
 
-def _chunk_hashes(view) -> list | None:
-    """The content hash of each zarr chunk of a frames input (its chunk markers' parts), or
-    None where they are not all known."""
+def _chunk_hashes(view) -> tuple[int, list] | None:
+    """(frames per zarr chunk, the content hash of each zarr chunk) of a frames input (its
+    chunk markers' parts), or None where they are not all known."""
     art = view.artifact
     parts = [h for _i, m in sorted(art.chunks_done().items())
              for h in m.get("parts", {}).get("frames", [])]
-    n = -(-int(view["frames"].shape[0]) // int(view["frames"].chunks[0]))
-    return parts if len(parts) == n else None
+    c = int(view["frames"].chunks[0])
+    return (c, parts) if len(parts) == -(-int(view["frames"].shape[0]) // c) else None
 
 
 def _panels(arrays, labels, t0, t1, chunk, tick):
