@@ -345,13 +345,13 @@ def dry_run(p: Plan, force: str | None = None) -> list[list[str]]:
     chunk = p.config.chunk
     rows = []
     pending: set[str] = set()
-    # per stage: (frames whose values may change, or None for all; exact) for those that run
-    change: dict[str, tuple[set[int] | None, bool]] = {}
+    # per stage that runs: (frames whose values may change, or None for all; exact); "cached"
+    change: dict[str, tuple[set[int] | None, bool] | str] = {}
     for name, node in p.nodes.items():
         art = p.store.artifact(name, node.key)
         if art.is_done() and name not in forced:
             rows.append([name, "cached", ""])
-            change[name] = (set(), True)
+            change[name] = "cached"     # its changes: against what a stage downstream read
             continue
         pending.add(name)
         si = node.impl
@@ -403,7 +403,10 @@ def _predict(p: Plan, node: Node, donor, change: dict, T: int | None):
             got = None
         return (got, True, "changed source frames" if got is not None else "its source changed",
                 None)
-    ups = [change.get(up, (None, True)) for up in node.inputs.values()]
+    read = donor[0].attrs().get("inputs") or {}      # the input keys the previous one read
+    ups = [(_changed_between(p, up, read.get(role), p.nodes[up].key), True)
+           if change.get(up, "cached") == "cached" else change[up]
+           for role, up in node.inputs.items()]
     exact = all(e for _f, e in ups)
     if any(f is None for f, _e in ups):
         return None, exact, "an input may change every frame", None
@@ -430,6 +433,42 @@ def _predict(p: Plan, node: Node, donor, change: dict, T: int | None):
         return (set(range(max(0, min(changed) - reach), T)), exact, "declared spread: causal",
                 None)
     return None, exact, "declared spread: all frames", None
+
+
+def _changed_between(p: Plan, stage: str, old_key: str | None, key: str) -> set[int] | None:
+    """The frames in which artifact `key` of a stage (done) differs from `old_key` (what a
+    previous artifact downstream read): from their per-chunk content hashes; None (all) where
+    that cannot be told (the old one is gone, a whole output or the attrs differ)."""
+    if old_key == key:
+        return set()
+    if old_key is None:
+        return None
+    a, b = p.store.artifact(stage, old_key), p.store.artifact(stage, key)
+    if not (a.is_done() and b.is_done()) or _stage_attrs(a) != _stage_attrs(b):
+        return None
+    pa, pb = a.plan_info() or {}, b.plan_info() or {}
+    if [x[:4] + x[5:] for x in pa.get("arrays", [])] != \
+            [x[:4] + x[5:] for x in pb.get("arrays", [])]:
+        return None
+    ma, mb = a.chunks_done(), b.chunks_done()
+    out: set[int] = set()
+    for name, _dt, shape, dims, _u, ct in pb.get("arrays", []):
+        if dims[:1] != ["T"]:
+            ha = next((m["hashes"].get(name) for m in ma.values() if name in m["hashes"]), 0)
+            hb = next((m["hashes"].get(name) for m in mb.values() if name in m["hashes"]), 1)
+            if ha != hb:
+                return None
+            continue
+        T = int(shape[0])
+        c = max(1, min(int(ct or T or 1), T or 1))
+        xa = [h for _i, m in sorted(ma.items()) for h in m.get("parts", {}).get(name, [])]
+        xb = [h for _i, m in sorted(mb.items()) for h in m.get("parts", {}).get(name, [])]
+        if len(xa) != len(xb) or len(xa) != -(-T // c):
+            return None
+        for j, (u, v) in enumerate(zip(xa, xb)):
+            if u != v:
+                out.update(range(j * c, min(T, j * c + c)))
+    return out
 
 
 def _described(si, frames, exact, how, T, chunk, donor, run) -> str:

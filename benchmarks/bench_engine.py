@@ -358,15 +358,17 @@ def bench_write(tmp: Path, a) -> None:
     import zarr
 
     from store import ArraySpec, Store
-    from store.artifact import create_array
+    from store.artifact import create_array, frames_per_chunk
 
     t = 32 if a.quick else 96
-    chunk_t = 8
+    chunk_t = 8                 # frames per task (write_chunk); zarr chunks as the engine's
     reps = 3 if a.quick else 7
     arrays = [("u8 video", ArraySpec("frames", "uint8", (t, 480, 640, 3), ("T", "H", "W", "3"),
-                                     "sRGB", chunk_t), _video(t, 480, 640)),
+                                     "sRGB", frames_per_chunk((t, 480, 640, 3), "uint8",
+                                                              chunk_t)), _video(t, 480, 640)),
               ("f16 map", ArraySpec("depth", "float16", (t, 480, 640), ("T", "H", "W"), "m",
-                                    chunk_t), _map(t, 480, 640))]
+                                    frames_per_chunk((t, 480, 640), "float16", chunk_t)),
+               _map(t, 480, 640))]
     rows, codecs = [], set()
     for label, spec, data in arrays:
         ref = create_array(zarr.open_group(tmp / f"ref-{spec.name}", mode="w", zarr_format=3),

@@ -240,9 +240,14 @@ def test_dry_run_predicts_chunks_past_stages_that_have_not_run(tmp_path):
     # t_run's frames 9..23 are in its chunks 2..5; t_near's chunk 1 (4..7) reads frame 8
     # through its window: 5 chunks
     assert "5 of 6 chunks (window 1" in rows["t_near"]
+    # camera computed first: t_run's input is then cached, and what changed in it is read
+    # from its chunks' hashes against those t_run's previous artifact read (chunk 2)
+    executor.run(dag.plan(dag.load_config(values=values), until="camera"), quiet=True)
+    rows = {r[0]: r[2] for r in executor.dry_run(p)}
+    assert "cached" in rows["camera"] or rows["camera"] == ""
+    assert "frames 7..23 may change (declared spread: causal)" in rows["t_run"]
     r = executor.run(p, quiet=True)
     rec = r.manifest["stages"]
-    assert rec["camera"]["chunks_run"] == 1
     assert rec["t_near"]["chunks_run"] == 5 and rec["t_near"]["chunks_reused"] == 1
     # a changed parameter: nothing to compare with, every chunk
     q = dag.plan(dag.load_config(values={**values, "chunk": 6}), until="t_near")
