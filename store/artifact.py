@@ -240,6 +240,9 @@ class _Writing:
                 self._arrays[name] = self._group[name]
             return self._arrays[name]
 
+    def ndim(self, name: str) -> int:
+        return len(self.array(name).shape)
+
     def layout(self, name: str) -> str | None:
         """The array's zarr.json without its attributes (what content addressing keys on)."""
         with self._lock:
@@ -534,13 +537,14 @@ class Artifact:
         if layout is None:
             return
         root = self.store.root
+        ndim = w.ndim(name)
         for j, value_hash in chunks:
-            d = self.dir / "data" / name / "c" / str(j)
-            files = [q for q in d.rglob("*") if q.is_file()] if d.is_dir() else []
-            if len(files) != 1:
-                continue
-            f = files[0]
-            st = f.stat()
+            # zarr's default chunk keys: c/j/0/0/... (one chunk across the other axes)
+            f = self.dir.joinpath("data", name, "c", str(j), *["0"] * (ndim - 1))
+            try:
+                st = os.stat(f)
+            except OSError:                       # not written (all fill value) or another
+                continue                          # layout: left alone
             if st.st_size < 4096:
                 continue
             key = hashlib.sha256((layout + value_hash).encode()).hexdigest()
