@@ -292,7 +292,7 @@ def test_bad_requests_get_400_with_one_line_of_json(server):
 
 
 def test_idle_connections_hold_no_thread_and_are_closed_after_the_timeout(server, monkeypatch):
-    monkeypatch.setattr(_gui, "TIMEOUT_S", 3.0)
+    monkeypatch.setattr(_gui.server, "TIMEOUT_S", 3.0)
     base = threading.active_count()
     srv, url = _gui.serve(server["session"])
     th = threading.Thread(target=srv.serve_forever, daemon=True)
@@ -304,7 +304,8 @@ def test_idle_connections_hold_no_thread_and_are_closed_after_the_timeout(server
         for c in stalled:                         # a request line, then nothing: holds a worker
             c.sendall(b"GET /api/state HTTP/1.0\r\n")
         time.sleep(0.3)
-        assert threading.active_count() <= base + _gui.WORKERS + 2 + 2   # + watcher, serve loop
+        # the pool, the idle watcher, the serve loop
+        assert threading.active_count() <= base + _gui.server.WORKERS + 2 + 2
         t0 = time.monotonic()
         r = urllib.request.Request(url.split("/?")[0] + "/api/state",
                                    headers={"X-Flow-Token": url.split("token=")[1]})
@@ -315,7 +316,7 @@ def test_idle_connections_hold_no_thread_and_are_closed_after_the_timeout(server
         for c in idle + stalled:                  # closed by the server after TIMEOUT_S
             assert c.recv(1) == b""
         assert time.monotonic() - t0 < 3.0 + 5
-        assert threading.active_count() <= base + _gui.WORKERS + 2 + 2
+        assert threading.active_count() <= base + _gui.server.WORKERS + 2 + 2
     finally:
         for c in idle + stalled:
             c.close()
