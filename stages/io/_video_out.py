@@ -145,6 +145,18 @@ def _mux_audio(video: Path, audio_from: str, codec: str, start_s: float, duratio
     raise _err(out, f"ffmpeg failed adding audio from {audio_from}: {tail}")
 
 
+def _into_place(tmp_v: Path, tmp_av: Path, out: Path, audio_from, codec, start_s: float,
+                n: int, fps: float) -> None:
+    """Rename the finished video `tmp_v` to `out`, with `audio_from`'s audio (codec: its
+    codec, None for none) muxed in through `tmp_av` and cut to the n frames' length."""
+    if codec is not None:
+        _mux_audio(tmp_v, str(audio_from), codec, float(start_s), (n + 0.5) / float(fps),
+                   tmp_av, out)
+        os.replace(tmp_av, out)
+    else:
+        os.replace(tmp_v, out)
+
+
 def encode_mp4(frames: Iterable[np.ndarray], path, *, fps: float, audio_from: str | None = None,
                audio_start_s: float = 0.0, crf: int = 18, preset: str = "medium") -> None:
     """Encode u8[H,W,3] RGB frames to an H.264 (libx264, yuv420p, +faststart) mp4 at ``path``.
@@ -184,12 +196,7 @@ def encode_mp4(frames: Iterable[np.ndarray], path, *, fps: float, audio_from: st
     try:
         n = _pipe_video(frames, tmp_v, out, float(fps), int(crf), faststart=codec is None,
                         preset=preset)
-        if codec is not None:
-            _mux_audio(tmp_v, str(audio_from), codec, float(audio_start_s),
-                       (n + 0.5) / float(fps), tmp_av, out)
-            os.replace(tmp_av, out)
-        else:
-            os.replace(tmp_v, out)
+        _into_place(tmp_v, tmp_av, out, audio_from, codec, audio_start_s, n, fps)
     finally:
         for t in (tmp_v, tmp_av):
             t.unlink(missing_ok=True)
@@ -221,12 +228,7 @@ def concat_mp4(parts: list, path, *, fps: float, frames: int, audio_from: str | 
         if rc != 0:
             tail = " | ".join(log.strip().splitlines()[-3:])
             raise _err(out, f"ffmpeg failed joining {len(parts)} segments: {tail}")
-        if codec is not None:
-            _mux_audio(tmp_v, str(audio_from), codec, float(audio_start_s),
-                       (frames + 0.5) / float(fps), tmp_av, out)
-            os.replace(tmp_av, out)
-        else:
-            os.replace(tmp_v, out)
+        _into_place(tmp_v, tmp_av, out, audio_from, codec, audio_start_s, frames, fps)
     finally:
         for t in (lst, tmp_v, tmp_av):
             t.unlink(missing_ok=True)
