@@ -68,7 +68,7 @@ def test_rerun_computes_nothing_and_status_says_done(demo):
     every = {"scene", "decode", "camera", "splat", "landmarks", "place", "track", "pose", "depth",
              "render",
              "occlude", "preview", "decompose", "normals", "regions", "relight", "shadow", "srgb",
-             "smooth-bracelet", "smooth-shadow", "blend", "metrics", "encode"}
+             "smooth-bracelet", "smooth-shadow", "blend", "scores", "metrics", "encode"}
     assert set(m["stages"]) == every
     r = subprocess.run([sys.executable, "-m", "cli", "status", str(cfg)], cwd=tmp,
                        capture_output=True, text=True, timeout=120)
