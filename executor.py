@@ -105,24 +105,16 @@ def _prepare(si: StageImpl, cfg, views) -> dict:
     return {"dims": _bind_dims(views), "attrs": {}}
 
 
-def _params(fn) -> set[str]:
-    import inspect
-
-    try:
-        return set(inspect.signature(fn).parameters)
-    except (TypeError, ValueError):
-        return set()
-
-
 def _wants(fn) -> set[str]:
-    """Which of the engine's helpers (`log`, `progress`) a stage function takes."""
+    """Which of the engine's helpers (`log`, `progress`, `attrs`, `previous`) a stage function
+    takes."""
     import inspect
 
     try:
         params = inspect.signature(fn).parameters
     except (TypeError, ValueError):
         return set()
-    return {n for n in ("log", "progress", "attrs") if n in params}
+    return {n for n in ("log", "progress", "attrs", "previous") if n in params}
 
 
 class StageLog:
@@ -225,17 +217,14 @@ def chunk_signatures(p: Plan, node: Node, bounds, prepared: dict | None = None
         art = p.store.artifact(up, p.nodes[up].key)
         if not art.is_done():
             return None
-        markers = sorted(art.chunks_done().values(), key=lambda m: m["t0"])
-        tables, whole = {}, {}
-        for name, _dt, shape, dims, _u, ct in (art.plan_info() or {"arrays": []})["arrays"]:
-            if dims[:1] == ["T"]:
-                parts = [h for m in markers for h in m.get("parts", {}).get(name, [])]
-                c = max(1, min(int(ct or shape[0] or 1), int(shape[0]) or 1))
-                if len(parts) != -(-int(shape[0]) // c):
-                    return None                    # no per-chunk hashes: no reuse
-                tables[name] = (c, parts)
-            else:
-                whole[name] = next((m["hashes"][name] for m in markers
+        markers = art.chunks_done()
+        tables = art.part_hashes(markers)
+        if any(ps is None for _c, ps in tables.values()):
+            return None                            # no per-chunk hashes: no reuse
+        whole = {}
+        for name, _dt, _shape, dims, _u, _ct in (art.plan_info() or {"arrays": []})["arrays"]:
+            if dims[:1] != ["T"]:
+                whole[name] = next((m["hashes"][name] for m in markers.values()
                                     if name in m.get("hashes", {})), None)
         ins.append((role, tables, sorted(whole.items()), _stage_attrs(art)))
     if prepared:
@@ -451,19 +440,17 @@ def _changed_between(p: Plan, stage: str, old_key: str | None, key: str) -> set[
             [x[:4] + x[5:] for x in pb.get("arrays", [])]:
         return None
     ma, mb = a.chunks_done(), b.chunks_done()
+    ta, tb = a.part_hashes(ma), b.part_hashes(mb)
     out: set[int] = set()
-    for name, _dt, shape, dims, _u, ct in pb.get("arrays", []):
+    for name, _dt, shape, dims, _u, _ct in pb.get("arrays", []):
         if dims[:1] != ["T"]:
             ha = next((m["hashes"].get(name) for m in ma.values() if name in m["hashes"]), 0)
             hb = next((m["hashes"].get(name) for m in mb.values() if name in m["hashes"]), 1)
             if ha != hb:
                 return None
             continue
-        T = int(shape[0])
-        c = max(1, min(int(ct or T or 1), T or 1))
-        xa = [h for _i, m in sorted(ma.items()) for h in m.get("parts", {}).get(name, [])]
-        xb = [h for _i, m in sorted(mb.items()) for h in m.get("parts", {}).get(name, [])]
-        if len(xa) != len(xb) or len(xa) != -(-T // c):
+        T, (c, xa), (_c, xb) = int(shape[0]), ta[name], tb[name]
+        if xa is None or xb is None:
             return None
         for j, (u, v) in enumerate(zip(xa, xb)):
             if u != v:
@@ -721,7 +708,7 @@ class _Run:
         g = art.group("r+")
         helpers = self._helpers(node, attrs)
         kwargs.update(helpers)
-        wants = _wants(si.fn) | ({"previous"} if "previous" in _params(si.fn) else set())
+        wants = _wants(si.fn)
         if "attrs" in wants:
             kwargs["attrs"] = dict(attrs)
         settle = si.settle if self.p.config.settle else {}
@@ -782,7 +769,7 @@ class _Run:
             start = time.perf_counter()
             helpers = self._helpers(node, attrs)
             kwargs.update(helpers)
-            if "previous" in _params(si.fn):    # its newest artifact of the same identity
+            if "previous" in _wants(si.fn):     # its newest artifact of the same identity
                 donor = find_donor(self.p, node)
                 kwargs["previous"] = (Inputs(self.p.store, node.name, donor[0].key)
                                       if donor is not None else None)
@@ -923,13 +910,14 @@ def export_stage_video(p: Plan, stage: str) -> Path | None:
     dest = export_path(f"out/{{name}}/{stage}.mp4", p)
     if dest.exists() and dest.stat().st_mtime >= art.done_mtime():
         return dest
+    from stages.common.frames import READ
     from stages.io._video_out import encode_mp4
 
     fps = 30.0
     if "decode" in p.nodes:
         fps = float(p.store.artifact("decode", p.nodes["decode"].key).group().attrs.get("fps",
                                                                                         fps))
-    T, step = arr.shape[0], max(8, arr.chunks[0])
+    T, step = arr.shape[0], max(READ, arr.chunks[0])
     encode_mp4((f for t0 in range(0, T, step) for f in arr[t0:min(T, t0 + step)]), dest,
                fps=fps)             # written aside and renamed into place
     return dest

@@ -122,6 +122,12 @@ def frames_per_chunk(shape, dtype: str, chunk: int) -> int:
     return 1 if per_frame >= FRAME_CHUNK_BYTES else chunk
 
 
+def t_chunk(ct, shape) -> int:
+    """Frames per zarr chunk of a T array whose plan records `ct` (None: one chunk)."""
+    T = int(shape[0])
+    return max(1, min(int(ct or T or 1), T or 1))
+
+
 def _zarr_chunks(index: int, t0: int, t1: int, ct: int | None) -> list[int]:
     """The zarr chunk indices along T holding frames [t0, t1) (task chunk `index` when the
     array is chunked like the tasks)."""
@@ -323,6 +329,19 @@ class Artifact:
                 out[int(stem)] = json.loads(text)
             except ValueError:
                 pass  # unreadable marker: the chunk is redone
+        return out
+
+    def part_hashes(self, markers: dict | None = None) -> dict[str, tuple[int, list | None]]:
+        """Per T output: (frames per zarr chunk, the content hash of each of its zarr chunks in
+        frame order, from the chunk markers; None where some are not known)."""
+        ms = sorted((self.chunks_done() if markers is None else markers).values(),
+                    key=lambda m: m["t0"])
+        out = {}
+        for name, _dtype, shape, dims, _units, ct in (self.plan_info() or {}).get("arrays", []):
+            if dims[:1] == ["T"]:
+                c = t_chunk(ct, shape)
+                parts = [h for m in ms for h in m.get("parts", {}).get(name, [])]
+                out[name] = (c, parts if len(parts) == -(-int(shape[0]) // c) else None)
         return out
 
     def plan_info(self) -> dict | None:
@@ -600,8 +619,7 @@ class Artifact:
             if not is_t:
                 self.io.link_tree(src, dst)
                 continue
-            c = max(1, min(int(ct or shape[0] or 1), int(shape[0]) or 1))
-            for j in _zarr_chunks(index, int(marker["t0"]), int(marker["t1"]), c):
+            for j in _zarr_chunks(index, int(marker["t0"]), int(marker["t1"]), t_chunk(ct, shape)):
                 self.io.link_tree(src / str(j), dst / str(j))
         self.io.write_json(self.dir / "chunks" / f"{index}.json",
                            {"t0": marker["t0"], "t1": marker["t1"], "hashes": marker["hashes"],

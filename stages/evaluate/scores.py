@@ -34,11 +34,13 @@ def _prepare(cfg, camera, regions, landmarks=None, **_views) -> dict:
     They are the artifact's attrs, so they are part of every chunk's signature."""
     import numpy as np
 
+    from stages.common.frames import READ
+
     arm = False
     if landmarks is not None and "mask" in landmarks:
         m = landmarks["mask"]
         if tuple(m.shape) == tuple(regions["background"].shape):
-            c = max(8, m.chunks[0])
+            c = max(READ, m.chunks[0])
             arm = any(bool(np.asarray(m[t0:t0 + c]).any()) for t0 in range(0, m.shape[0], c))
     widths, width = False, None
     if arm and "width_px" in landmarks:

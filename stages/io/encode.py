@@ -31,7 +31,6 @@ def _encode_inputs(c: EncodeCfg) -> dict:
 
 
 SEGMENT = 32   # frames per segment the videos are encoded in (each from a key frame)
-READ = 8       # frames per read
 
 
 @stage("encode", impl="ffmpeg", config=EncodeCfg, inputs=_encode_inputs,
@@ -48,6 +47,7 @@ def encode(frames, source, *, cfg: EncodeCfg, out_dir, progress, previous=None,
     from it (a hard link), so an edit re-encodes the segments it touched."""
     import numpy as np
 
+    from stages.common.frames import READ
     from stages.io._video_out import concat_mp4, contact_sheet
 
     arr = frames["frames"]
@@ -65,18 +65,18 @@ def encode(frames, source, *, cfg: EncodeCfg, out_dir, progress, previous=None,
             yield from part
             tick(len(part))
 
-    parts = _segments("video", [frames], T, (cfg.crf, "medium", fps), read_frames,
-                      out_dir, previous, old, cfg.crf, fps, "medium", tick)
+    parts = _segments("video", [frames], T, read_frames, out_dir, previous, old, cfg.crf, fps,
+                      "medium", tick)
     concat_mp4(parts, out_dir / "video.mp4", fps=fps, frames=T, audio_from=audio,
                audio_start_s=float(sattrs.get("audio_start_s", 0.0)))
     if cfg.sides:
         views = [sides[f"side{i}"] for i in range(len(cfg.sides))] + [frames]
         labels = cfg.sides + [cfg.input]
         Ts = min(v["frames"].shape[0] for v in views)
-        parts = _segments("sides", views, Ts, (cfg.crf, "veryfast", fps, labels),
+        parts = _segments("sides", views, Ts,
                           lambda t0, t1: _panels([v["frames"] for v in views], labels, t0, t1,
                                                  chunk, tick),
-                          out_dir, previous, old, cfg.crf, fps, "veryfast", tick)
+                          out_dir, previous, old, cfg.crf, fps, "veryfast", tick, labels)
         concat_mp4(parts, out_dir / "side_by_side.mp4", fps=fps, frames=Ts)
     picks = np.unique(np.linspace(0, T - 1, min(cfg.sheet_frames, T)).round().astype(int))
     contact_sheet([arr[int(i)] for i in picks], out_dir / "contact.png",
@@ -84,11 +84,12 @@ def encode(frames, source, *, cfg: EncodeCfg, out_dir, progress, previous=None,
     return {"attrs": {"fps": fps, "frames": T, "audio": bool(audio)}}
 
 
-def _segments(what, views, T, settings, read, out_dir, previous, old, crf, fps,
-              preset, tick) -> list:
+def _segments(what, views, T, read, out_dir, previous, old, crf, fps, preset, tick,
+              labels=()) -> list:
     """The segment files of one video, in order: seg-WHAT-T0-DIGEST.mp4, the digest naming
-    the settings and the content hashes of the zarr chunks of frames it shows (the inputs'
-    chunk markers); one already in `previous` is hard-linked, the others encoded."""
+    the settings (crf, preset, fps, panel labels) and the content hashes of the zarr chunks
+    of frames it shows (the inputs' chunk markers); one already in `previous` is
+    hard-linked, the others encoded."""
     import os
     import shutil
 
@@ -96,13 +97,14 @@ def _segments(what, views, T, settings, read, out_dir, previous, old, crf, fps,
 
     from stages.io._video_out import encode_mp4
 
-    tables = [_chunk_hashes(v) for v in views]
+    # per input: frames per zarr chunk and each zarr chunk's content hash (its markers')
+    tables = [v.artifact.part_hashes().get("frames", (1, None)) for v in views]
     out = []
     for t0 in range(0, T, SEGMENT):
         t1 = min(T, t0 + SEGMENT)
         name = None
-        if all(h is not None for h in tables):
-            d = xxhash.xxh3_128(repr((what, settings, t0, t1)).encode())
+        if all(h is not None for _c, h in tables):
+            d = xxhash.xxh3_128(repr((what, (crf, preset, fps, *labels), t0, t1)).encode())
             for c, h in tables:
                 d.update(repr(h[t0 // c:-(-t1 // c)]).encode())
             name = f"seg-{what}-{t0:06d}-{d.hexdigest()[:20]}.mp4"
@@ -118,16 +120,6 @@ def _segments(what, views, T, settings, read, out_dir, previous, old, crf, fps,
             encode_mp4(read(t0, t1), path, fps=fps, crf=crf, preset=preset)
         out.append(path)
     return out
-
-
-def _chunk_hashes(view) -> tuple[int, list] | None:
-    """(frames per zarr chunk, the content hash of each zarr chunk) of a frames input (its
-    chunk markers' parts), or None where they are not all known."""
-    art = view.artifact
-    parts = [h for _i, m in sorted(art.chunks_done().items())
-             for h in m.get("parts", {}).get("frames", [])]
-    c = int(view["frames"].chunks[0])
-    return (c, parts) if len(parts) == -(-int(view["frames"].shape[0]) // c) else None
 
 
 def _panels(arrays, labels, t0, t1, chunk, tick):
