@@ -246,20 +246,19 @@ _ENGINE_ATTRS = {"stage", "impl", "key", "identity", "params", "inputs", "extern
 
 
 def _within(a, b, tol: float) -> bool:
-    """a and b (same shape and dtype) agree within tol: the same NaNs, |a - b| <= tol
-    elsewhere (integers and booleans: equal, or within tol)."""
+    """a and b (same shape and dtype) agree within tol: the same NaNs and infinities,
+    |a - b| <= tol elsewhere (integers and booleans: equal, or within tol)."""
     import numpy as np
 
     if a.dtype.kind in "fc":
-        nan = np.isnan(a)
-        if not np.array_equal(nan, np.isnan(b)):
-            return False
-        a, b = a[~nan], b[~nan]
-        inf = ~np.isfinite(a) | ~np.isfinite(b)
-        if inf.any() and not np.array_equal(a[inf], b[inf]):
-            return False
-        a, b = a[~inf], b[~inf]
-        return bool(np.all(np.abs(a.astype(np.float64) - b.astype(np.float64)) <= tol))
+        if np.array_equal(a, b, equal_nan=True):
+            return True
+        # at float32 at least (a difference of close floats is exact there: Sterbenz)
+        wide = np.promote_types(a.dtype, np.float32)
+        x, y = a.astype(wide, copy=False), b.astype(wide, copy=False)
+        with np.errstate(invalid="ignore", over="ignore"):
+            ok = (np.abs(x - y) <= tol) | (x == y) | (np.isnan(x) & np.isnan(y))
+        return bool(ok.all())
     if a.dtype.kind in "iub":
         return bool(np.all(np.abs(a.astype(np.int64) - b.astype(np.int64)) <= tol))
     return bool(np.array_equal(a, b))

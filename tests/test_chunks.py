@@ -330,3 +330,33 @@ def test_a_streaming_stage_settles_the_chunks_its_change_has_faded_from(tmp_path
     for i in np.flatnonzero(moved > 1e-6):                    # changed chunks: fresh values
         np.testing.assert_array_equal(got[4 * i:4 * i + 4], want[4 * i:4 * i + 4])
     assert not np.array_equal(got, want)
+
+
+def test_within_agrees_with_a_plain_reference():
+    """executor._within (settle's comparison, vectorised) against the plain definition: the
+    same NaNs and infinities, |a - b| <= tol in float64 elsewhere."""
+    from executor import _within
+
+    def reference(a, b, tol):
+        a, b = a.astype(np.float64).ravel(), b.astype(np.float64).ravel()
+        for x, y in zip(a, b):
+            if np.isnan(x) or np.isnan(y) or np.isinf(x) or np.isinf(y):
+                if not (x == y or (np.isnan(x) and np.isnan(y))):
+                    return False
+            elif abs(x - y) > tol:
+                return False
+        return True
+
+    rng = np.random.default_rng(0)
+    for dtype in (np.float16, np.float32, np.float64):
+        for trial in range(40):
+            a = rng.normal(0, 1, 50).astype(dtype)
+            b = (a + rng.normal(0, 1e-3, 50) * (trial % 3)).astype(dtype)
+            if trial % 4 == 1:
+                a[3] = b[3] = np.nan
+            if trial % 5 == 2:
+                a[7], b[7] = np.inf, (np.inf if trial % 2 else 1.0)
+            if trial % 7 == 3:
+                b[9] = np.nan
+            tol = 2e-3
+            assert _within(a, b, tol) == reference(a, b, tol), (dtype, trial)

@@ -10,6 +10,7 @@ from stages.splat.gaussians import eval_sh_rgb, sh_basis
 from stages.splat.raster import render
 from stages.splat.raster.weights import composite, weights
 from stages.temporal._smooth import (
+    SHFit,
     interpolate_ratio,
     keyframes,
     optimise_sh,
@@ -88,6 +89,40 @@ def test_sh_optimisation_converges_to_a_target_colour_and_touches_only_colour(ba
     warm = optimise_sh(bangle.sh, frames, window=3, steps=2, lr_dc=5e-2, warmup=60)
     assert err(warm[0], 0) < 0.5 * err(cold[0], 0)
     assert err(warm[4], 4) < err(cold[4], 4)
+
+
+def test_the_fit_resumed_from_its_state_gives_the_uninterrupted_fit(bangle):
+    """A rerun resumes the warm-started fit from a chunk's checkpoint (smooth-bracelet's
+    `state`): from there it must compute what the fit that never stopped computed, for a
+    degree-3 splat (two parameter groups) and the warm-up still pending at the checkpoint."""
+    rng = np.random.default_rng(1)
+    frames = []
+    for t in range(6):
+        wt = weights(bangle, viewmat=_pose(2 * t), K=K, width=320, height=240)
+        h, w = wt.shape
+        frames.append(None if t == 0 else (wt, sh_basis(wt.dirs, bangle.degree),
+                                           rng.uniform(0, 1, (h, w, 3)).astype(np.float32),
+                                           np.ones((h, w), np.float32)))
+    assert bangle.degree > 0
+    kw = dict(steps=3, lr_dc=5e-2, lr_rest=1e-3, warmup=4)
+    whole = SHFit(bangle.sh, frames, 3, **kw)
+    ref, states = [], []
+    for t in range(6):
+        ref.append(whole.fit(t))
+        states.append(whole.state())
+    assert ref[0] is None and states[0][-1] == 4      # the warm-up still to come
+    assert states[0].shape == (SHFit.state_size(bangle.sh.shape),)
+    for cut in (1, 2, 4):         # before the warm-up, just after it, later
+        again = SHFit(bangle.sh, frames, 3, start=cut, state=states[cut - 1], **kw)
+        for t in range(cut, 6):
+            sh = again.fit(t)
+            assert (sh is None) == (ref[t] is None)
+            if sh is not None:       # the same float32 operations on the same values
+                assert np.abs(sh - ref[t]).max() <= 1e-7
+    with pytest.raises(ValueError, match="next"):
+        again.fit(2)
+    with pytest.raises(ValueError, match="does not fit"):
+        SHFit(bangle.sh, frames, 3, start=2, state=states[0][:-3], **kw)
 
 
 def test_flow_interpolation_is_exact_at_keyframes_and_follows_a_translation():

@@ -120,49 +120,101 @@ def iter_optimise_sh(sh0: np.ndarray, frames, window: int = 5, *, steps: int = 1
 
 
 def _optimise_sh(sh0, frames, window, steps, lr_dc, lr_rest, sigma, warmup, progress):
-    import torch
-
-    g = window_weights(window, sigma)
-    half = window // 2
-    T = len(frames)
-    cache: dict[int, _Frame] = {}
-
-    def get(k):
-        if k not in cache and frames[k] is not None and frames[k][0] is not None:
-            cache[k] = _Frame(*frames[k])
-        return cache.get(k)
-
-    dc = torch.tensor(np.asarray(sh0[:, :1], np.float32))
-    rest = torch.tensor(np.asarray(sh0[:, 1:], np.float32))
-    params = [{"params": [dc], "lr": lr_dc}]
-    if rest.shape[1]:
-        params.append({"params": [rest], "lr": lr_rest})
-    opt = _Adam(params)
-    dc.grad, rest.grad = torch.zeros_like(dc), torch.zeros_like(rest)
-    for t in range(T):
-        for k in list(cache):
-            if k < t - half:
-                del cache[k]
-        win = [(g[o + half], get(t + o)) for o in range(-half, half + 1) if 0 <= t + o < T]
-        win = [(wk, f) for wk, f in win if f is not None and f.msum > 0]
-        sh = None
-        if get(t) is not None and win:
-            norm = sum(wk for wk, _ in win)
-            n_steps, warmup = steps + warmup, 0
-            for _ in range(n_steps):
-                dc.grad.zero_()
-                rest.grad.zero_()
-                for wk, f in win:
-                    _, gf = f.loss_grad(torch.cat([dc.index_select(0, f.used),
-                                                   rest.index_select(0, f.used)], 1))
-                    gf *= wk / norm
-                    dc.grad.index_add_(0, f.used, gf[:, :1])
-                    rest.grad.index_add_(0, f.used, gf[:, 1:])
-                opt.step()
-            sh = torch.cat([dc, rest], dim=1).numpy().copy()
+    fit = SHFit(sh0, frames, window, steps=steps, lr_dc=lr_dc, lr_rest=lr_rest, sigma=sigma,
+                warmup=warmup)
+    for t in range(len(frames)):
+        sh = fit.fit(t)
         if progress is not None:
             progress(1)
         yield t, sh
+
+
+class SHFit:
+    """The warm-started fit as a state machine: `fit(t)` for t = start, start + 1, ... takes
+    frame t's Adam steps and returns its coefficients f32[N,K,3] (None: nothing to fit);
+    `state()` is everything the next frame's fit depends on besides the frames (the
+    coefficients, Adam's moments and step count, the pending warm-up) as one f32 vector, and
+    `SHFit(..., start=t, state=v)` resumes from the `state()` taken after frame t - 1 with the
+    same results, bit for bit, as the fit that never stopped (the state holds the float32
+    tensors themselves; test_smooth_lib checks it)."""
+
+    def __init__(self, sh0, frames, window, *, steps, lr_dc, lr_rest, sigma=None, warmup=0,
+                 start: int = 0, state=None):
+        import torch
+
+        self.g, self.half, self.frames = window_weights(window, sigma), window // 2, frames
+        self.steps, self.warmup, self.t = steps, warmup, start
+        self.cache: dict[int, _Frame] = {}
+        self.shape = tuple(np.shape(sh0))
+        self.dc = torch.tensor(np.asarray(sh0[:, :1], np.float32))
+        self.rest = torch.tensor(np.asarray(sh0[:, 1:], np.float32))
+        params = [{"params": [self.dc], "lr": lr_dc}]
+        if self.rest.shape[1]:
+            params.append({"params": [self.rest], "lr": lr_rest})
+        self.opt = _Adam(params)
+        self.dc.grad, self.rest.grad = torch.zeros_like(self.dc), torch.zeros_like(self.rest)
+        if state is not None:
+            self._load(np.asarray(state, np.float32))
+
+    def _tensors(self) -> list:
+        return [self.dc, self.rest, *self.opt.m, *self.opt.v]
+
+    @staticmethod
+    def state_size(shape) -> int:
+        """Length of state() for coefficients of shape (N, K, 3)."""
+        n, k, c = (int(d) for d in shape)
+        return 3 * n * k * c + 2          # values, Adam's two moments; step count, warm-up
+
+    def state(self) -> np.ndarray:
+        vals = [x.reshape(-1).numpy() for x in self._tensors()]
+        return np.concatenate(vals + [np.array([self.opt.n, self.warmup], np.float32)])
+
+    def _load(self, v: np.ndarray) -> None:
+        import torch
+
+        if v.shape != (self.state_size(self.shape),):
+            raise ValueError(f"smooth-bracelet: a checkpoint of {v.shape} values does not fit "
+                             f"coefficients of {self.shape}")
+        o = 0
+        for x in self._tensors():
+            x.copy_(torch.from_numpy(v[o:o + x.numel()].reshape(x.shape)))
+            o += x.numel()
+        self.opt.n, self.warmup = int(v[o]), int(v[o + 1])
+
+    def _get(self, k):
+        if k not in self.cache and self.frames[k] is not None and self.frames[k][0] is not None:
+            self.cache[k] = _Frame(*self.frames[k])
+        return self.cache.get(k)
+
+    def fit(self, t: int):
+        if t != self.t:
+            raise ValueError(f"SHFit: frame {t} asked, {self.t} is next")
+        self.t += 1
+        half, T = self.half, len(self.frames)
+        for k in list(self.cache):
+            if k < t - half:
+                del self.cache[k]
+        win = [(self.g[o + half], self._get(t + o)) for o in range(-half, half + 1)
+               if 0 <= t + o < T]
+        win = [(wk, f) for wk, f in win if f is not None and f.msum > 0]
+        if self._get(t) is None or not win:
+            return None
+        import torch
+
+        dc, rest = self.dc, self.rest
+        norm = sum(wk for wk, _ in win)
+        n_steps, self.warmup = self.steps + self.warmup, 0
+        for _ in range(n_steps):
+            dc.grad.zero_()
+            rest.grad.zero_()
+            for wk, f in win:
+                _, gf = f.loss_grad(torch.cat([dc.index_select(0, f.used),
+                                               rest.index_select(0, f.used)], 1))
+                gf *= wk / norm
+                dc.grad.index_add_(0, f.used, gf[:, :1])
+                rest.grad.index_add_(0, f.used, gf[:, 1:])
+            self.opt.step()
+        return torch.cat([dc, rest], dim=1).numpy().copy()
 
 
 class _Adam:

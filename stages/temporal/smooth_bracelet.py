@@ -10,6 +10,17 @@ from pydantic import Field, field_validator
 from dag import StageConfig, stage
 
 REBRACELET = {"rgb": "f16[T,H,W,3] sRGB 0..1, the re-rendered bracelet (not premultiplied)"}
+SH_WINDOW = {**REBRACELET,
+             "state": "f32[T,S] the fit's state after each chunk's last frame (0 elsewhere): "
+                      "a rerun resumes there"}
+# Half an 8-bit level: a warm-started fit's change that fades through the clip after an edit
+# stops at the chunks where it no longer shows in the video (the stage's settle).
+RGB_SETTLE = 0.5 / 255
+# A rerun after an edit stops refitting at the first chunk end past the change where the fit's
+# state is back within the video's precision of the previous run's: coefficients that move no
+# colour by RGB_SETTLE, Adam's moments within RESUME_TOL of their scale (see _close); it takes
+# that run's chunks from there.
+RESUME_TOL = 1e-2
 
 
 class ShWindowCfg(StageConfig):
@@ -92,17 +103,18 @@ def _fit_inputs(cfg, splat, pose, place, camera, srgb, regions, **_views) -> dic
             h.update(np.ascontiguousarray(SRGB[t][y0:y1, x0:x1]).tobytes())
             h.update(np.ascontiguousarray(BR[t][y0:y1, x0:x1]).tobytes())
         out.append(h.hexdigest())
+    from stages.temporal._smooth import SHFit
+
+    dims["S"] = SHFit.state_size(g.sh.shape)
     return {"dims": dims, "attrs": {"_fit_digests": out}}
 
 
-@stage("smooth-bracelet", impl="sh-window", config=ShWindowCfg, outputs=REBRACELET,
+@stage("smooth-bracelet", impl="sh-window", config=ShWindowCfg, outputs=SH_WINDOW,
        kind="streaming",
        inputs={"splat": "splat", "pose": "pose", "place": "place", "camera": "camera",
                "srgb": "srgb", "regions": "regions"},
        prepare=_fit_inputs, spread=lambda c: ("causal", c.window // 2),
-       # half an 8-bit level: a warm-started fit's change that fades through the clip after
-       # an edit stops at the chunks where it no longer shows in the video
-       settle={"rgb": 0.5 / 255}, default=True, version=2)
+       settle={"rgb": RGB_SETTLE}, default=True, version=3)
 def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindowCfg,
                      chunk: int = 8, progress, attrs=None, previous=None):
     """Per frame, the bracelet's SH colours fitted (Adam) to the refined frames of a window;
@@ -114,18 +126,29 @@ def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindow
 
     from dag import unchanged
 
-    from stages.common.frames import FrameCache
+    from stages.common.frames import FrameCache, one_torch_thread
     from stages.splat.gaussians import from_view, sh_basis
     from stages.splat.raster.weights import composite, weights
-    from stages.temporal._smooth import iter_optimise_sh
+    from stages.temporal._smooth import SHFit
 
     T, H, W, _ = camera["frames"].shape
+    half = cfg.window // 2
     digests = (attrs or {}).get("_fit_digests")
-    if previous is not None and digests is not None and \
-            previous.attrs.get("_fit_digests") == digests:
-        for t0 in range(0, T, chunk):
-            yield t0, min(T, t0 + chunk), {"rgb": unchanged(previous, "rgb")}
-        return
+    before = (previous.attrs.get("_fit_digests") if previous is not None and
+              "state" in previous else None)
+    if digests is None or before is None or len(before) != T:
+        before = None
+    start = 0
+    if before is not None:
+        diff = [t for t in range(T) if digests[t] != before[t]]
+        if not diff:
+            for t0 in range(0, T, chunk):
+                yield t0, min(T, t0 + chunk), {k: unchanged(previous, k) for k in SH_WINDOW}
+            return
+        # frame t's fit reads frames t-half..t+half: the first one that reads a change
+        start = max(0, diff[0] - half) // chunk * chunk
+        for t0 in range(0, start, chunk):
+            yield t0, min(T, t0 + chunk), {k: unchanged(previous, k) for k in SH_WINDOW}
     g = from_view(splat)
     SRGB, BR = FrameCache(srgb["frames"]), FrameCache(regions["bracelet"])
     K = np.asarray(camera["K"][:], np.float64)
@@ -145,24 +168,79 @@ def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindow
         return wt, sh_basis(wt.dirs, g.degree), target, mask
 
     frames = _Frames(T, build, keep=cfg.window)
+    fit = SHFit(g.sh, frames, cfg.window, steps=cfg.steps, lr_dc=cfg.lr_dc,
+                lr_rest=cfg.lr_rest, sigma=cfg.sigma, warmup=cfg.warmup, start=start,
+                state=np.asarray(previous["state"][start - 1]) if start else None)
+    tick = progress(T, "SH")
+    tick(start)
+    n_state = SHFit.state_size(g.sh.shape)
     buf = np.zeros((min(chunk, T), H, W, 3), np.float16)
-    t0 = 0
-    for t, sh in iter_optimise_sh(g.sh, frames, cfg.window, steps=cfg.steps, lr_dc=cfg.lr_dc,
-                                  lr_rest=cfg.lr_rest, sigma=cfg.sigma, warmup=cfg.warmup,
-                                  progress=progress(T, "SH")):
-        fr = frames[t]
-        if fr is not None and sh is not None:
-            wt, basis = fr[0], fr[1]            # the weights and basis the fit used
-            col = np.maximum(np.einsum("nk,nkc->nc", basis, sh.astype(np.float64)) + 0.5, 0.0)
-            x0, y0, x1, y1 = wt.box
-            prem = composite(wt, col)
-            alpha = composite(wt, np.ones((len(col), 1)))
-            buf[t - t0, y0:y1, x0:x1] = (np.clip(prem / np.maximum(alpha, 1e-6), 0, 1)
-                                         * (alpha > 1e-4))
-        if t + 1 - t0 == len(buf) or t + 1 == T:
-            yield t0, t + 1, {"rgb": buf[:t + 1 - t0].copy()}
-            buf[:] = 0
-            t0 = t + 1
+    t0 = start
+    with one_torch_thread():     # small tensors: one thread is faster, the same bytes
+        for t in range(start, T):
+            sh = fit.fit(t)
+            tick(1)
+            fr = frames[t]
+            if fr is not None and sh is not None:
+                wt, basis = fr[0], fr[1]            # the weights and basis the fit used
+                col = np.maximum(np.einsum("nk,nkc->nc", basis, sh.astype(np.float64)) + 0.5,
+                                 0.0)
+                x0, y0, x1, y1 = wt.box
+                prem = composite(wt, col)
+                alpha = composite(wt, np.ones((len(col), 1)))
+                buf[t - t0, y0:y1, x0:x1] = (np.clip(prem / np.maximum(alpha, 1e-6), 0, 1)
+                                             * (alpha > 1e-4))
+            if t + 1 - t0 == len(buf) or t + 1 == T:
+                state = np.zeros((t + 1 - t0, n_state), np.float32)
+                state[-1] = fit.state()
+                yield t0, t + 1, {"rgb": buf[:t + 1 - t0].copy(), "state": state}
+                buf[:] = 0
+                t0 = t + 1
+                if before is not None and t0 < T and \
+                        digests[max(0, t0 - half):] == before[max(0, t0 - half):] and \
+                        _close(state[-1], np.asarray(previous["state"][t]), g.sh.shape):
+                    # the frames ahead read what they read before, from a state back within
+                    # RESUME_TOL of the one they started from: the previous run's chunks
+                    for c0 in range(t0, T, chunk):
+                        yield c0, min(T, c0 + chunk), {k: unchanged(previous, k)
+                                                       for k in SH_WINDOW}
+                    return
+
+
+def _close(a, b, shape) -> bool:
+    """Two fit states that go on to the same video within its precision: the same step count
+    and warm-up, coefficients whose difference moves no colour by more than the settle of
+    `rgb` (half an 8-bit level; a colour is 0.5 + sum_k Y_k sh_k, and |Y_k| is bounded), and
+    Adam's moments within RESUME_TOL of each other (relative to their largest magnitude)."""
+    import numpy as np
+
+    n = int(np.prod(shape))
+    if a.shape != b.shape or not np.array_equal(a[-2:], b[-2:]):
+        return False
+    if float(np.max(np.abs(a[:n] - b[:n]), initial=0.0)) * _basis_bound(int(shape[1])) > \
+            RGB_SETTLE:
+        return False
+    for part in (1, 2):
+        x, y = a[part * n:(part + 1) * n], b[part * n:(part + 1) * n]
+        scale = float(np.max(np.abs(y), initial=0.0))
+        if float(np.max(np.abs(x - y), initial=0.0)) > RESUME_TOL * scale:
+            return False
+    return True
+
+
+def _basis_bound(K: int) -> float:
+    """sum_k max over directions |Y_k| of the real SH basis with K functions (sampled on
+    4 000 directions, plus 5 % for the samples' gaps)."""
+    import numpy as np
+
+    from stages.splat.gaussians import sh_basis
+
+    i = np.arange(4000) + 0.5
+    z = 1.0 - 2.0 * i / 4000
+    r, phi = np.sqrt(1.0 - z * z), np.pi * (1.0 + 5 ** 0.5) * i
+    dirs = np.stack([r * np.cos(phi), r * np.sin(phi), z], 1)
+    degree = int(round(K ** 0.5)) - 1
+    return 1.05 * float(np.abs(sh_basis(dirs, degree)).max(axis=0).sum())
 
 
 class NoSmoothCfg(StageConfig):
