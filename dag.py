@@ -113,9 +113,19 @@ class StageImpl:
     def per_frame(self) -> bool:
         return self.kind == "per_frame"
 
-    def window_of(self, cfg) -> int | None:
+    def window_of(self, cfg) -> int | tuple[int, int] | None:
         """The declared window for a config (a function of it, e.g. a keyframe spacing)."""
         return self.window(cfg) if callable(self.window) else self.window
+
+    def reach_of(self, cfg) -> tuple[int, int] | None:
+        """The declared window as (frames before a chunk, frames after it), or None."""
+        w = self.window_of(cfg)
+        if w is None:
+            return None
+        before, after = (w, w) if isinstance(w, int) else (int(w[0]), int(w[1]))
+        if before < 0 or after < 0:
+            raise StageError(f"stage {self.stage}/{self.impl}: window {w!r} must be frames >= 0")
+        return before, after
 
     @property
     def streaming(self) -> bool:
@@ -196,7 +206,8 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
     for a chunk (stored as links), a whole-clip one may link its files (encode's segments).
     aliases: other names for `--until`.
     window: for a per-frame stage, how many frames either side of a chunk the chunk's outputs
-    depend on (0: only its own frames), or a function of the config giving it. With it, a run whose key changed only because inputs
+    depend on (0: only its own frames), a pair (before, after) for a one-sided window (a
+    causal stage's warm-up: (W, 0)), or a function of the config giving one. With it, a run whose key changed only because inputs
     changed in some frames reuses the previous artifact's chunks whose inputs are unchanged
     (executor: chunk reuse). None (the default): the stage may read any frame, so every chunk
     is recomputed.

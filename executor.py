@@ -27,6 +27,8 @@ from dag import (REGISTRY, ConfigError, FlowError, Node, Plan, StageImpl, SweepS
 from store import ArraySpec, FileHashCache, LockTimeout, Store
 from store.artifact import frames_per_chunk
 
+MEMO = "memo"        # an artifact's folder of memoised sub-computations (store/memo.py)
+
 
 class Inputs:
     """A read view of one upstream artifact: `view["frames"]` is a lazy zarr array."""
@@ -106,7 +108,7 @@ def _prepare(si: StageImpl, cfg, views) -> dict:
 
 
 def _wants(fn) -> set[str]:
-    """Which of the engine's helpers (`log`, `progress`, `attrs`, `previous`) a stage function
+    """Which of the engine's helpers (`log`, `progress`, `attrs`, `previous`, `memo`) a stage
     takes."""
     import inspect
 
@@ -114,7 +116,7 @@ def _wants(fn) -> set[str]:
         params = inspect.signature(fn).parameters
     except (TypeError, ValueError):
         return set()
-    return {n for n in ("log", "progress", "attrs", "previous") if n in params}
+    return {n for n in ("log", "progress", "attrs", "previous", "memo") if n in params}
 
 
 class StageLog:
@@ -209,9 +211,10 @@ def chunk_signatures(p: Plan, node: Node, bounds, prepared: dict | None = None
     they were kept)."""
     from store import tokenize
 
-    w = node.impl.window_of(node.cfg)
-    if w is None or not node.impl.per_frame:
+    reach = node.impl.reach_of(node.cfg)
+    if reach is None or not node.impl.per_frame:
         return None
+    before, after = reach
     ins = []
     for role, up in sorted(node.inputs.items()):
         art = p.store.artifact(up, p.nodes[up].key)
@@ -233,7 +236,7 @@ def chunk_signatures(p: Plan, node: Node, bounds, prepared: dict | None = None
         ins.append(("(external)", {}, sorted(node.external_hashes.items()), ""))
     out = {}
     for i, t0, t1 in bounds:
-        lo, hi = max(0, t0 - w), t1 + w
+        lo, hi = max(0, t0 - before), t1 + after
         out[i] = tokenize([[role, {n: ps[lo // c:-(-hi // c)] for n, (c, ps) in tables.items()},
                             whole, attrs] for role, tables, whole, attrs in ins])
     return out
@@ -406,13 +409,15 @@ def _predict(p: Plan, node: Node, donor, change: dict, T: int | None):
             return None, exact, "no declared window", None
         # its outputs change within the window of a changed frame; but a chunk reruns where
         # its window reaches an input chunk holding one (chunk signatures see chunks)
-        c, w = p.config.chunk, si.window_of(node.cfg)
+        c, (wb, wa) = p.config.chunk, si.reach_of(node.cfg)
         held = {f // c for f in changed}
         run = {i for i in range(-(-T // c))
-               if any(j in held for j in range(max(0, i * c - w) // c,
-                                               (min(T, i * c + c + w) - 1) // c + 1))}
-        out = {t for f in changed for t in range(max(0, f - w), min(T, f + w + 1))}
-        return out, exact, f"window {w}", run
+               if any(j in held for j in range(max(0, i * c - wb) // c,
+                                               (min(T, i * c + c + wa) - 1) // c + 1))}
+        # frame t reads frames t - wb .. t + wa: a change at f reaches f - wa .. f + wb
+        out = {t for f in changed for t in range(max(0, f - wa), min(T, f + wb + 1))}
+        return out, exact, f"window {wb}" if wb == wa else f"window {wb} before, {wa} after", \
+            run
     kind, reach = si.spread(node.cfg)
     if kind == "window":
         return ({t for c in changed for t in range(max(0, c - reach), min(T, c + reach + 1))},
@@ -503,6 +508,7 @@ class _Run:
         self.verbose = False
         self.stop_now = False       # a second Ctrl-C: the CLI exits without waiting
         self.reused: dict[str, tuple[int, str]] = {}   # stage -> (chunks reused, donor key)
+        self._memos: list = []                          # (stage, store.memo.Memo) this run
         self.filehash = None        # the store's file-hash memo, loaded by the first export
 
     def say(self, msg: str) -> None:
@@ -542,6 +548,16 @@ class _Run:
         if "progress" in wants:
             out["progress"] = StageProgress(node.name, not self.bars)
         return out
+
+    def _memo(self, node: Node, folder: Path | None, donor):
+        """The `memo` of a whole-clip or streaming stage (store/memo.py): entries in `folder`,
+        looked up in its previous artifact's (donor) too; one line says how many it took."""
+        from store.memo import Memo
+
+        prev = donor[0].dir / MEMO if donor is not None and folder is not None else None
+        memo = Memo(folder, prev)
+        self._memos.append((node.name, memo))
+        return memo
 
     def close(self) -> None:
         if self.client is not None:
@@ -596,6 +612,10 @@ class _Run:
                     traceback.print_exc()
                 raise FlowError(f"stage {node.name} ({si.impl}): {e}") from e
             seconds = time.perf_counter() - t_start
+            for name, memo in self._memos:
+                if name == node.name and memo.summary():
+                    attrs["_memo"] = {"taken": memo.hits, "computed": memo.misses}
+                    self.line(node.name, memo.summary())
             if lock.lost:           # a remote store's lease expired and was taken over
                 raise FlowError(f"stage {node.name}: another run took over its lock on the "
                                 "store (this one stalled past the lease); run again")
@@ -711,11 +731,14 @@ class _Run:
         if "attrs" in wants:
             kwargs["attrs"] = dict(attrs)
         settle = si.settle if self.p.config.settle else {}
-        donor = find_donor(self.p, node, art.plan_info()) if "previous" in wants or settle \
-            else None
+        donor = find_donor(self.p, node, art.plan_info()) \
+            if {"previous", "memo"} & wants or settle else None
         prev = Inputs(self.p.store, node.name, donor[0].key) if donor is not None else None
         if "previous" in wants:       # its own newest artifact of the same identity, or None
             kwargs["previous"] = prev
+        if "memo" in wants:
+            kwargs["memo"] = self._memo(node, art.dir / MEMO if self.p.store.io.local
+                                        else None, donor)
         kept = {k: 0 for k in settle if k != "attrs"}
         try:
             for i, (t0, t1, arrays) in enumerate(si.fn(cfg=node.cfg, chunk=chunk, **kwargs)):
@@ -768,10 +791,16 @@ class _Run:
             start = time.perf_counter()
             helpers = self._helpers(node, attrs)
             kwargs.update(helpers)
-            if "previous" in _wants(si.fn):     # its newest artifact of the same identity
-                donor = find_donor(self.p, node)
+            wants = _wants(si.fn)
+            donor = find_donor(self.p, node) if {"previous", "memo"} & wants else None
+            if "previous" in wants:     # its newest artifact of the same identity
                 kwargs["previous"] = (Inputs(self.p.store, node.name, donor[0].key)
                                       if donor is not None else None)
+            memo = None
+            if "memo" in wants:         # written aside, moved in as the files are
+                memo = kwargs["memo"] = self._memo(
+                    node, self.p.store.io.tmp_dir(f"{node.name}-memo-")
+                    if self.p.store.io.local else None, donor)
             try:
                 out = dict(si.fn(cfg=node.cfg, **kwargs) or {})
             finally:
@@ -795,6 +824,8 @@ class _Run:
             art.prepare(_specs(si, dims, chunk, views), attrs, 1)
             if tmp_files is not None:
                 art.take_files(tmp_files)
+            if memo is not None and memo.folder is not None and memo.folder.exists():
+                os.replace(memo.folder, art.dir / MEMO)
                 tmp_files = None
             art.write_chunk(0, 0, dims.get("T", 1), arrays, time.perf_counter() - start)
             bar.update(1)

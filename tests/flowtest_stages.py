@@ -145,6 +145,30 @@ def t_win(src, *, cfg, t):
     return {"img": np.stack(out).astype(np.float32)}
 
 
+@stage("t_warm", impl="np", config=MapCfg, kind="per_frame", auto=False,
+       inputs={"src": "t_loc"}, outputs={"img": "f32[T,H,W] a.u."}, window=(3, 0))
+def t_warm(src, *, cfg, t):
+    """Causal with a warm-up (as `detect`): frame t is the running mean of input frames from
+    3 before its chunk's start to t."""
+    _logged("t_warm", t)
+    lo = max(0, t.start - 3)
+    x = np.asarray(src["img"][lo:t.stop])
+    run = np.cumsum(x, axis=0) / np.arange(1, len(x) + 1)[:, None, None]
+    return {"img": run[t.start - lo:].astype(np.float32)}
+
+
+@stage("t_warmc", impl="np", config=MapCfg, kind="per_frame", auto=False,
+       inputs={"camera": "camera"}, outputs={"img": "f32[T,H,W] a.u."}, window=(3, 0),
+       dims_from="camera")
+def t_warmc(camera, *, cfg, t):
+    """t_warm over camera's frames (their mean over colours)."""
+    _logged("t_warmc", t)
+    lo = max(0, t.start - 3)
+    x = np.asarray(camera["frames"][lo:t.stop], np.float32).mean(axis=3)
+    run = np.cumsum(x, axis=0) / np.arange(1, len(x) + 1)[:, None, None]
+    return {"img": run[t.start - lo:].astype(np.float32)}
+
+
 @stage("t_any", impl="np", config=MapCfg, kind="per_frame", auto=False,
        inputs={"src": "t_loc"}, outputs={"img": "f32[T,H,W] a.u."})
 def t_any(src, *, cfg, t):
@@ -255,6 +279,24 @@ def t_run(cam, *, cfg):
     f = np.asarray(cam["frames"][...], np.float64).mean(axis=(1, 2, 3))
     run = np.cumsum(f) / np.arange(1, len(f) + 1)
     return {"m": np.convolve(np.pad(run, 1, mode="edge"), np.ones(3) / 3, mode="valid")}
+
+
+@stage("t_memo", impl="np", config=NoCfg, auto=False, inputs={"cam": "camera"},
+       outputs={"m": "f64[T] a.u."})
+def t_memo(cam, *, cfg, memo):
+    """A whole-clip stage whose per-frame part (each frame's mean, logged when computed) goes
+    through the engine's memo, then a clip-wide step (minus the clip's mean)."""
+    from stages.common.frames import frame_keys
+
+    keys = frame_keys(cam)
+    frames = cam["frames"]
+
+    def mean(t):
+        _logged("t_memo", slice(t, t + 1))
+        return np.asarray(np.asarray(frames[t], np.float64).mean())
+
+    m = np.array([float(memo(["mean", keys[t]], lambda t=t: mean(t))) for t in range(len(keys))])
+    return {"m": m - m.mean()}
 
 
 @stage("t_near", impl="np", config=NoCfg, kind="per_frame", auto=False, window=1,

@@ -81,6 +81,42 @@ def test_one_changed_frame_reruns_only_its_chunk_and_its_window(tmp_path, monkey
     assert ran["t_any"] == set(range(10))
 
 
+def test_a_one_sided_window_reruns_the_chunks_it_reaches_forward_only(tmp_path, monkeypatch):
+    """window=(3, 0) (a warm-up before each chunk, nothing after): frame 17 (chunk 4, frames
+    16..19) reaches chunk 5 (which reads from frame 17), not chunk 3 (nor chunk 6, from 21);
+    the result is a full recomputation's. The dry run predicts it from an edited PNG."""
+    import cv2
+
+    log = tmp_path / "log.txt"
+    _run(tmp_path, "t_warm", log, monkeypatch)
+    r, p, ran = _run(tmp_path, "t_warm", log, monkeypatch, edit=17)
+    assert ran["t_warm"] == {4, 5}
+    q = dag.plan(dag.load_config(values={**_cfg(tmp_path, edit=17).values,
+                                         "store": str(tmp_path / "clean")}), until="t_warm")
+    executor.run(q, quiet=True, workers=2)
+    np.testing.assert_allclose(_arr(p, "t_warm"), _arr(q, "t_warm"), rtol=0, atol=1e-6)
+    # frame 10 of a frames folder (chunk 2, frames 8..11) reaches chunk 3 (reads from 9)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(24):
+        cv2.imwrite(str(folder / f"f{i:03d}.png"), rng.integers(0, 255, (48, 64, 3), np.uint8))
+    values = {"store": str(tmp_path / "s"), "chunk": 4, "modules": ["flowtest_stages"],
+              "decode": {"impl": "file", "path": str(folder)}}
+    executor.run(dag.plan(dag.load_config(values=values), until="t_warmc"), quiet=True)
+    img = cv2.imread(str(folder / "f010.png"))
+    img[:8, :8] = 255 - img[:8, :8]
+    cv2.imwrite(str(folder / "f010.png"), img)
+    p = dag.plan(dag.load_config(values=values), until="t_warmc")
+    rows = {r[0]: r[2] for r in executor.dry_run(p)}
+    assert "2 of 6 chunks (window 3 before, 0 after" in rows["t_warmc"], rows["t_warmc"]
+    monkeypatch.setenv("FLOWTEST_LOG", str(log))
+    log.write_text("")
+    executor.run(p, quiet=True)
+    assert sorted(int(ln.split()[1]) for ln in log.read_text().split("\n")
+                  if ln.startswith("t_warmc")) == [8, 12]
+
+
 def test_a_changed_parameter_reuses_nothing(tmp_path, monkeypatch):
     log = tmp_path / "log.txt"
     _run(tmp_path, "t_loc", log, monkeypatch)
@@ -360,3 +396,56 @@ def test_within_agrees_with_a_plain_reference():
                 b[9] = np.nan
             tol = 2e-3
             assert _within(a, b, tol) == reference(a, b, tol), (dtype, trial)
+
+
+def test_a_whole_clip_stage_takes_its_memoised_parts_from_its_previous_artifact(tmp_path,
+                                                                                monkeypatch):
+    """t_memo (whole clip) memoises each frame's mean by the frame's content key: after an
+    edit of frame 10 only that frame's mean is computed, the others are taken from the
+    previous artifact (hard links); the result is a fresh run's. On a second edit the chain
+    holds (the entries were linked into the new artifact, so gc of the first loses nothing)."""
+    import shutil
+
+    import cv2
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(24):
+        # 72 KiB frames: a frame per zarr chunk, so each frame has its own content key
+        cv2.imwrite(str(folder / f"f{i:03d}.png"), rng.integers(0, 255, (128, 192, 3), np.uint8))
+    log = tmp_path / "log.txt"
+    monkeypatch.setenv("FLOWTEST_LOG", str(log))
+
+    def run(store="s"):
+        values = {"store": str(tmp_path / store), "chunk": 4, "modules": ["flowtest_stages"],
+                  "decode": {"impl": "file", "path": str(folder)}}
+        log.write_text("")
+        p = dag.plan(dag.load_config(values=values), until="t_memo")
+        r = executor.run(p, quiet=True)
+        art = p.store.artifact("t_memo", p.nodes["t_memo"].key)
+        done = sorted(int(ln.split()[1]) for ln in log.read_text().split("\n")
+                      if ln.startswith("t_memo"))
+        return p, r, art, done
+
+    def edit(i):
+        img = cv2.imread(str(folder / f"f{i:03d}.png"))
+        img[:8, :8] = 255 - img[:8, :8]
+        cv2.imwrite(str(folder / f"f{i:03d}.png"), img)
+
+    _, _, first, done = run()
+    assert done == list(range(24)) and len(list((first.dir / "memo").iterdir())) == 24
+    edit(10)
+    p, r, art, done = run()
+    assert done == [10]
+    assert art.attrs()["_memo"] == {"taken": 23, "computed": 1}
+    _, _, fresh, _ = run("fresh")
+    np.testing.assert_allclose(np.asarray(art.array("m")[...]),
+                               np.asarray(fresh.array("m")[...]), rtol=0, atol=1e-12)
+    old = {f.name: f.stat().st_ino for f in (first.dir / "memo").iterdir()}
+    new = {f.name: f.stat().st_ino for f in (art.dir / "memo").iterdir()}
+    assert len(new) == 24 and sum(old.get(k) == v for k, v in new.items()) == 23
+    shutil.rmtree(first.dir)                # as gc would: the entries live on in art's
+    edit(3)
+    _, _, _, done = run()
+    assert done == [3]

@@ -8,6 +8,22 @@ from contextlib import contextmanager
 import numpy as np
 
 
+def frame_keys(view, name: str = "frames") -> list[str] | None:
+    """Per frame t of an input's T output, a key of its content without reading it: the
+    content hash of the zarr chunk holding it (from the chunk markers) and t's place in that
+    chunk; equal keys, equal frames. None where the hashes are not known (e.g. a view that is
+    not an artifact). For a stage's memo (store/memo.py)."""
+    art = getattr(view, "artifact", None)
+    try:
+        c, hashes = art.part_hashes().get(name, (1, None))
+    except (AttributeError, OSError, ValueError):
+        return None
+    if hashes is None:
+        return None
+    T = int(view[name].shape[0])
+    return [f"{hashes[t // c]}:{t % c}" for t in range(T)]
+
+
 def mask_box(mask: np.ndarray, margin: int = 0):
     """(rows, cols) slices of the box around the True pixels of bool mask [H,W], grown by
     `margin` px and clipped to the frame; None when the mask is empty."""

@@ -43,13 +43,16 @@ def keyframes(conf, support, *, min_conf: float, thin: int, every: int) -> list[
 def redetect(frames, K, poses, keys, *, proxy: tuple, hz: float, band: dict, arm_mask=None,
              span: int = 20, max_new: int = 60, quality: float = 0.003, min_distance: float = 5,
              verify_px: float = 4.0, min_len: int = 4, work_side: int | None = 640,
-             klt: dict | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+             klt: dict | None = None, memo=None,
+             frame_keys: list | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """New anchors at the keyframes `keys`: (tracks f32[T,P',2] NaN where not, visible
     bool[T,P'], X f64[P',3] object-frame points). proxy: (radius m, z_range) of the forearm
     cylinder; hz: the bracelet's half width; band: place's band dict (gap, elbow, hand,
     min_facing); arm_mask: optional u8[T,H,W] (anchors only on the arm); klt: klt_track options.
     A track point counts only where it reprojects within verify_px of the first estimate; an
-    anchor with fewer than min_len such frames is dropped."""
+    anchor with fewer than min_len such frames is dropped. memo, frame_keys: a stage's memo
+    (store/memo.py) and the frames' content keys: each span's tracking is taken from it where
+    the span's frames and the points are the same as in the previous run."""
     import cv2
 
     from stages.common.frames import Resized
@@ -91,7 +94,15 @@ def redetect(frames, K, poses, keys, *, proxy: tuple, hz: float, band: dict, arm
         if work_side is not None and side > work_side:
             small = Resized(seq, work_side / side)
             seq, q = small, small.to_small(pts)
-        tr, vis = klt_track(seq, f - a, q, **(klt or {}))
+        def track(seq=seq, f=f, a=a, q=q):
+            tr, vis = klt_track(seq, f - a, q, **(klt or {}))
+            return np.asarray(tr), np.asarray(vis)
+
+        if memo is not None and frame_keys is not None:
+            tr, vis = memo(["redetect-klt", frame_keys[a:b], f - a, np.asarray(q, np.float64),
+                            dict(klt or {}), None if small is None else small.s], track)
+        else:
+            tr, vis = track()
         if small is not None:
             tr = small.to_full(tr)
         full_tr = np.full((T, len(pts), 2), np.nan, np.float32)

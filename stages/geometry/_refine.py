@@ -140,7 +140,8 @@ class CropTexture:
 
 def refine_tracks(frames, start: int, K, P_ref, X, Y, radius: float, z_range, *,
                   fallback=None, highpass: float = 3.0, win: int = 21, iters: int = 2,
-                  ransac_px: float = 2.0, min_inliers: int = 6, progress=None):
+                  ransac_px: float = 2.0, min_inliers: int = 6, progress=None, memo=None,
+                  frame_keys: list | None = None):
     """Drift-free anchor tracks: every frame measured against the placement frame.
 
     frames: len T, frames[t] -> u8[H,W,3]; X: f64[P,3] anchors in the bracelet frame (the
@@ -149,6 +150,9 @@ def refine_tracks(frames, start: int, K, P_ref, X, Y, radius: float, z_range, *,
     Frames are visited outward from `start`; each starts from a constant-velocity prediction of
     the two previous frames' poses and is re-measured `iters` times at the improved pose.
     Returns tracks f32[T,P,2] (NaN where not measured) and visible bool[T,P].
+    memo, frame_keys: a stage's memo (store/memo.py) and the frames' content keys: a frame's
+    measurement is taken from it where its frame, the placement frame and the pose guesses it
+    starts from are those of the previous run (an edit elsewhere leaves the chain as it was).
     """
     import cv2
 
@@ -184,19 +188,40 @@ def refine_tracks(frames, start: int, K, P_ref, X, Y, radius: float, z_range, *,
                 break
         return best
 
+    def frame_at(t, guesses):
+        cur = CropTexture(gray(t), highpass)
+        for guess in guesses:
+            best = solve_at(cur, guess)
+            if best is not None:
+                return best
+        return None
+
+    same = (np.asarray(K, np.float64), P_ref, np.asarray(X, np.float64),
+            np.asarray(Y, np.float64), float(radius), [float(z) for z in z_range],
+            float(highpass), int(win), int(iters), float(ransac_px), int(min_inliers))
+
+    def measured(t, guesses):
+        if memo is None or frame_keys is None:
+            return frame_at(t, guesses)
+
+        def compute():
+            best = frame_at(t, guesses)
+            if best is None:
+                return np.zeros((0, 2)), np.zeros(0, bool), np.zeros((0, 4))
+            return np.asarray(best[0]), np.asarray(best[1]), np.asarray(best[2])
+
+        m, ok, P = memo(["refine-frame", frame_keys[t], frame_keys[start], np.stack(guesses),
+                         *same], compute)
+        return None if len(P) == 0 else (m, ok, P)
+
     for step in (1, -1):
         hist = [P_ref]
         t = start + step
         while 0 <= t < T:
-            cur = CropTexture(gray(t), highpass)
             guesses = [hist[-1] if len(hist) < 2 else hist[-1] @ np.linalg.inv(hist[-2]) @ hist[-1]]
             if fallback is not None:
                 guesses.append(np.asarray(fallback[t], np.float64))
-            best = None
-            for guess in guesses:
-                best = solve_at(cur, guess)
-                if best is not None:
-                    break
+            best = measured(t, guesses)
             if best is not None:
                 m, ok, P = best
                 tracks[t, ok] = m[ok]

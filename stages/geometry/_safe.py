@@ -200,7 +200,7 @@ def landmark_init(K, init, flag, lm: dict, cal: dict) -> np.ndarray:
     return out
 
 
-def joint_pose(cfg, p: dict, place, camera, landmarks, log):
+def joint_pose(cfg, p: dict, place, camera, landmarks, log, memo=None):
     """The whole-clip estimate and its per-frame support: (poses f64[T,4,4], confidence f64[T],
     reasons list, attrs)."""
     from stages.geometry._joint import estimate_poses
@@ -265,7 +265,7 @@ def joint_pose(cfg, p: dict, place, camera, landmarks, log):
     added = 0
     if getattr(cfg, "redetect", False):
         conf1, _ = _score(cfg, out, lm, cal, K, W, H, None)
-        added = _add_anchors(cfg, p, out, conf1, place, camera, landmarks, K,
+        added = _add_anchors(cfg, p, out, conf1, place, camera, landmarks, K, memo,
                              None if cal is None else cal["width_px"])
         if added:
             log(f"{added} anchors found again where the tracked set thinned")
@@ -337,10 +337,11 @@ def _score(cfg, out, lm, cal, K, W, H, landmarks, frames=None):
     return conf, why
 
 
-def _add_anchors(cfg, p, out, conf, place, camera, landmarks, K, width_px=None) -> int:
+def _add_anchors(cfg, p, out, conf, place, camera, landmarks, K, memo=None,
+                 width_px=None) -> int:
     """Re-detect anchors where the set thins (stages/geometry/_redetect.py) and append them to
     p's tracks, visible, X and inlier mask; returns how many."""
-    from stages.common.frames import FrameCache
+    from stages.common.frames import FrameCache, frame_keys
     from stages.geometry._redetect import keyframes, redetect
 
     inl = np.nan_to_num(np.asarray(out["per_frame"]["anchor_inliers"], np.float64))
@@ -357,7 +358,8 @@ def _add_anchors(cfg, p, out, conf, place, camera, landmarks, K, width_px=None) 
                           span=cfg.redetect_span, klt={"guide": "dis", "highpass": 3.0},
                           # a new anchor must follow the first estimate within a fifth of a
                           # wrist width (at least 4 px): that estimate rests on the landmarks
-                          verify_px=max(4.0, 0.2 * width_px) if width_px else 4.0)
+                          verify_px=max(4.0, 0.2 * width_px) if width_px else 4.0,
+                          memo=memo, frame_keys=frame_keys(camera) if memo else None)
     if len(X) == 0:
         return 0
     p["tracks"] = np.concatenate([p["tracks"], tr], 1)

@@ -7,6 +7,10 @@ per-frame PnP below. `pnp` (supplement Sec. A): PnP with RANSAC (OpenCV SQPnP) r
 Levenberg-Marquardt on the inliers, failed frames interpolated and flagged, then the bilateral
 filter on translation and sign-aligned quaternions.
 
+Both take the engine's `memo` (store/memo.py): a rerun after an edit takes each frame's
+refined measurement and each re-detected anchor span's tracking from its previous artifact
+where what they read is unchanged; the whole-clip solves run again.
+
 Safe failure (both): each frame gets a confidence from what supports it; where it is too low the
 bracelet fades out over a few frames and is hidden (`shown` 0), never held at a stale screen
 position (`on_lost: hide`, the default; `hold` keeps the old behaviour; `error` stops the run).
@@ -75,7 +79,8 @@ def _held(X, tracks, visible, P1, f0) -> dict:
                     "reproj_px": np.full(T, np.nan, np.float32)}}
 
 
-def _pnp(cfg: PnpCfg, track, place, camera, log, progress, lenient: bool = False) -> dict:
+def _pnp(cfg: PnpCfg, track, place, camera, log, progress, lenient: bool = False,
+         memo=None) -> dict:
     """Per-frame PnP on the (refined) anchor tracks, with the anchors' depths bundle-adjusted:
     {"tracks", "visible", "X", "res"} (res: solve_poses's dict). lenient: with fewer usable
     anchors at the placement frame than PnP needs, P1 is held everywhere (flag 2) instead of
@@ -102,7 +107,8 @@ def _pnp(cfg: PnpCfg, track, place, camera, log, progress, lenient: bool = False
 
     res = solve(tracks, visible, X)
     if cfg.refine:
-        tracks, visible = _refined(cfg, camera, place, K, X, P1, f0, res["poses"], progress)
+        tracks, visible = _refined(cfg, camera, place, K, X, P1, f0, res["poses"], progress,
+                                   memo)
         res = solve(tracks, visible, X)
         if cfg.bundle:
             from stages.geometry._bundle import refine_depths
@@ -145,14 +151,14 @@ SETTLE = {"poses": 1e-6, "raw_poses": 1e-6, "anchors_obj": 1e-6, "tracks": 5e-3,
 @stage("pose", impl="pnp", config=PnpCfg, outputs=POSES,
        inputs={"track": "track", "place": "place", "camera": "camera"}, settle=SETTLE,
        version=2)
-def pose_pnp(track, place, camera, *, cfg: PnpCfg, log, progress) -> dict:
+def pose_pnp(track, place, camera, *, cfg: PnpCfg, log, progress, memo=None) -> dict:
     """PnP + RANSAC per frame, interpolation of failed frames, bilateral smoothing."""
     import numpy as np
 
     from stages.geometry._pose import bilateral_filter
     from stages.geometry._safe import pnp_confidence, shown_weights
 
-    p = _pnp(cfg, track, place, camera, log, progress)
+    p = _pnp(cfg, track, place, camera, log, progress, memo=memo)
     raw, flag = p["res"]["poses"], p["res"]["flag"]
     poses = raw
     if cfg.smooth:
@@ -204,21 +210,22 @@ def _inputs_joint(c) -> dict:
 
 @stage("pose", impl="joint", config=JointCfg, outputs=POSES, inputs=_inputs_joint,
        settle=SETTLE, default=True, version=1)
-def pose_joint(track, place, camera, landmarks=None, *, cfg: JointCfg, log, progress) -> dict:
+def pose_joint(track, place, camera, landmarks=None, *, cfg: JointCfg, log, progress,
+               memo=None) -> dict:
     """Whole-clip robust least squares on SE(3): anchors, landmarks, constant velocity."""
     from stages.geometry._safe import joint_pose
 
-    p = _pnp(cfg, track, place, camera, log, progress, lenient=True)
-    poses, conf, why, attrs = joint_pose(cfg, p, place, camera, landmarks, log)
+    p = _pnp(cfg, track, place, camera, log, progress, lenient=True, memo=memo)
+    poses, conf, why, attrs = joint_pose(cfg, p, place, camera, landmarks, log, memo=memo)
     from stages.geometry._safe import shown_weights
 
     shown, hidden = shown_weights(conf, why, cfg.on_lost, cfg.min_confidence, cfg.fade, log)
     return _outputs(p, poses, conf, shown, {"hidden": hidden, **attrs})
 
 
-def _refined(cfg: PnpCfg, camera, place, K, X, P1, f0, guesses, progress):
+def _refined(cfg: PnpCfg, camera, place, K, X, P1, f0, guesses, progress, memo=None):
     """Anchor tracks re-measured against the placement frame (stages/geometry/_refine.py)."""
-    from stages.common.frames import FrameCache
+    from stages.common.frames import FrameCache, frame_keys
     from stages.common.proxy import cylinder_hits
     from stages.geometry._pose import lift
     from stages.geometry._refine import refine_tracks
@@ -241,7 +248,8 @@ def _refined(cfg: PnpCfg, camera, place, K, X, P1, f0, guesses, progress):
     tr, vis = refine_tracks(seq, f0, Kw, P1, X, Y, r, zr, fallback=guesses,
                             highpass=cfg.highpass, win=cfg.win | 1, iters=cfg.refine_iters,
                             ransac_px=cfg.ransac_px, min_inliers=cfg.min_inliers,
-                            progress=progress(frames.shape[0], "refine"))
+                            progress=progress(frames.shape[0], "refine"), memo=memo,
+                            frame_keys=frame_keys(camera) if memo is not None else None)
     if small is not None:
         tr = small.to_full(tr)
     return tr, vis
