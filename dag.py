@@ -204,11 +204,15 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
     newest other artifact of the same identity (an `Inputs` view, or None), to take what it
     would compute the same from it: a streaming stage may yield `unchanged(previous, name)`
     for a chunk (stored as links), a whole-clip one may link its files (encode's segments).
+    A whole-clip or streaming stage function that takes `memo` gets a store.memo.Memo:
+    memo(what, compute) returns compute()'s arrays or those stored under the digest of `what`
+    (all the sub-computation reads) by it or its previous artifact of the same identity, so a
+    rerun recomputes only the parts whose inputs changed (pose: each frame's refinement).
     aliases: other names for `--until`.
     window: for a per-frame stage, how many frames either side of a chunk the chunk's outputs
     depend on (0: only its own frames), a pair (before, after) for a one-sided window (a
-    causal stage's warm-up: (W, 0)), or a function of the config giving one. With it, a run whose key changed only because inputs
-    changed in some frames reuses the previous artifact's chunks whose inputs are unchanged
+    causal stage's warm-up: (W, 0)), or a function of the config giving one. With it, a run
+    whose key changed only because inputs changed in some frames reuses the previous artifact's chunks whose inputs are unchanged
     (executor: chunk reuse). None (the default): the stage may read any frame, so every chunk
     is recomputed.
     delta: {output: "role.output"}: store the output as its bitwise difference (XOR) from
