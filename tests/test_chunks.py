@@ -449,3 +449,43 @@ def test_a_whole_clip_stage_takes_its_memoised_parts_from_its_previous_artifact(
     edit(3)
     _, _, _, done = run()
     assert done == [3]
+
+
+def test_decode_of_a_folder_decodes_only_the_chunks_of_edited_images(tmp_path,
+                                                                      monkeypatch):
+    """Frame 10 of a 24-frame folder edited (chunks of 4): decode reads chunk 2's images
+    again and links the others to its previous artifact; the frames equal a fresh decode."""
+    import cv2
+
+    from stages.io import _video
+
+    read = []
+    real = _video.iter_frames
+
+    def iter_frames(info, t0=0, t1=None):
+        read.append((t0, info.frames if t1 is None else t1))
+        return real(info, t0, t1)
+
+    monkeypatch.setattr(_video, "iter_frames", iter_frames)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(24):
+        cv2.imwrite(str(folder / f"f{i:03d}.png"), rng.integers(0, 255, (128, 192, 3), np.uint8))
+
+    def run(store):
+        values = {"store": str(tmp_path / store), "chunk": 4,
+                  "decode": {"impl": "file", "path": str(folder)}}
+        p = dag.plan(dag.load_config(values=values), until="decode")
+        executor.run(p, quiet=True)
+        return p.store.artifact("decode", p.nodes["decode"].key)
+
+    first = run("s")
+    img = cv2.imread(str(folder / "f010.png"))
+    img[:8, :8] = 255 - img[:8, :8]
+    cv2.imwrite(str(folder / "f010.png"), img)
+    read.clear()
+    art = run("s")
+    assert art.key != first.key and read == [(8, 12)]
+    np.testing.assert_array_equal(np.asarray(art.array("frames")[...]),
+                                  np.asarray(run("fresh").array("frames")[...]))

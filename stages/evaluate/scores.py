@@ -54,7 +54,8 @@ def _prepare(cfg, camera, regions, landmarks=None, **_views) -> dict:
             "attrs": {"arm": arm, "widths": widths, "median_width_px": width}}
 
 
-@stage("scores", impl="default", config=ScoresCfg, kind="per_frame", window=1,
+# a frame's pairs read the next frame: the window is nothing before a chunk, one frame after
+@stage("scores", impl="default", config=ScoresCfg, kind="per_frame", window=(0, 1),
        inputs={"camera": "camera", "preview": "preview", "srgb": "srgb", "blend": "blend",
                "regions": "regions", "landmarks": "landmarks"},
        outputs=SCORES, prepare=_prepare, default=True, version=1)

@@ -92,13 +92,28 @@ def _changed_frames(cfg: DecodeFileCfg, previous) -> set[int] | None:
 @stage("decode", impl="file", config=DecodeFileCfg, outputs=FRAMES, kind="streaming",
        prepare=_prepare_file, external=lambda c: {"path": c.path}, predict=_changed_frames,
        default=True, version=1)
-def decode_file(*, cfg: DecodeFileCfg, log, chunk: int = 8):
-    """Decode a video file or a folder of frames into sRGB frames (streamed chunk by chunk)."""
+def decode_file(*, cfg: DecodeFileCfg, log, chunk: int = 8, attrs=None, previous=None):
+    """Decode a video file or a folder of frames into sRGB frames (streamed chunk by chunk).
+    A folder's chunks whose image files are those `previous` (its newest artifact of the same
+    identity) was decoded from are taken from it, not decoded again (one edited image decodes
+    its chunk only)."""
     import numpy as np
 
+    from dag import unchanged
     from stages.io._video import iter_frames
 
     info = _probe(cfg)
+    new = (attrs or {}).get("_frame_digests")
+    old = previous.attrs.get("_frame_digests") if previous is not None else None
+    if info.kind == "folder" and new is not None and old is not None and len(old) == len(new) \
+            and len(new) == info.frames:
+        for t0 in range(0, info.frames, chunk):
+            t1 = min(info.frames, t0 + chunk)
+            if new[t0:t1] == old[t0:t1]:
+                yield t0, t1, {"frames": unchanged(previous, "frames")}
+            else:
+                yield t0, t1, {"frames": np.stack(list(iter_frames(info, t0, t1)))}
+        return
     if getattr(info, "damage", None):
         log(f"{cfg.path}: {info.damage}; allow_short: using frames 0..{info.src_frames - 1}")
     if cfg.end is not None and cfg.end > info.src_frames:
