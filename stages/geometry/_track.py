@@ -177,7 +177,8 @@ def detect_anchors(gray, mask=None, *, max_points: int = 150, quality: float = 0
 def klt_track(frames, start: int, points, *, win: int = 21, levels: int = 3,
               fb_thresh: float = 1.0, min_eig: float = 1e-4, min_ncc: float | None = 0.8,
               highpass: float | None = None, guide: str | None = None,
-              progress: Callable[[int], Any] | None = None) -> tuple[np.ndarray, np.ndarray]:
+              progress: Callable[[int], Any] | None = None, memo=None,
+              frame_keys: list | None = None, memo_key=()) -> tuple[np.ndarray, np.ndarray]:
     """Pyramidal Lucas-Kanade tracking frame to frame, forward and backward from ``start``.
 
     frames: sequence / array-like, ``len(frames) = T`` and ``frames[t]`` -> u8[H,W,3] RGB (each
@@ -203,6 +204,10 @@ def klt_track(frames, start: int, points, *, win: int = 21, levels: int = 3,
 
     Returns tracks f32[T,P,2] px (NaN where invisible) and visible bool[T,P]; ``visible[start]``
     is True exactly for the given points that are finite and inside the image.
+
+    memo, frame_keys, memo_key: a stage's memo (store/memo.py), the frames' content keys and
+    what else identifies them (e.g. a resize): each step is taken from the memo where its two
+    frames and its points are those of the previous run, without reading the frames.
     """
     import cv2
 
@@ -262,40 +267,59 @@ def klt_track(frames, start: int, points, *, win: int = 21, levels: int = 3,
     if progress is not None:
         progress(1)                                         # the start frame
     raw0 = _frame_gray(frames, start, None) if guide else None
+    grays: dict[int, tuple] = {start: (g0, raw0)}
+
+    def pair(t):
+        """(the frame LK works on, its raw grey for the guide) of frame t, read once."""
+        if t not in grays:
+            for k in [k for k in grays if k != start and len(grays) > 3]:
+                del grays[k]
+            raw = _frame_gray(frames, t, (h, w)) if guide else None
+            grays[t] = ((shading_invariant(raw, highpass) if highpass else raw) if guide
+                        else _frame_gray(frames, t, (h, w), highpass), raw)
+        return grays[t]
+
+    def one_step(t_prev, t, pa):
+        """(pb f32[n,2], good bool[n]): points pa of frame t_prev found in frame t."""
+        (prev, prev_raw), (cur_g, cur_raw) = pair(t_prev), pair(t)
+        if guide:
+            g = guess(prev_raw, cur_raw, pa)
+            pb, st1 = lk(prev, cur_g, pa, g)
+            # back, started by the same flow reversed (not at pa: that would pass the
+            # round-trip check by construction)
+            pr, st2 = lk(cur_g, prev, pb, pb - (g - pa))
+        else:
+            pb, st1 = lk(prev, cur_g, pa)
+            pr, st2 = lk(cur_g, prev, pb)   # back from pb, unbiased
+        with np.errstate(invalid="ignore"):
+            good = (st1 & st2 & _inside(pb, h, w)
+                    & (np.linalg.norm(pr - pa, axis=1) <= fb_thresh))
+        if min_ncc is not None and good.any():
+            g_idx = np.flatnonzero(good)
+            ncc = _ncc(prev, pa[g_idx], cur_g, pb[g_idx], int(win))
+            good[g_idx[ncc < min_ncc]] = False
+        return pb, good
+
+    same = [int(win), int(levels), float(fb_thresh), float(min_eig), min_ncc, highpass, guide,
+            (h, w), list(memo_key)]
     for step in (1, -1):
-        prev, prev_raw = g0, raw0
         alive = ok0.copy()
         cur = pts0.copy()
         t = start + step
         while 0 <= t < n:
-            cur_raw = _frame_gray(frames, t, (h, w)) if guide else None
-            cur_g = (shading_invariant(cur_raw, highpass) if highpass else cur_raw) if guide \
-                else _frame_gray(frames, t, (h, w), highpass)
             idx = np.flatnonzero(alive)
             if len(idx):
                 pa = np.ascontiguousarray(cur[idx], np.float32)
-                if guide:
-                    g = guess(prev_raw, cur_raw, pa)
-                    pb, st1 = lk(prev, cur_g, pa, g)
-                    # back, started by the same flow reversed (not at pa: that would pass
-                    # the round-trip check by construction)
-                    pr, st2 = lk(cur_g, prev, pb, pb - (g - pa))
+                if memo is not None and frame_keys is not None:
+                    pb, good = memo(["klt-step", frame_keys[t - step], frame_keys[t], pa, same],
+                                    lambda t=t, pa=pa: one_step(t - step, t, pa))
                 else:
-                    pb, st1 = lk(prev, cur_g, pa)
-                    pr, st2 = lk(cur_g, prev, pb)   # back from pb, unbiased
-                with np.errstate(invalid="ignore"):
-                    good = (st1 & st2 & _inside(pb, h, w)
-                            & (np.linalg.norm(pr - pa, axis=1) <= fb_thresh))
-                if min_ncc is not None and good.any():
-                    g_idx = np.flatnonzero(good)
-                    ncc = _ncc(prev, pa[g_idx], cur_g, pb[g_idx], int(win))
-                    good[g_idx[ncc < min_ncc]] = False
+                    pb, good = one_step(t - step, t, pa)
                 alive[idx[~good]] = False
                 keep = idx[good]
                 cur[keep] = pb[good]
                 tracks[t, keep] = pb[good]
                 visible[t, keep] = True
-            prev, prev_raw = cur_g, cur_raw
             t += step
             if progress is not None:
                 progress(1)

@@ -42,9 +42,11 @@ def _result(tracks, visible) -> dict:
 
 @stage("track", impl="klt", config=KltCfg, outputs=TRACKS,
        inputs={"camera": "camera", "place": "place"}, default=True, version=1)
-def track_klt(camera, place, *, cfg: KltCfg, progress) -> dict:
-    """Pyramidal Lucas-Kanade with a forward-backward check."""
-    from stages.common.frames import FrameCache, Resized
+def track_klt(camera, place, *, cfg: KltCfg, progress, memo=None) -> dict:
+    """Pyramidal Lucas-Kanade with a forward-backward check. Each frame-to-frame step goes
+    through the engine's memo: a rerun after an edit tracks again only the steps whose two
+    frames or starting points changed."""
+    from stages.common.frames import FrameCache, Resized, frame_keys
     from stages.geometry._track import klt_track
 
     frames = camera["frames"]
@@ -58,7 +60,9 @@ def track_klt(camera, place, *, cfg: KltCfg, progress) -> dict:
                             levels=cfg.levels, fb_thresh=cfg.fb_thresh, min_ncc=cfg.min_ncc,
                             highpass=cfg.highpass or None,
                             guide=None if cfg.guide == "none" else cfg.guide,
-                            progress=progress(frames.shape[0], "klt"))
+                            progress=progress(frames.shape[0], "klt"), memo=memo,
+                            frame_keys=frame_keys(camera) if memo is not None else None,
+                            memo_key=[None if small is None else small.s])
     if small is not None:
         tracks = small.to_full(tracks)
     return _result(tracks, vis)
