@@ -159,3 +159,32 @@ def test_a_delta_stage_reuses_its_unchanged_chunks_after_an_edit_upstream(tmp_pa
     gc.collect(p.store, keep_runs=1)
     assert len(p.store.stage_keys("t_noise")) == 1 and len(p.store.stage_keys("t_draw")) == 1
     np.testing.assert_array_equal(_art(p, "t_draw2").array("frames")[...], draw(drawn, 5, 0))
+
+
+def test_frame_keys_of_a_delta_output_follow_its_values(tmp_path):
+    """stages.common.frames.frame_keys: per frame a key of the content from the chunk
+    markers; for a delta output (t_draw2 over t_draw over t_noise) the keys join the chain's
+    bases, so they are equal exactly where the values are, across an edit of frame 5."""
+    from executor import Inputs
+    from stages.common.frames import frame_keys
+
+    def view(p, stage):
+        return Inputs(p.store, stage, p.nodes[stage].key)
+
+    def run(edit):      # 160 x 160 frames: a frame per zarr chunk (keys per frame)
+        cfg = dag.load_config(values={"modules": ["flowtest_stages"], "chunk": 4,
+                                      "store": str(tmp_path / "store"),
+                                      "t_noise": {"frames": 12, "size": 160, "edit": edit}})
+        p = dag.plan(cfg, until="t_draw2")
+        executor.run(p, quiet=True, workers=2)
+        return p
+
+    a, b = run(-1), run(5)
+    for stage in ("t_noise", "t_draw", "t_draw2"):
+        ka, kb = frame_keys(view(a, stage)), frame_keys(view(b, stage))
+        va = np.asarray(_art(a, stage).array("frames")[...])
+        vb = np.asarray(_art(b, stage).array("frames")[...])
+        assert len(ka) == len(kb) == 12
+        assert [ka[t] == kb[t] for t in range(12)] == \
+            [np.array_equal(va[t], vb[t]) for t in range(12)], stage
+        assert ka[5] != kb[5] and ka[4] == kb[4]

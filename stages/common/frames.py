@@ -11,17 +11,32 @@ import numpy as np
 def frame_keys(view, name: str = "frames") -> list[str] | None:
     """Per frame t of an input's T output, a key of its content without reading it: the
     content hash of the zarr chunk holding it (from the chunk markers) and t's place in that
-    chunk; equal keys, equal frames. None where the hashes are not known (e.g. a view that is
-    not an artifact). For a stage's memo (store/memo.py)."""
+    chunk, joined with its base's key for an output stored as a delta; equal keys, equal
+    frames. None where the hashes are not known (e.g. a view that is not an artifact). For a
+    stage's memo (store/memo.py) and digests of what a stage reads."""
     art = getattr(view, "artifact", None)
+    if art is None:
+        return None
+    return _keys_of(art, name)
+
+
+def _keys_of(art, name: str) -> list[str] | None:
     try:
+        plan = art.plan_info() or {}
         c, hashes = art.part_hashes().get(name, (1, None))
     except (AttributeError, OSError, ValueError):
         return None
     if hashes is None:
         return None
-    T = int(view[name].shape[0])
-    return [f"{hashes[t // c]}:{t % c}" for t in range(T)]
+    T = next(int(a[2][0]) for a in plan.get("arrays", []) if a[0] == name)
+    keys = [f"{hashes[t // c]}:{t % c}" for t in range(T)]
+    base = plan.get("bases", {}).get(name)
+    if base is not None:              # stored XOR its base: the value is the pair's
+        under = _keys_of(art.store.artifact(base[0], base[1]), base[2])
+        if under is None or len(under) != T:
+            return None
+        keys = [f"{k}^{u}" for k, u in zip(keys, under)]
+    return keys
 
 
 def mask_box(mask: np.ndarray, margin: int = 0):

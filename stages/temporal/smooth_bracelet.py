@@ -66,14 +66,15 @@ class _Frames:
 
 def _fit_inputs(cfg, splat, pose, place, camera, srgb, regions, **_views) -> dict:
     """dims, and per frame a digest of everything the fit reads of that frame (its pose and
-    opacity, the refined frame and bracelet region in the box it fits in), with K, the scale
-    and the splat's content: where a rerun's digests all equal its previous artifact's, the
-    fit would compute the same values, so the stage takes that artifact's chunks."""
+    opacity, the refined frame and bracelet region: their content keys from the chunk
+    markers, else their pixels in the box it fits in), with K, the scale and the splat's
+    content: where a rerun's digests all equal its previous artifact's, the fit would compute
+    the same values, so the stage takes that artifact's chunks."""
     import numpy as np
     import xxhash
 
     from dag import frames_dims
-    from stages.common.frames import FrameCache
+    from stages.common.frames import FrameCache, frame_keys
     from stages.splat.gaussians import from_view
     from stages.splat.raster.weights import fit_box
 
@@ -89,6 +90,16 @@ def _fit_inputs(cfg, splat, pose, place, camera, srgb, regions, **_views) -> dic
                  repr(sorted((splat.artifact.done_info().get("content_hash") or {}).items()))
                  .encode()):
         clip.update(part)
+    keys = frame_keys(srgb), frame_keys(regions, "bracelet")
+    if keys[0] is not None and keys[1] is not None:   # no pixel read: the frames' keys
+        out = []
+        for t in range(T):
+            h = clip.copy()
+            for part in (poses[t].tobytes(), np.float64(shown[t]).tobytes(),
+                         keys[0][t].encode(), keys[1][t].encode()):
+                h.update(part)
+            out.append(h.hexdigest())
+        return _with_state_size(dims, g, out)
     SRGB, BR = FrameCache(srgb["frames"]), FrameCache(regions["bracelet"])
     out = []
     for t in range(T):
@@ -103,10 +114,14 @@ def _fit_inputs(cfg, splat, pose, place, camera, srgb, regions, **_views) -> dic
             h.update(np.ascontiguousarray(SRGB[t][y0:y1, x0:x1]).tobytes())
             h.update(np.ascontiguousarray(BR[t][y0:y1, x0:x1]).tobytes())
         out.append(h.hexdigest())
+    return _with_state_size(dims, g, out)
+
+
+def _with_state_size(dims, g, digests) -> dict:
     from stages.temporal._smooth import SHFit
 
     dims["S"] = SHFit.state_size(g.sh.shape)
-    return {"dims": dims, "attrs": {"_fit_digests": out}}
+    return {"dims": dims, "attrs": {"_fit_digests": digests}}
 
 
 @stage("smooth-bracelet", impl="sh-window", config=ShWindowCfg, outputs=SH_WINDOW,
