@@ -5,13 +5,19 @@ The clip is handpose3d cam1 (shared data), frames START..START+N exported at 640
 PNG folder and run with configs/video.yaml's placement and calibration. Then an 8 x 8 patch
 of one PNG (away from the arm) is inverted and the flow runs again.
 
-    python benchmarks/bench_edit.py [--frames 120] [--edit 60] [--workers 2]
+    python benchmarks/bench_edit.py [--frames 120] [--edit 60] [--workers 2] [--rounds 3]
+
+--rounds N repeats the pair (a full run into a fresh store, then the edit and the rerun) N
+times and prints each pair and the median of their ratios: on a shared machine the same full
+run has taken 83 to 135 s within an hour. The per-stage table is the last round's.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -62,6 +68,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=120)
     ap.add_argument("--edit", type=int, default=60, help="which frame gets the patch")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--rounds", type=int, default=1, help="full run + rerun pairs (median)")
     a = ap.parse_args()
     import cv2
 
@@ -74,35 +81,49 @@ def main() -> None:
         info = _video.probe(CLIP, start=START, end=START + a.frames, max_side=640)
         for i, fr in enumerate(_video.iter_frames(info)):
             cv2.imwrite(str(folder / f"f{i:04d}.png"), cv2.cvtColor(fr, cv2.COLOR_RGB2BGR))
-        sets = [f"store={tmp / 'store'}", "decode.impl=file", f"decode.path={folder}",
-                "decode.start=0", "decode.end=null", "decode.max_side=null",
-                "camera.size=[720,720]", f"encode.output={tmp / 'v.mp4'}",
-                f"encode.contact_sheet={tmp / 'c.png'}", f"encode.side_by_side={tmp / 's.mp4'}",
-                f"metrics.output={tmp / 'm.json'}"]
         cfg_path = ROOT / "configs" / "video.yaml"
+        edited = folder / f"f{a.edit:04d}.png"
+        original = edited.read_bytes()
+        pairs = []
+        for k in range(a.rounds):
+            store = tmp / f"store{k}"
+            sets = [f"store={store}", "decode.impl=file", f"decode.path={folder}",
+                    "decode.start=0", "decode.end=null", "decode.max_side=null",
+                    "camera.size=[720,720]", f"encode.output={tmp / 'v.mp4'}",
+                    f"encode.contact_sheet={tmp / 'c.png'}",
+                    f"encode.side_by_side={tmp / 's.mp4'}", f"metrics.output={tmp / 'm.json'}"]
 
-        def run():
-            p = dag.plan(dag.load_config(cfg_path, sets))
-            t = time.perf_counter()
-            r = executor.run(p, quiet=True, workers=a.workers)
-            return time.perf_counter() - t, r
+            def run(sets=sets):
+                p = dag.plan(dag.load_config(cfg_path, sets))
+                t = time.perf_counter()
+                r = executor.run(p, quiet=True, workers=a.workers)
+                return time.perf_counter() - t, r
 
-        full, _ = run()
-        size0 = _du(tmp / "store")
-        before = _inodes(tmp / "store")
-        img = cv2.imread(str(folder / f"f{a.edit:04d}.png"))
-        img[8:16, 8:16] = 255 - img[8:16, 8:16]
-        cv2.imwrite(str(folder / f"f{a.edit:04d}.png"), img)
-        dry = subprocess.run([sys.executable, "-m", "cli", "run", str(cfg_path), "-n",
-                              *sum((["--set", s] for s in sets), [])], cwd=ROOT,
-                             capture_output=True, text=True).stdout
-        edit, r = run()
-        size1 = _du(tmp / "store")
-        grew = {name: _new_bytes(tmp / "store" / "artifacts" / name / st["key"], before)
-                for name, st in r.manifest["stages"].items()}
+            edited.write_bytes(original)
+            full, _ = run()
+            size0 = _du(store)
+            before = _inodes(store)
+            img = cv2.imread(str(edited))
+            img[8:16, 8:16] = 255 - img[8:16, 8:16]
+            cv2.imwrite(str(edited), img)
+            dry = subprocess.run([sys.executable, "-m", "cli", "run", str(cfg_path), "-n",
+                                  *sum((["--set", s] for s in sets), [])], cwd=ROOT,
+                                 capture_output=True, text=True).stdout
+            edit, r = run()
+            size1 = _du(store)
+            grew = {name: _new_bytes(store / "artifacts" / name / st["key"], before)
+                    for name, st in r.manifest["stages"].items()}
+            pairs.append((full, edit))
+            shutil.rmtree(store)
     print(f"handpose3d cam1, {a.frames} frames 640x640, frame {a.edit} edited (8x8 patch), "
           f"workers={a.workers}")
-    print(f"full run {full:.1f} s; rerun after the edit {edit:.1f} s ({edit / full:.2f}x)")
+    for k, (f, e) in enumerate(pairs):
+        print(f"round {k + 1}: full run {f:.1f} s; rerun after the edit {e:.1f} s "
+              f"({e / f:.2f}x)")
+    if len(pairs) > 1:
+        print(f"median ratio {statistics.median(e / f for f, e in pairs):.2f}x "
+              f"(full runs {min(f for f, _ in pairs):.0f}-{max(f for f, _ in pairs):.0f} s, "
+              f"reruns {min(e for _, e in pairs):.1f}-{max(e for _, e in pairs):.1f} s)")
     print(f"store {size0 / 2**20:.0f} MiB -> {size1 / 2**20:.0f} MiB "
           f"(+{(size1 - size0) / max(size0, 1):.1%} of the first run's store)")
     print(f"{'stage':>16} {'status':>8} {'chunks run':>11} {'reused':>7} {'s':>7} "
