@@ -825,6 +825,8 @@ class _Run:
             if tmp_files is not None:
                 art.take_files(tmp_files)
             if memo is not None and memo.folder is not None and memo.folder.exists():
+                if (art.dir / MEMO).exists():    # an earlier attempt's, resumed into
+                    shutil.rmtree(art.dir / MEMO)
                 os.replace(memo.folder, art.dir / MEMO)
                 tmp_files = None
             art.write_chunk(0, 0, dims.get("T", 1), arrays, time.perf_counter() - start)

@@ -72,7 +72,9 @@ class Memo:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
         with open(tmp, "wb") as f:
-            np.savez(f, n=np.int64(len(parts) if isinstance(value, tuple) else 0), **arrays)
+            # compressed: masks (a frame's skin region) shrink to a few KiB
+            np.savez_compressed(f, n=np.int64(len(parts) if isinstance(value, tuple) else 0),
+                                **arrays)
         os.replace(tmp, path)
 
     @staticmethod

@@ -244,6 +244,32 @@ def test_cam0_skin_region_gives_the_arm_segmentation_missed():
 
 
 @needs_mp
+def test_the_skin_part_through_a_memo_gives_the_same_observation(tmp_path):
+    """observe with the landmarks stage's memo: the same outputs as without; a rerun takes
+    the skin model and every frame's skin region from the previous entries, and computes a
+    frame's region again where its frame key changed (an edited frame)."""
+    from store.memo import Memo
+
+    frames = _clip(CAM0, 72, 6)
+    ref = _observe.observe(frames)
+    assert ref["attrs"]["skin_frames"] >= 2
+    keys = [f"k{t}" for t in range(len(frames))]
+    first = Memo(tmp_path / "a")
+    got = _observe.observe(frames, memo=first, frame_keys=keys)
+    for k in ("wrist", "axis", "width_px", "mask", "conf"):
+        np.testing.assert_array_equal(got[k], ref[k])
+    n = first.misses
+    assert n >= 3 and first.hits == 0                  # the model and the frames' regions
+    again = Memo(tmp_path / "b", tmp_path / "a")
+    keys[3] = "k3-edited"
+    got = _observe.observe(frames, memo=again, frame_keys=keys)
+    # the model reads frame 3 too (it samples every confident palm): it and frame 3's region
+    assert again.misses == 2 and again.hits == n - 2
+    for k in ("wrist", "axis", "width_px", "mask", "conf"):
+        np.testing.assert_array_equal(got[k], ref[k])
+
+
+@needs_mp
 def test_observe_leaves_stderr_clean(capfd):
     # MediaPipe's graphs print INFO/WARNING lines to fd 2 when they start; `flow run --quiet`
     # and log files must not show them

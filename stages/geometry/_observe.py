@@ -464,7 +464,7 @@ def _pose_arms(pose_xy, pose_vis, i, sep) -> list[tuple]:
 
 def observe(frames, *, arm: str = "auto", seed=None, seed_frame: int = 0, progress=None,
             max_side: int = 640, hands: bool = True, pose: bool = True,
-            segment: bool = True) -> dict:
+            segment: bool = True, memo=None, frame_keys: list | None = None) -> dict:
     """Follow one arm through a clip and observe its wrist, forearm and hand on every frame.
 
     frames: a sequence with len() of u8[H,W,3] RGB (e.g. a zarr array); each is read once by the
@@ -476,7 +476,10 @@ def observe(frames, *, arm: str = "auto", seed=None, seed_frame: int = 0, progre
     track for a seed), from Pose's sides only when no hand is ever found.
     progress: called with 1 per frame done (tqdm.update). max_side: the models see frames
     downscaled to this long side. hands / pose / segment: which models run (segment off: the
-    mask is all 0 and the axis comes from the pose elbow only).
+    mask is all 0 and the axis comes from the pose elbow only). memo, frame_keys: a stage's
+    memo (store/memo.py) and the frames' content keys: the skin model and each frame's skin
+    region are taken from it where their frames and hands are the previous run's (the models
+    themselves run in tracking mode over the clip: their state is not exposed).
 
     Returns a dict (T = len(frames); NaN where unknown, its conf 0):
       "wrist" f32[T,2] px (hand landmark 0, else the pose wrist), "wrist_conf" f32[T];
@@ -525,7 +528,7 @@ def observe(frames, *, arm: str = "auto", seed=None, seed_frame: int = 0, progre
     skin_frames, skin = 0, None
     if segment and hands:
         t0 = time.perf_counter()
-        skin_frames, skin = _add_skin(frames, hands_out, mask, s)
+        skin_frames, skin = _add_skin(frames, hands_out, mask, s, memo, frame_keys)
         ms["skin"] = 1000.0 * (time.perf_counter() - t0) / T
     side, f0, p0 = _anchor(pose_xy, pose_vis, hands_out, arm, seed, int(seed_frame))
     t0 = time.perf_counter()
@@ -556,18 +559,25 @@ def observe(frames, *, arm: str = "auto", seed=None, seed_frame: int = 0, progre
     return out
 
 
-def _add_skin(frames, hands_out, mask, s: float):
+def _add_skin(frames, hands_out, mask, s: float, memo=None, keys=None):
     """Add each confident hand's skin region (stages/geometry/_skin.py: the skin connected to
     the hand within SKIN_REACH palm lengths) to the segmentation mask u8[T,H,W] in place, on
     frames where the segmentation missed it (covers less than SKIN_MISSED of it); the skin
     model comes from every confident palm of the clip. Returns (frames it added to, the skin
     regions u8[T,H,W] of every frame with a confident hand, or None without a skin model)."""
-    import cv2
-
     from stages.geometry import _skin
 
     found = [(t, h[0]) for t, f in enumerate(hands_out) for h in f if h[3] >= SKIN_HAND]
-    skin = _skin.model(frames, found)
+    if memo is not None and keys is not None:
+        def fit():
+            m = _skin.model(frames, found)
+            return (np.zeros(0), np.zeros(0)) if m is None else tuple(np.asarray(x) for x in m)
+
+        mu, ic = memo(["skin-model", [keys[t] for t, _ in found],
+                       [np.asarray(L, np.float64) for _, L in found]], fit)
+        skin = None if mu.size == 0 else (mu, ic)
+    else:
+        skin = _skin.model(frames, found)
     if skin is None:
         return 0, None
     T, H, W = mask.shape
@@ -578,18 +588,12 @@ def _add_skin(frames, hands_out, mask, s: float):
         hs = [h for h in f if h[3] >= SKIN_HAND]
         if not hs:
             continue
-        img = np.asarray(frames[i])
-        if s != 1.0:  # at the models' size: the skin test is per pixel, the size only costs
-            img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
-        add = np.zeros(img.shape[:2], np.uint8)
-        for h in hs:
-            L = (np.asarray(h[0], np.float64) + 0.5) * s - 0.5
-            reg = _skin.arm_region(img, skin, L, reach=SKIN_REACH * _palm_len(L))
-            # larger than a hand and forearm: skin-coloured surroundings (fur, wood) joined in
-            if np.count_nonzero(reg) <= SKIN_MAX_AREA * _palm_len(L) ** 2:
-                add |= reg
-        if s != 1.0:
-            add = cv2.resize(add, (W, H), interpolation=cv2.INTER_NEAREST)
+        if memo is not None and keys is not None:
+            add = memo(["skin-region", keys[i], skin[0], skin[1],
+                        [np.asarray(h[0], np.float64) for h in hs], float(s), [W, H]],
+                       lambda i=i, hs=hs: _skin_region(frames[i], skin, hs, s, size, (W, H)))
+        else:
+            add = _skin_region(frames[i], skin, hs, s, size, (W, H))
         regions[i] = add
         # only where segmentation missed the arm: where it found it, its outline is the
         # better one (skin-coloured surroundings bleed into the skin region)
@@ -597,6 +601,28 @@ def _add_skin(frames, hands_out, mask, s: float):
             mask[i] |= add
             n += 1
     return n, regions
+
+
+def _skin_region(frame, skin, hs, s: float, size, full) -> np.ndarray:
+    """u8[H,W] the skin regions of frame's confident hands `hs` (at the input's size `full`
+    (W, H); the test runs at the models' size `size`)."""
+    import cv2
+
+    from stages.geometry import _skin
+
+    img = np.asarray(frame)
+    if s != 1.0:  # at the models' size: the skin test is per pixel, the size only costs
+        img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+    add = np.zeros(img.shape[:2], np.uint8)
+    for h in hs:
+        L = (np.asarray(h[0], np.float64) + 0.5) * s - 0.5
+        reg = _skin.arm_region(img, skin, L, reach=SKIN_REACH * _palm_len(L))
+        # larger than a hand and forearm: skin-coloured surroundings (fur, wood) joined in
+        if np.count_nonzero(reg) <= SKIN_MAX_AREA * _palm_len(L) ** 2:
+            add |= reg
+    if s != 1.0:
+        add = cv2.resize(add, full, interpolation=cv2.INTER_NEAREST)
+    return add
 
 
 def _follow(pose_xy, pose_vis, hands_out, mask, size, skin, side, f0, p0) -> dict:

@@ -271,9 +271,10 @@ def joint_pose(cfg, p: dict, place, camera, landmarks, log, memo=None):
             log(f"{added} anchors found again where the tracked set thinned")
             out = solve(out["poses"])
     poses = out["poses"]
-    from stages.common.frames import FrameCache
+    from stages.common.frames import FrameCache, frame_keys
 
-    conf, why = _score(cfg, out, lm, cal, K, W, H, landmarks, FrameCache(camera["frames"]))
+    conf, why = _score(cfg, out, lm, cal, K, W, H, landmarks, FrameCache(camera["frames"]),
+                       memo=memo, keys=frame_keys(camera) if memo is not None else None)
     off = np.array([w == OFF for w in why])
     attrs = {"landmarks_used": lm is not None, "off_arm": int(off.sum()),
              "redetected_anchors": added,
@@ -284,7 +285,7 @@ def joint_pose(cfg, p: dict, place, camera, landmarks, log, memo=None):
     return poses, conf, why, attrs
 
 
-def _score(cfg, out, lm, cal, K, W, H, landmarks, frames=None):
+def _score(cfg, out, lm, cal, K, W, H, landmarks, frames=None, memo=None, keys=None):
     """(confidence f64[T], reasons) of a joint estimate; landmarks (for the arm mask) None:
     the off-arm check is skipped."""
     poses = out["poses"]
@@ -322,7 +323,7 @@ def _score(cfg, out, lm, cal, K, W, H, landmarks, frames=None):
         for t in np.flatnonzero(off):
             conf[t], why[t] = 0.0, OFF
     if landmarks is not None and lm is not None and frames is not None and cfg.min_skin > 0:
-        model = skin_model(frames, landmarks["hand"], lm["hand_score"])
+        model = skin_model(frames, landmarks["hand"], lm["hand_score"], memo=memo, keys=keys)
         wpx = np.where(np.isfinite(lm["width_px"]), lm["width_px"], cal["width_px"])
         sk = skin_fraction(frames, model, pc, ax, wpx, conf >= cfg.min_confidence)
         # a sleeve stays: judge the median of 5 frames (a real bracelet, a highlight or a
@@ -381,14 +382,25 @@ def running_median(x, half: int) -> np.ndarray:
     return out
 
 
-def skin_model(frames, hands, hand_score, max_frames: int = 40):
+def skin_model(frames, hands, hand_score, max_frames: int = 40, memo=None, keys=None):
     """(mean f64[2], inverse covariance f64[2,2]) of the skin's (Cr, Cb) in the palm polygons
     of up to max_frames frames with a confident hand (score > 0.5), or None when no hand is
-    seen (stages/geometry/_skin.model)."""
+    seen (stages/geometry/_skin.model). memo, keys: a stage's memo and the frames' content
+    keys (the model is taken from it where its frames and hands are the previous run's)."""
     from stages.geometry import _skin
 
     idx = np.flatnonzero(np.asarray(hand_score) > 0.5)
-    return _skin.model(frames, [(int(t), hands[t]) for t in idx], max_frames=max_frames)
+    found = [(int(t), np.asarray(hands[t])) for t in idx]
+    if memo is None or keys is None:
+        return _skin.model(frames, found, max_frames=max_frames)
+
+    def fit():
+        m = _skin.model(frames, found, max_frames=max_frames)
+        return (np.zeros(0), np.zeros(0)) if m is None else tuple(np.asarray(x) for x in m)
+
+    mu, ic = memo(["pose-skin-model", [keys[t] for t, _ in found], [h for _, h in found],
+                   int(max_frames)], fit)
+    return None if mu.size == 0 else (mu, ic)
 
 
 def skin_fraction(frames, model, pc, ax, width_px, shown) -> np.ndarray:

@@ -55,11 +55,11 @@ def _missing() -> str | None:
 
 @stage("landmarks", impl="mediapipe", config=MediapipeCfg, outputs=LANDMARKS,
        inputs={"camera": "camera"}, available=_missing, default=True, version=1)
-def landmarks_mediapipe(camera, *, cfg: MediapipeCfg, log, progress) -> dict:
+def landmarks_mediapipe(camera, *, cfg: MediapipeCfg, log, progress, memo=None) -> dict:
     """MediaPipe Pose + Hands + segmentation per frame; one arm followed by continuity."""
     import numpy as np
 
-    from stages.common.frames import FrameCache
+    from stages.common.frames import FrameCache, frame_keys
     from stages.geometry._observe import observe
 
     frames = camera["frames"]
@@ -67,7 +67,8 @@ def landmarks_mediapipe(camera, *, cfg: MediapipeCfg, log, progress) -> dict:
     if cfg.seed_frame >= T:
         raise ValueError(f"landmarks: seed_frame {cfg.seed_frame} is past the clip's {T} frames")
     out = observe(FrameCache(frames), arm=cfg.arm, seed=cfg.seed, seed_frame=cfg.seed_frame,
-                  max_side=cfg.max_side, progress=progress(T, "mediapipe"))
+                  max_side=cfg.max_side, progress=progress(T, "mediapipe"), memo=memo,
+                  frame_keys=frame_keys(camera) if memo is not None else None)
     attrs = dict(out.pop("attrs", {}) or {})
     conf = np.asarray(out["conf"], np.float32)
     seen = int(np.sum(conf > 0.3))
