@@ -38,7 +38,7 @@ class _View(dict):
 
 @pytest.fixture(scope="module")
 def scene():
-    g = procedural_bracelet("gold_bangle", n=1500)
+    g = procedural_bracelet("gold_bangle", n=150)    # checkpoints at every chunk (86 KB)
     poses = []
     for t in range(T):
         P = np.eye(4)
@@ -119,3 +119,31 @@ def test_an_edit_whose_change_stays_in_the_fit_refits_every_later_chunk(scene):
     np.testing.assert_allclose(state[8:], fresh_state[8:], rtol=0, atol=1e-6)
     assert np.abs(rgb[8:].astype(np.float32) - fresh_rgb[8:]).max() <= 1e-3
     assert np.abs(rgb[8:].astype(np.float32) - rgb0[8:]).max() > 2 * RGB_SETTLE  # it shows
+
+
+def test_checkpoints_thin_out_to_their_share_of_the_frames_and_the_rerun_resumes_at_one(
+        scene, monkeypatch):
+    """checkpoint_every keeps the checkpoints within CHECKPOINT_SHARE of the raw frames (every
+    chunk, every k-th, or none); with every 2nd chunk, an edit of frame 13 (chunk 8..15)
+    resumes at the checkpoint before frame 8 (frame 0) and may stop at chunk starts 16, 32."""
+    from stages.temporal import smooth_bracelet as sb
+
+    # 120 frames of 720 x 720: 9.3 MB for checkpoints, 14 chunk ends to put them at
+    assert sb.checkpoint_every(120, 720, 720, 100_000, 8) == 1    # 400 KB each: 23 fit
+    assert sb.checkpoint_every(120, 720, 720, 800_000, 8) == 7    # 3.2 MB: 2 fit
+    assert sb.checkpoint_every(96, 480, 640, 2_880_002, 8) == 0   # the demo's degree-3 splat
+    assert sb.checkpoint_every(8, 720, 720, 100_000, 8) == 0      # one chunk: no chunk end
+    per = 3 * 150 * 16 * 3 + 2                # this scene's state
+    monkeypatch.setattr(sb, "CHECKPOINT_SHARE", 2.5 * 4 * per / (T * H * W * 3))
+    assert sb.checkpoint_every(T, H, W, per, CHUNK) == 2
+    _, rgb0, state0, attrs0 = _run(scene, scene["frames"])
+    assert [t for t in range(T) if state0[t].any()] == [15]   # after chunk 1 only
+    previous = _View({"rgb": rgb0, "state": state0}, attrs0)
+    small = scene["frames"].copy()
+    small[13, 100:104, 150:170] += 1
+    chunks, rgb, state, _ = _run(scene, small, previous)
+    _, fresh_rgb, fresh_state, _ = _run(scene, small)
+    done = _computed(chunks)
+    assert done[0] == 0 and done in ([0, 8], [0, 8, 16, 24])
+    np.testing.assert_allclose(state[:done[-1] + CHUNK], fresh_state[:done[-1] + CHUNK],
+                               rtol=0, atol=1e-6)

@@ -11,8 +11,8 @@ from dag import StageConfig, stage
 
 REBRACELET = {"rgb": "f16[T,H,W,3] sRGB 0..1, the re-rendered bracelet (not premultiplied)"}
 SH_WINDOW = {**REBRACELET,
-             "state": "f32[T,S] the fit's state after each chunk's last frame (0 elsewhere): "
-                      "a rerun resumes there"}
+             "state": "f32[T,S] the fit's state after the last frame of each checkpointed "
+                      "chunk (0 elsewhere): a rerun resumes there"}
 # Half an 8-bit level: a warm-started fit's change that fades through the clip after an edit
 # stops at the chunks where it no longer shows in the video (the stage's settle).
 RGB_SETTLE = 0.5 / 255
@@ -21,6 +21,8 @@ RGB_SETTLE = 0.5 / 255
 # colour by RGB_SETTLE, Adam's moments within RESUME_TOL of their scale (see _close); it takes
 # that run's chunks from there.
 RESUME_TOL = 1e-2
+# The checkpoints may take this share of the clip's raw frames (u8 RGB) at most
+CHECKPOINT_SHARE = 0.05
 
 
 class ShWindowCfg(StageConfig):
@@ -148,6 +150,10 @@ def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindow
 
     T, H, W, _ = camera["frames"].shape
     half = cfg.window // 2
+    n_state = SHFit.state_size(np.shape(splat["sh"]))
+    every = checkpoint_every(T, H, W, n_state, chunk)
+    # chunk starts the fit can resume at (a checkpoint at the frame before) or stop before
+    marks = [0] + [c * chunk for c in range(1, -(-T // chunk)) if every and c % every == 0]
     digests = (attrs or {}).get("_fit_digests")
     before = (previous.attrs.get("_fit_digests") if previous is not None and
               "state" in previous else None)
@@ -160,8 +166,9 @@ def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindow
             for t0 in range(0, T, chunk):
                 yield t0, min(T, t0 + chunk), {k: unchanged(previous, k) for k in SH_WINDOW}
             return
-        # frame t's fit reads frames t-half..t+half: the first one that reads a change
-        start = max(0, diff[0] - half) // chunk * chunk
+        # frame t's fit reads frames t-half..t+half: the first one that reads a change, from
+        # the checkpoint before it
+        start = max(m for m in marks if m <= max(0, diff[0] - half))
         for t0 in range(0, start, chunk):
             yield t0, min(T, t0 + chunk), {k: unchanged(previous, k) for k in SH_WINDOW}
     g = from_view(splat)
@@ -188,7 +195,6 @@ def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindow
                 state=np.asarray(previous["state"][start - 1]) if start else None)
     tick = progress(T, "SH")
     tick(start)
-    n_state = SHFit.state_size(g.sh.shape)
     buf = np.zeros((min(chunk, T), H, W, 3), np.float16)
     t0 = start
     with one_torch_thread():     # small tensors: one thread is faster, the same bytes
@@ -207,11 +213,12 @@ def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindow
                                              * (alpha > 1e-4))
             if t + 1 - t0 == len(buf) or t + 1 == T:
                 state = np.zeros((t + 1 - t0, n_state), np.float32)
-                state[-1] = fit.state()
+                if t + 1 in marks:
+                    state[-1] = fit.state()
                 yield t0, t + 1, {"rgb": buf[:t + 1 - t0].copy(), "state": state}
                 buf[:] = 0
                 t0 = t + 1
-                if before is not None and t0 < T and \
+                if before is not None and t0 in marks and \
                         digests[max(0, t0 - half):] == before[max(0, t0 - half):] and \
                         _close(state[-1], np.asarray(previous["state"][t]), g.sh.shape):
                     # the frames ahead read what they read before, from a state back within
@@ -220,6 +227,17 @@ def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindow
                         yield c0, min(T, c0 + chunk), {k: unchanged(previous, k)
                                                        for k in SH_WINDOW}
                     return
+
+
+def checkpoint_every(T: int, H: int, W: int, n_state: int, chunk: int) -> int:
+    """Chunks between the fit's checkpoints (0: none): every chunk when they fit in
+    CHECKPOINT_SHARE of the clip's raw frames, sparser when they do not (a degree-3 splat of
+    20 000 Gaussians has an 11.5 MB state: the demo's 96 frames take none)."""
+    n_chunks = -(-T // chunk)
+    fit = int(CHECKPOINT_SHARE * T * H * W * 3 // (4 * n_state))
+    if fit < 1 or n_chunks < 2:
+        return 0
+    return max(1, -(-(n_chunks - 1) // fit))
 
 
 def _close(a, b, shape) -> bool:
