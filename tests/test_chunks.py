@@ -23,6 +23,27 @@ def _tests_on_path(monkeypatch):
     monkeypatch.syspath_prepend(str(TESTS))
 
 
+def _frames_folder(tmp_path, shape=(48, 64, 3), n: int = 24) -> Path:
+    """A folder of n random PNGs f000.png, f001.png, ... (a clip for decode's `file` impl)."""
+    import cv2
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(n):
+        cv2.imwrite(str(folder / f"f{i:03d}.png"), rng.integers(0, 255, shape, np.uint8))
+    return folder
+
+
+def _edit_png(folder: Path, i: int) -> None:
+    """Invert an 8 x 8 patch in the corner of image i of the folder (an edit of one frame)."""
+    import cv2
+
+    img = cv2.imread(str(folder / f"f{i:03d}.png"))
+    img[:8, :8] = 255 - img[:8, :8]
+    cv2.imwrite(str(folder / f"f{i:03d}.png"), img)
+
+
 def _cfg(tmp_path, edit=-1, gain=2.0):
     return dag.load_config(values={"modules": ["flowtest_stages"], "chunk": 4,
                                    "store": str(tmp_path / "store"),
@@ -85,7 +106,6 @@ def test_a_one_sided_window_reruns_the_chunks_it_reaches_forward_only(tmp_path, 
     """window=(3, 0) (a warm-up before each chunk, nothing after): frame 17 (chunk 4, frames
     16..19) reaches chunk 5 (which reads from frame 17), not chunk 3 (nor chunk 6, from 21);
     the result is a full recomputation's. The dry run predicts it from an edited PNG."""
-    import cv2
 
     log = tmp_path / "log.txt"
     _run(tmp_path, "t_warm", log, monkeypatch)
@@ -96,17 +116,11 @@ def test_a_one_sided_window_reruns_the_chunks_it_reaches_forward_only(tmp_path, 
     executor.run(q, quiet=True, workers=2)
     np.testing.assert_allclose(_arr(p, "t_warm"), _arr(q, "t_warm"), rtol=0, atol=1e-6)
     # frame 10 of a frames folder (chunk 2, frames 8..11) reaches chunk 3 (reads from 9)
-    folder = tmp_path / "frames"
-    folder.mkdir()
-    rng = np.random.default_rng(0)
-    for i in range(24):
-        cv2.imwrite(str(folder / f"f{i:03d}.png"), rng.integers(0, 255, (48, 64, 3), np.uint8))
+    folder = _frames_folder(tmp_path)
     values = {"store": str(tmp_path / "s"), "chunk": 4, "modules": ["flowtest_stages"],
               "decode": {"impl": "file", "path": str(folder)}}
     executor.run(dag.plan(dag.load_config(values=values), until="t_warmc"), quiet=True)
-    img = cv2.imread(str(folder / "f010.png"))
-    img[:8, :8] = 255 - img[:8, :8]
-    cv2.imwrite(str(folder / "f010.png"), img)
+    _edit_png(folder, 10)
     p = dag.plan(dag.load_config(values=values), until="t_warmc")
     rows = {r[0]: r[2] for r in executor.dry_run(p)}
     assert "2 of 6 chunks (window 3 before, 0 after" in rows["t_warmc"], rows["t_warmc"]
@@ -150,17 +164,11 @@ def test_an_edited_png_of_a_folder_reruns_one_chunk_of_the_camera(tmp_path):
     """The real path: decode of a frames folder, then camera (per-frame, window 0)."""
     import cv2
 
-    folder = tmp_path / "frames"
-    folder.mkdir()
-    rng = np.random.default_rng(0)
-    for i in range(24):
-        cv2.imwrite(str(folder / f"f{i:03d}.png"), rng.integers(0, 255, (48, 64, 3), np.uint8))
+    folder = _frames_folder(tmp_path)
     values = {"store": str(tmp_path / "s"), "chunk": 4,
               "decode": {"impl": "file", "path": str(folder)}}
     executor.run(dag.plan(dag.load_config(values=values), until="camera"), quiet=True)
-    img = cv2.imread(str(folder / "f010.png"))
-    img[:8, :8] = 255 - img[:8, :8]                       # an 8 x 8 patch in one frame
-    cv2.imwrite(str(folder / "f010.png"), img)
+    _edit_png(folder, 10)
     os.utime(folder / "f010.png", None)
     p = dag.plan(dag.load_config(values=values), until="camera")
     rows = {r[0]: r[2] for r in executor.dry_run(p)}       # predicted before decode runs
@@ -171,7 +179,8 @@ def test_an_edited_png_of_a_folder_reruns_one_chunk_of_the_camera(tmp_path):
     assert rec["decode"]["status"] == "ran"                # the source is read again
     assert rec["camera"]["chunks_run"] == 1 and rec["camera"]["chunks_reused"] == 5
     frames = np.asarray(p.store.artifact("camera", p.nodes["camera"].key).group()["frames"][10])
-    assert (frames[:8, :8] == cv2.cvtColor(img, cv2.COLOR_BGR2RGB)[:8, :8]).all()
+    img = cv2.cvtColor(cv2.imread(str(folder / "f010.png")), cv2.COLOR_BGR2RGB)
+    assert (frames[:8, :8] == img[:8, :8]).all()
 
 
 def test_camera_stores_links_to_decodes_frames_not_a_copy(tmp_path):
@@ -257,19 +266,12 @@ def test_dry_run_predicts_chunks_past_stages_that_have_not_run(tmp_path):
     changed, and carries them through camera (window 0), t_run (whole clip, declared causal
     spread from one frame before) and t_near (window 1); the run then does what it said.
     A calibration file is an input too: its new contents rerun every chunk of camera."""
-    import cv2
 
-    folder = tmp_path / "frames"
-    folder.mkdir()
-    rng = np.random.default_rng(0)
-    for i in range(24):
-        cv2.imwrite(str(folder / f"f{i:03d}.png"), rng.integers(0, 255, (48, 64, 3), np.uint8))
+    folder = _frames_folder(tmp_path)
     values = {"store": str(tmp_path / "s"), "chunk": 4, "modules": ["flowtest_stages"],
               "decode": {"impl": "file", "path": str(folder)}}
     executor.run(dag.plan(dag.load_config(values=values), until="t_near"), quiet=True)
-    img = cv2.imread(str(folder / "f010.png"))
-    img[:8, :8] = 255 - img[:8, :8]
-    cv2.imwrite(str(folder / "f010.png"), img)
+    _edit_png(folder, 10)
     p = dag.plan(dag.load_config(values=values), until="t_near")
     rows = {r[0]: r[2] for r in executor.dry_run(p)}
     assert "frames 9..23 may change (declared spread: causal)" in rows["t_run"]
@@ -406,14 +408,9 @@ def test_a_whole_clip_stage_takes_its_memoised_parts_from_its_previous_artifact(
     holds (the entries were linked into the new artifact, so gc of the first loses nothing)."""
     import shutil
 
-    import cv2
 
-    folder = tmp_path / "frames"
-    folder.mkdir()
-    rng = np.random.default_rng(0)
-    for i in range(24):
-        # 72 KiB frames: a frame per zarr chunk, so each frame has its own content key
-        cv2.imwrite(str(folder / f"f{i:03d}.png"), rng.integers(0, 255, (128, 192, 3), np.uint8))
+    # 72 KiB frames: a frame per zarr chunk, so each frame has its own content key
+    folder = _frames_folder(tmp_path, (128, 192, 3))
     log = tmp_path / "log.txt"
     monkeypatch.setenv("FLOWTEST_LOG", str(log))
 
@@ -428,14 +425,9 @@ def test_a_whole_clip_stage_takes_its_memoised_parts_from_its_previous_artifact(
                       if ln.startswith("t_memo"))
         return p, r, art, done
 
-    def edit(i):
-        img = cv2.imread(str(folder / f"f{i:03d}.png"))
-        img[:8, :8] = 255 - img[:8, :8]
-        cv2.imwrite(str(folder / f"f{i:03d}.png"), img)
-
     _, _, first, done = run()
     assert done == list(range(24)) and len(list((first.dir / "memo").iterdir())) == 24
-    edit(10)
+    _edit_png(folder, 10)
     p, r, art, done = run()
     assert done == [10]
     assert art.attrs()["_memo"] == {"taken": 23, "computed": 1}
@@ -446,7 +438,7 @@ def test_a_whole_clip_stage_takes_its_memoised_parts_from_its_previous_artifact(
     new = {f.name: f.stat().st_ino for f in (art.dir / "memo").iterdir()}
     assert len(new) == 24 and sum(old.get(k) == v for k, v in new.items()) == 23
     shutil.rmtree(first.dir)                # as gc would: the entries live on in art's
-    edit(3)
+    _edit_png(folder, 3)
     _, _, _, done = run()
     assert done == [3]
 
@@ -455,7 +447,6 @@ def test_decode_of_a_folder_decodes_only_the_chunks_of_edited_images(tmp_path,
                                                                       monkeypatch):
     """Frame 10 of a 24-frame folder edited (chunks of 4): decode reads chunk 2's images
     again and links the others to its previous artifact; the frames equal a fresh decode."""
-    import cv2
 
     from stages.io import _video
 
@@ -467,11 +458,8 @@ def test_decode_of_a_folder_decodes_only_the_chunks_of_edited_images(tmp_path,
         return real(info, t0, t1)
 
     monkeypatch.setattr(_video, "iter_frames", iter_frames)
-    folder = tmp_path / "frames"
-    folder.mkdir()
-    rng = np.random.default_rng(0)
-    for i in range(24):
-        cv2.imwrite(str(folder / f"f{i:03d}.png"), rng.integers(0, 255, (128, 192, 3), np.uint8))
+    # 72 KiB frames: a frame per zarr chunk, so each frame has its own content key
+    folder = _frames_folder(tmp_path, (128, 192, 3))
 
     def run(store):
         values = {"store": str(tmp_path / store), "chunk": 4,
@@ -481,9 +469,7 @@ def test_decode_of_a_folder_decodes_only_the_chunks_of_edited_images(tmp_path,
         return p.store.artifact("decode", p.nodes["decode"].key)
 
     first = run("s")
-    img = cv2.imread(str(folder / "f010.png"))
-    img[:8, :8] = 255 - img[:8, :8]
-    cv2.imwrite(str(folder / "f010.png"), img)
+    _edit_png(folder, 10)
     read.clear()
     art = run("s")
     assert art.key != first.key and read == [(8, 12)]
