@@ -787,6 +787,7 @@ class _Run:
             tmp_files = self.p.store.io.tmp_dir(f"{node.name}-")
             kwargs["out_dir"] = tmp_files
         bar = self.bar(node.name, 1, unit="step")
+        memo = None
         try:
             start = time.perf_counter()
             helpers = self._helpers(node, attrs)
@@ -796,7 +797,6 @@ class _Run:
             if "previous" in wants:     # its newest artifact of the same identity
                 kwargs["previous"] = (Inputs(self.p.store, node.name, donor[0].key)
                                       if donor is not None else None)
-            memo = None
             if "memo" in wants:         # written aside, moved in as the files are
                 memo = kwargs["memo"] = self._memo(
                     node, self.p.store.io.tmp_dir(f"{node.name}-memo-")
@@ -824,17 +824,19 @@ class _Run:
             art.prepare(_specs(si, dims, chunk, views), attrs, 1)
             if tmp_files is not None:
                 art.take_files(tmp_files)
+                tmp_files = None
             if memo is not None and memo.folder is not None and memo.folder.exists():
                 if (art.dir / MEMO).exists():    # an earlier attempt's, resumed into
                     shutil.rmtree(art.dir / MEMO)
                 os.replace(memo.folder, art.dir / MEMO)
-                tmp_files = None
             art.write_chunk(0, 0, dims.get("T", 1), arrays, time.perf_counter() - start)
             bar.update(1)
         finally:
             bar.close()
             if tmp_files is not None:
                 shutil.rmtree(tmp_files, ignore_errors=True)
+            if memo is not None and memo.folder is not None and memo.folder.exists():
+                shutil.rmtree(memo.folder, ignore_errors=True)   # not moved in: it failed
         return "ran", 1
 
     def _settle(self, node: Node, arrays: dict, own: dict, attrs: dict) -> dict:
