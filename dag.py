@@ -212,9 +212,9 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
     window: for a per-frame stage, how many frames either side of a chunk the chunk's outputs
     depend on (0: only its own frames), a pair (before, after) for a one-sided window (a
     causal stage's warm-up: (W, 0)), or a function of the config giving one. With it, a run
-    whose key changed only because inputs changed in some frames reuses the previous artifact's chunks whose inputs are unchanged
-    (executor: chunk reuse). None (the default): the stage may read any frame, so every chunk
-    is recomputed.
+    whose key changed only because inputs changed in some frames reuses the previous
+    artifact's chunks whose inputs are unchanged (executor: chunk reuse). None (the
+    default): the stage may read any frame, so every chunk is recomputed.
     delta: {output: "role.output"}: store the output as its bitwise difference (XOR) from
     that input array (same shape and dtype), for outputs that copy most of an input and change
     a region (the composites, relit shading): unchanged values are stored as zeros, which

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from store.backend import _link_tree
 from store.hashing import tokenize
 
 
@@ -45,7 +46,7 @@ class Memo:
             old = self.previous / f"{key}.npz"
             got = self._load(old)
             if got is not None:
-                self._link(old, self.folder / f"{key}.npz")
+                _link_tree(old, self.folder / f"{key}.npz")    # a copy on another file system
         if got is not None:
             with self._lock:
                 self.hits += 1
@@ -76,18 +77,6 @@ class Memo:
             np.savez_compressed(f, n=np.int64(len(parts) if isinstance(value, tuple) else 0),
                                 **arrays)
         os.replace(tmp, path)
-
-    @staticmethod
-    def _link(src: Path, dst: Path) -> None:
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            os.link(src, dst)
-        except FileExistsError:
-            pass
-        except OSError:                 # another file system: a copy
-            import shutil
-
-            shutil.copyfile(src, dst)
 
     def summary(self) -> str:
         n = self.hits + self.misses

@@ -44,6 +44,22 @@ def _edit_png(folder: Path, i: int) -> None:
     cv2.imwrite(str(folder / f"f{i:03d}.png"), img)
 
 
+def _folder_values(tmp_path, folder: Path, store: str = "s", toy: bool = True) -> dict:
+    """Config values of a frames-folder clip in chunks of 4 (toy: with the test stages)."""
+    return {"store": str(tmp_path / store), "chunk": 4,
+            **({"modules": ["flowtest_stages"]} if toy else {}),
+            "decode": {"impl": "file", "path": str(folder)}}
+
+
+def _run_then_edit(tmp_path, until: str, toy: bool = True):
+    """(folder, values): a 24-frame folder clip run up to `until`, then frame 10 edited."""
+    folder = _frames_folder(tmp_path)
+    values = _folder_values(tmp_path, folder, toy=toy)
+    executor.run(dag.plan(dag.load_config(values=values), until=until), quiet=True)
+    _edit_png(folder, 10)
+    return folder, values
+
+
 def _cfg(tmp_path, edit=-1, gain=2.0):
     return dag.load_config(values={"modules": ["flowtest_stages"], "chunk": 4,
                                    "store": str(tmp_path / "store"),
@@ -116,11 +132,7 @@ def test_a_one_sided_window_reruns_the_chunks_it_reaches_forward_only(tmp_path, 
     executor.run(q, quiet=True, workers=2)
     np.testing.assert_allclose(_arr(p, "t_warm"), _arr(q, "t_warm"), rtol=0, atol=1e-6)
     # frame 10 of a frames folder (chunk 2, frames 8..11) reaches chunk 3 (reads from 9)
-    folder = _frames_folder(tmp_path)
-    values = {"store": str(tmp_path / "s"), "chunk": 4, "modules": ["flowtest_stages"],
-              "decode": {"impl": "file", "path": str(folder)}}
-    executor.run(dag.plan(dag.load_config(values=values), until="t_warmc"), quiet=True)
-    _edit_png(folder, 10)
+    _, values = _run_then_edit(tmp_path, "t_warmc")
     p = dag.plan(dag.load_config(values=values), until="t_warmc")
     rows = {r[0]: r[2] for r in executor.dry_run(p)}
     assert "2 of 6 chunks (window 3 before, 0 after" in rows["t_warmc"], rows["t_warmc"]
@@ -164,11 +176,7 @@ def test_an_edited_png_of_a_folder_reruns_one_chunk_of_the_camera(tmp_path):
     """The real path: decode of a frames folder, then camera (per-frame, window 0)."""
     import cv2
 
-    folder = _frames_folder(tmp_path)
-    values = {"store": str(tmp_path / "s"), "chunk": 4,
-              "decode": {"impl": "file", "path": str(folder)}}
-    executor.run(dag.plan(dag.load_config(values=values), until="camera"), quiet=True)
-    _edit_png(folder, 10)
+    folder, values = _run_then_edit(tmp_path, "camera", toy=False)
     os.utime(folder / "f010.png", None)
     p = dag.plan(dag.load_config(values=values), until="camera")
     rows = {r[0]: r[2] for r in executor.dry_run(p)}       # predicted before decode runs
@@ -267,11 +275,7 @@ def test_dry_run_predicts_chunks_past_stages_that_have_not_run(tmp_path):
     spread from one frame before) and t_near (window 1); the run then does what it said.
     A calibration file is an input too: its new contents rerun every chunk of camera."""
 
-    folder = _frames_folder(tmp_path)
-    values = {"store": str(tmp_path / "s"), "chunk": 4, "modules": ["flowtest_stages"],
-              "decode": {"impl": "file", "path": str(folder)}}
-    executor.run(dag.plan(dag.load_config(values=values), until="t_near"), quiet=True)
-    _edit_png(folder, 10)
+    folder, values = _run_then_edit(tmp_path, "t_near")
     p = dag.plan(dag.load_config(values=values), until="t_near")
     rows = {r[0]: r[2] for r in executor.dry_run(p)}
     assert "frames 9..23 may change (declared spread: causal)" in rows["t_run"]
@@ -415,8 +419,7 @@ def test_a_whole_clip_stage_takes_its_memoised_parts_from_its_previous_artifact(
     monkeypatch.setenv("FLOWTEST_LOG", str(log))
 
     def run(store="s"):
-        values = {"store": str(tmp_path / store), "chunk": 4, "modules": ["flowtest_stages"],
-                  "decode": {"impl": "file", "path": str(folder)}}
+        values = _folder_values(tmp_path, folder, store)
         log.write_text("")
         p = dag.plan(dag.load_config(values=values), until="t_memo")
         r = executor.run(p, quiet=True)
@@ -462,8 +465,7 @@ def test_decode_of_a_folder_decodes_only_the_chunks_of_edited_images(tmp_path,
     folder = _frames_folder(tmp_path, (128, 192, 3))
 
     def run(store):
-        values = {"store": str(tmp_path / store), "chunk": 4,
-                  "decode": {"impl": "file", "path": str(folder)}}
+        values = _folder_values(tmp_path, folder, store, toy=False)
         p = dag.plan(dag.load_config(values=values), until="decode")
         executor.run(p, quiet=True)
         return p.store.artifact("decode", p.nodes["decode"].key)

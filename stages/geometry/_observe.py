@@ -568,16 +568,7 @@ def _add_skin(frames, hands_out, mask, s: float, memo=None, keys=None):
     from stages.geometry import _skin
 
     found = [(t, h[0]) for t, f in enumerate(hands_out) for h in f if h[3] >= SKIN_HAND]
-    if memo is not None and keys is not None:
-        def fit():
-            m = _skin.model(frames, found)
-            return (np.zeros(0), np.zeros(0)) if m is None else tuple(np.asarray(x) for x in m)
-
-        mu, ic = memo(["skin-model", [keys[t] for t, _ in found],
-                       [np.asarray(L, np.float64) for _, L in found]], fit)
-        skin = None if mu.size == 0 else (mu, ic)
-    else:
-        skin = _skin.model(frames, found)
+    skin = _skin.model_memo(frames, found, memo=memo, keys=keys)
     if skin is None:
         return 0, None
     T, H, W = mask.shape

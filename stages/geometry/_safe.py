@@ -390,17 +390,8 @@ def skin_model(frames, hands, hand_score, max_frames: int = 40, memo=None, keys=
     from stages.geometry import _skin
 
     idx = np.flatnonzero(np.asarray(hand_score) > 0.5)
-    found = [(int(t), np.asarray(hands[t])) for t in idx]
-    if memo is None or keys is None:
-        return _skin.model(frames, found, max_frames=max_frames)
-
-    def fit():
-        m = _skin.model(frames, found, max_frames=max_frames)
-        return (np.zeros(0), np.zeros(0)) if m is None else tuple(np.asarray(x) for x in m)
-
-    mu, ic = memo(["pose-skin-model", [keys[t] for t, _ in found], [h for _, h in found],
-                   int(max_frames)], fit)
-    return None if mu.size == 0 else (mu, ic)
+    return _skin.model_memo(frames, [(int(t), hands[t]) for t in idx], max_frames=max_frames,
+                            memo=memo, keys=keys)
 
 
 def skin_fraction(frames, model, pc, ax, width_px, shown) -> np.ndarray:

@@ -80,6 +80,23 @@ def model(frames, hands, max_frames: int = 40, max_samples: int = 2000):
     return mu, np.linalg.inv(cov + np.eye(2) * MIN_SPREAD)
 
 
+def model_memo(frames, hands, max_frames: int = 40, *, memo=None, keys=None):
+    """model(frames, hands, max_frames) through a stage's memo (store/memo.py), keyed by the
+    hands' frames' content keys `keys` and the hands: a rerun takes it where they are the
+    previous run's. Without a memo or keys, model() itself."""
+    if memo is None or keys is None:
+        return model(frames, hands, max_frames=max_frames)
+    hands = [(int(t), np.asarray(L)) for t, L in hands]
+
+    def fit():
+        m = model(frames, hands, max_frames=max_frames)
+        return (np.zeros(0), np.zeros(0)) if m is None else tuple(np.asarray(x) for x in m)
+
+    mu, ic = memo(["skin-model", [keys[t] for t, _ in hands], [L for _, L in hands],
+                   int(max_frames)], fit)
+    return None if mu.size == 0 else (mu, ic)
+
+
 def distance2(ycc_or_rgb, skin, *, is_ycc: bool = False) -> np.ndarray:
     """f32[...]: squared Mahalanobis distance of each pixel's (Cr, Cb) to the skin model."""
     import cv2

@@ -103,6 +103,11 @@ def decode_file(*, cfg: DecodeFileCfg, log, chunk: int = 8, attrs=None, previous
     from stages.io._video import iter_frames
 
     info = _probe(cfg)
+    if getattr(info, "damage", None):
+        log(f"{cfg.path}: {info.damage}; allow_short: using frames 0..{info.src_frames - 1}")
+    if cfg.end is not None and cfg.end > info.src_frames:
+        log(f"end={cfg.end} is past the clip's end: {cfg.path} has {info.src_frames} frames, "
+            f"so frames {cfg.start}..{info.indices[-1]} are decoded")
     new = (attrs or {}).get("_frame_digests")
     old = previous.attrs.get("_frame_digests") if previous is not None else None
     if info.kind == "folder" and new is not None and old is not None and len(old) == len(new) \
@@ -114,11 +119,6 @@ def decode_file(*, cfg: DecodeFileCfg, log, chunk: int = 8, attrs=None, previous
             else:
                 yield t0, t1, {"frames": np.stack(list(iter_frames(info, t0, t1)))}
         return
-    if getattr(info, "damage", None):
-        log(f"{cfg.path}: {info.damage}; allow_short: using frames 0..{info.src_frames - 1}")
-    if cfg.end is not None and cfg.end > info.src_frames:
-        log(f"end={cfg.end} is past the clip's end: {cfg.path} has {info.src_frames} frames, "
-            f"so frames {cfg.start}..{info.indices[-1]} are decoded")
     buf, t0 = [], 0
     for frame in iter_frames(info):
         buf.append(frame)

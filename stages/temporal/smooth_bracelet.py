@@ -141,8 +141,6 @@ def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindow
     the bracelet does not refit the clip)."""
     import numpy as np
 
-    from dag import unchanged
-
     from stages.common.frames import FrameCache, one_torch_thread
     from stages.splat.gaussians import from_view, sh_basis
     from stages.splat.raster.weights import composite, weights
@@ -163,14 +161,12 @@ def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindow
     if before is not None:
         diff = [t for t in range(T) if digests[t] != before[t]]
         if not diff:
-            for t0 in range(0, T, chunk):
-                yield t0, min(T, t0 + chunk), {k: unchanged(previous, k) for k in SH_WINDOW}
+            yield from _taken(previous, 0, T, T, chunk)
             return
         # frame t's fit reads frames t-half..t+half: the first one that reads a change, from
         # the checkpoint before it
         start = max(m for m in marks if m <= max(0, diff[0] - half))
-        for t0 in range(0, start, chunk):
-            yield t0, min(T, t0 + chunk), {k: unchanged(previous, k) for k in SH_WINDOW}
+        yield from _taken(previous, 0, start, T, chunk)
     g = from_view(splat)
     SRGB, BR = FrameCache(srgb["frames"]), FrameCache(regions["bracelet"])
     K = np.asarray(camera["K"][:], np.float64)
@@ -223,10 +219,16 @@ def smooth_sh_window(splat, pose, place, camera, srgb, regions, *, cfg: ShWindow
                         _close(state[-1], np.asarray(previous["state"][t]), g.sh.shape):
                     # the frames ahead read what they read before, from a state back within
                     # RESUME_TOL of the one they started from: the previous run's chunks
-                    for c0 in range(t0, T, chunk):
-                        yield c0, min(T, c0 + chunk), {k: unchanged(previous, k)
-                                                       for k in SH_WINDOW}
+                    yield from _taken(previous, t0, T, T, chunk)
                     return
+
+
+def _taken(previous, a: int, b: int, T: int, chunk: int):
+    """The chunks starting at frames a, a + chunk, ... before b, taken from `previous`."""
+    from dag import unchanged
+
+    for t0 in range(a, b, chunk):
+        yield t0, min(T, t0 + chunk), {k: unchanged(previous, k) for k in SH_WINDOW}
 
 
 def checkpoint_every(T: int, H: int, W: int, n_state: int, chunk: int) -> int:
