@@ -276,3 +276,50 @@ def test_observe_leaves_stderr_clean(capfd):
     _observe.observe(np.zeros((2, 96, 96, 3), np.uint8))
     err = capfd.readouterr().err
     assert "W0000" not in err and "XNNPACK" not in err, err
+
+
+@needs_mp
+def test_the_two_thread_pass_gives_what_the_models_give_one_after_another():
+    """_detect runs Pose on a second thread beside Hands; a plain loop over the same models
+    (tracking mode, same options), one call after another, is the reference."""
+    frames = _clip(CAM0, 40, 12, stride=2)   # Pose finds the person on half of them
+    pose_xy, pose_vis, hands_out, mask, s, _ms = _observe._detect(
+        frames, len(frames), max_side=max(frames.shape[1:3]), use_hands=True, use_pose=True,
+        use_segment=True, progress=None)
+    assert s == 1.0
+    mp_pose, mp_hands, mp_selfie = _observe._solutions()
+    pose = mp_pose.Pose(static_image_mode=False, model_complexity=1, smooth_landmarks=True,
+                        enable_segmentation=True, smooth_segmentation=True,
+                        min_detection_confidence=_observe.MP_THRESHOLD,
+                        min_tracking_confidence=_observe.MP_THRESHOLD)
+    hands = mp_hands.Hands(static_image_mode=False, max_num_hands=2, model_complexity=1,
+                           min_detection_confidence=_observe.MP_THRESHOLD,
+                           min_tracking_confidence=_observe.MP_THRESHOLD)
+    selfie = mp_selfie.SelfieSegmentation(model_selection=0)
+    H, W = frames.shape[1:3]
+    seen = 0
+    try:
+        for i, f in enumerate(frames):
+            f = np.ascontiguousarray(f)
+            r = pose.process(f)
+            seg = r.segmentation_mask
+            if r.pose_landmarks is None:
+                assert np.isnan(pose_xy[i]).all()
+                seg = selfie.process(f).segmentation_mask
+            else:
+                seen += 1
+                ref = np.array([[p.x * W - 0.5, p.y * H - 0.5] for p in r.pose_landmarks.landmark])
+                np.testing.assert_allclose(pose_xy[i], ref, atol=1e-6)
+                np.testing.assert_allclose(pose_vis[i],
+                                           [p.visibility for p in r.pose_landmarks.landmark],
+                                           atol=1e-6)
+            assert np.array_equal(mask[i], np.asarray(seg) > _observe.SEG_THRESHOLD)
+            rh = hands.process(f).multi_hand_landmarks or []
+            assert len(rh) == len(hands_out[i])
+            for lm, got in zip(rh, hands_out[i]):
+                ref = np.array([[p.x * W - 0.5, p.y * H - 0.5] for p in lm.landmark])
+                np.testing.assert_allclose(got[0], ref, atol=1e-6)
+    finally:
+        for m in (pose, hands, selfie):
+            m.close()
+    assert 3 <= seen <= len(frames) - 3 and sum(len(h) for h in hands_out) >= 6

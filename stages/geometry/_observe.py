@@ -319,7 +319,13 @@ def _check_frame(img, i: int, shape) -> np.ndarray:
 
 
 def _detect(frames, T, *, max_side, use_hands, use_pose, use_segment, progress):
-    """Raw per-frame detections (pass 1): every frame read once, models in tracking mode."""
+    """Raw per-frame detections (pass 1): every frame read once, models in tracking mode.
+    Pose (with its segmentation, or the selfie segmenter where it finds no one) and Hands are
+    separate graphs with their own state: each frame goes to Pose on a second thread while
+    Hands runs here (the graphs leave Python while they run), so the pass takes the longer
+    of the two instead of their sum; the values are those of one thread."""
+    from concurrent.futures import ThreadPoolExecutor
+
     import cv2
 
     mp_pose, mp_hands, mp_selfie = _solutions()
@@ -342,12 +348,9 @@ def _detect(frames, T, *, max_side, use_hands, use_pose, use_segment, progress):
     hands_out: list[list[tuple]] = []
     mask = np.zeros((T, H, W), np.uint8)
 
-    def one(i):
+    def body(i, small):
+        """Pose and the segmentation of frame i (the second thread)."""
         nonlocal selfie_m
-        t_all = time.perf_counter()
-        img = first if i == 0 else _check_frame(frames[i], i, first.shape)
-        small = img if s == 1.0 else cv2.resize(img, size, interpolation=cv2.INTER_AREA)
-        small = np.ascontiguousarray(small)
         seg = None
         if pose_m is not None:
             t0 = time.perf_counter()
@@ -371,35 +374,48 @@ def _detect(frames, T, *, max_side, use_hands, use_pose, use_segment, progress):
             if seg.shape != (H, W):
                 seg = cv2.resize(seg, (W, H), interpolation=cv2.INTER_LINEAR)
             mask[i] = seg > SEG_THRESHOLD
-        found = []
-        if hands_m is not None:
-            t0 = time.perf_counter()
-            res = hands_m.process(small)
-            ms["hands"] += time.perf_counter() - t0
-            lms = res.multi_hand_landmarks or []
-            worlds = res.multi_hand_world_landmarks or [None] * len(lms)
-            labels = res.multi_handedness or [None] * len(lms)
-            for lm, wl, cl in zip(lms, worlds, labels):
-                xy = np.array([[p.x * W - 0.5, p.y * H - 0.5] for p in lm.landmark])
-                world = (np.full((21, 3), np.nan) if wl is None else
-                         np.array([[p.x, p.y, p.z] for p in wl.landmark]))
-                side, score = None, 0.0
-                if cl is not None and cl.classification:
-                    c = cl.classification[0]
-                    score = float(c.score)
-                    # MediaPipe assumes a mirrored selfie: its "Left" is the person's right
-                    side = {"Left": "right", "Right": "left"}.get(c.label)
-                found.append((xy, world, side, score))
-        hands_out.append(found)
-        ms["total"] += time.perf_counter() - t_all
 
+    def hands_of(small) -> list[tuple]:
+        found = []
+        if hands_m is None:
+            return found
+        t0 = time.perf_counter()
+        res = hands_m.process(small)
+        ms["hands"] += time.perf_counter() - t0
+        lms = res.multi_hand_landmarks or []
+        worlds = res.multi_hand_world_landmarks or [None] * len(lms)
+        labels = res.multi_handedness or [None] * len(lms)
+        for lm, wl, cl in zip(lms, worlds, labels):
+            xy = np.array([[p.x * W - 0.5, p.y * H - 0.5] for p in lm.landmark])
+            world = (np.full((21, 3), np.nan) if wl is None else
+                     np.array([[p.x, p.y, p.z] for p in wl.landmark]))
+            side, score = None, 0.0
+            if cl is not None and cl.classification:
+                c = cl.classification[0]
+                score = float(c.score)
+                # MediaPipe assumes a mirrored selfie: its "Left" is the person's right
+                side = {"Left": "right", "Right": "left"}.get(c.label)
+            found.append((xy, world, side, score))
+        return found
+
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="observe-pose")
     try:
         for i in range(T):
+            t_all = time.perf_counter()
+            img = first if i == 0 else _check_frame(frames[i], i, first.shape)
+            small = img if s == 1.0 else cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+            small = np.ascontiguousarray(small)
             with native_logs_filtered():   # MediaPipe's start-up lines
-                one(i)
+                job = pool.submit(body, i, small)
+                try:
+                    hands_out.append(hands_of(small))
+                finally:
+                    job.result()
+            ms["total"] += time.perf_counter() - t_all
             if progress is not None:
                 progress(1)
     finally:
+        pool.shutdown(wait=True)
         for m in (pose_m, hands_m, selfie_m):
             if m is not None:
                 m.close()
