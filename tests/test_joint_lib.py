@@ -396,3 +396,31 @@ def test_bad_inputs_raise_joint_error(kw, match):
 def test_support_bad_input():
     with pytest.raises(JO.JointError, match="support"):
         JO.support({"poses": None})
+
+
+def test_an_observation_of_confidence_zero_is_ignored_whatever_its_value():
+    """joint_pose hands observations of confidence 0 to the solver as NaN (so their values are
+    not in its memo key): the solve is the same either way, and with any other value."""
+    rng = np.random.default_rng(21)
+    gt = _traj(24)
+    lm, palm = _landmarks(rng, gt)
+    init = _perturb(rng, gt, 3.0, 0.01)
+    T = len(gt)
+    conf = {k: np.where(np.arange(T) % 5 == 2, 0.0, 0.9) for k in ("wrist", "axis", "width")}
+    kw = dict(wrist_px=lm["wrist_px"], wrist_conf=conf["wrist"], axis_px=lm["axis_px"],
+              axis_conf=conf["axis"], width_px=lm["width_px"], width_conf=conf["width"],
+              palm_normal=palm, palm_conf=conf["wrist"], palm_normal_obj=PALM_OBJ)
+    ref = JO.estimate_poses(K, init, ref_frame=0, ref_pose=gt[0], **kw)
+    off = np.arange(T) % 5 == 2
+    for other in ("nan", "moved"):
+        kw2 = dict(kw)
+        for v, c in (("wrist_px", "wrist_conf"), ("axis_px", "axis_conf"),
+                     ("width_px", "width_conf"), ("palm_normal", "palm_conf")):
+            x = np.array(kw[v], np.float64)
+            x[off] = np.nan if other == "nan" else x[off] * 1.3 + 7.0
+            kw2[v] = x
+        got = JO.estimate_poses(K, init, ref_frame=0, ref_pose=gt[0], **kw2)
+        np.testing.assert_array_equal(got["poses"], ref["poses"])
+        for k in ref["per_frame"]:
+            np.testing.assert_array_equal(got["per_frame"][k], ref["per_frame"][k])
+        assert got["cost"] == ref["cost"] and got["nfev"] == ref["nfev"]

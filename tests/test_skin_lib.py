@@ -125,3 +125,38 @@ def test_add_skin_at_the_models_scale_maps_back():
     n, regions = _observe._add_skin([up], hands, mask, 0.5)
     assert n == 1
     assert mask[0, 300, 200] and mask[0, 200, 200] and not mask[0, 40, 360]
+
+
+def test_the_model_through_a_memo_reads_again_only_a_changed_frame(tmp_path):
+    """model_memo equals model(); after one frame's key changes, that frame's samples are
+    read again, the others come from the memo (a frame that is read counts), and the model is
+    the one of the changed frames."""
+    from store.memo import Memo
+
+    frames = [_scene(seed=s) for s in range(6)]
+    hands = [(t, HAND) for t in range(6)]
+
+    class Counted(list):
+        reads: list = []
+
+        def __getitem__(self, t):
+            self.reads.append(t)
+            return list.__getitem__(self, t)
+
+    keys = [f"k{t}" for t in range(6)]
+    a = Memo(tmp_path / "a")
+    got = _skin.model_memo(Counted(frames), hands, memo=a, keys=keys)
+    ref = _skin.model(frames, hands)
+    for x, y in zip(got, ref):
+        np.testing.assert_array_equal(x, y)
+    frames[3] = frames[3].copy()
+    cv2.rectangle(frames[3], (80, 76), (92, 122), FUR, -1)
+    keys[3] = "k3-edited"
+    seen = Counted(frames)
+    seen.reads = []
+    b = Memo(tmp_path / "b", tmp_path / "a")
+    got = _skin.model_memo(seen, hands, memo=b, keys=keys)
+    assert seen.reads == [3]
+    for x, y in zip(got, _skin.model(frames, hands)):
+        np.testing.assert_array_equal(x, y)
+    assert not np.array_equal(got[0], ref[0])

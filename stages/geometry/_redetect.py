@@ -43,16 +43,17 @@ def keyframes(conf, support, *, min_conf: float, thin: int, every: int) -> list[
 def redetect(frames, K, poses, keys, *, proxy: tuple, hz: float, band: dict, arm_mask=None,
              span: int = 20, max_new: int = 60, quality: float = 0.003, min_distance: float = 5,
              verify_px: float = 4.0, min_len: int = 4, work_side: int | None = 640,
-             klt: dict | None = None, memo=None,
-             frame_keys: list | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+             klt: dict | None = None, memo=None, frame_keys: list | None = None,
+             mask_keys: list | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """New anchors at the keyframes `keys`: (tracks f32[T,P',2] NaN where not, visible
     bool[T,P'], X f64[P',3] object-frame points). proxy: (radius m, z_range) of the forearm
     cylinder; hz: the bracelet's half width; band: place's band dict (gap, elbow, hand,
     min_facing); arm_mask: optional u8[T,H,W] (anchors only on the arm); klt: klt_track options.
     A track point counts only where it reprojects within verify_px of the first estimate; an
-    anchor with fewer than min_len such frames is dropped. memo, frame_keys: a stage's memo
-    (store/memo.py) and the frames' content keys: each span's tracking is taken from it where
-    the span's frames and the points are the same as in the previous run."""
+    anchor with fewer than min_len such frames is dropped. memo, frame_keys, mask_keys: a
+    stage's memo (store/memo.py) and the content keys of the frames and of arm_mask's frames:
+    each keyframe's new anchors and each tracking step are taken from it where what they read
+    is the previous run's."""
     import cv2
 
     from stages.common.frames import Resized
@@ -66,26 +67,39 @@ def redetect(frames, K, poses, keys, *, proxy: tuple, hz: float, band: dict, arm
     r_px, z_range = proxy
     tr_all, vis_all, X_all = [], [], []
     for f in keys:
-        img = np.asarray(frames[f])
-        H, W = img.shape[:2]
         P = poses[f]
-        m = anchor_mask(K, P, H, W, r_px, z_range, hz, band, np.zeros((H, W), np.float32))
-        if arm_mask is not None:
-            am = np.asarray(arm_mask[f])
-            if am.any():
-                m = m & (am > 0)
-        if not m.any():
-            continue
-        gray = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2GRAY)
-        pts = detect_anchors(gray, m, max_points=max_new, quality=quality,
-                             min_distance=min_distance)
+
+        def anchors(f=f, P=P):
+            """(points [n,2] px, their object-frame points [n,3], [H, W]) at keyframe f."""
+            img = np.asarray(frames[f])
+            H, W = img.shape[:2]
+            none = (np.zeros((0, 2), np.float32), np.zeros((0, 3)), np.array([H, W]))
+            m = anchor_mask(K, P, H, W, r_px, z_range, hz, band, np.zeros((H, W), np.float32))
+            if arm_mask is not None:
+                am = np.asarray(arm_mask[f])
+                if am.any():
+                    m = m & (am > 0)
+            if not m.any():
+                return none
+            gray = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2GRAY)
+            pts = detect_anchors(gray, m, max_points=max_new, quality=quality,
+                                 min_distance=min_distance)
+            if len(pts) == 0:
+                return none
+            X = lift(pts, cylinder_hits(K, P, r_px, z_range, pts), K, P)
+            ok = np.isfinite(X).all(1)
+            return np.asarray(pts)[ok], np.asarray(X)[ok], np.array([H, W])
+
+        if memo is not None and frame_keys is not None and (arm_mask is None or mask_keys):
+            pts, X, hw = memo(["redetect-anchors", frame_keys[f],
+                               None if arm_mask is None else mask_keys[f], K,
+                               np.asarray(P, np.float64), r_px, list(z_range), hz, dict(band),
+                               max_new, quality, min_distance], anchors)
+        else:
+            pts, X, hw = anchors()
         if len(pts) == 0:
             continue
-        X = lift(pts, cylinder_hits(K, P, r_px, z_range, pts), K, P)
-        ok = np.isfinite(X).all(1)
-        pts, X = pts[ok], X[ok]
-        if len(pts) == 0:
-            continue
+        H, W = (int(v) for v in hw)
         a, b = max(0, f - span), min(T, f + span + 1)
         seq = _Sub(frames, a, b)
         q = pts
@@ -94,8 +108,13 @@ def redetect(frames, K, poses, keys, *, proxy: tuple, hz: float, band: dict, arm
         if work_side is not None and side > work_side:
             small = Resized(seq, work_side / side)
             seq, q = small, small.to_small(pts)
-        def track(seq=seq, f=f, a=a, q=q):
-            tr, vis = klt_track(seq, f - a, q, **(klt or {}))
+        def track(seq=seq, f=f, a=a, b=b, q=q, small=small):
+            # each step through the memo too: a span over an edited frame recomputes the
+            # steps next to it (and on while the points differ), not the whole span
+            steps = {} if memo is None or frame_keys is None else {
+                "memo": memo, "frame_keys": frame_keys[a:b],
+                "memo_key": ["redetect", None if small is None else small.s]}
+            tr, vis = klt_track(seq, f - a, q, **(klt or {}), **steps)
             return np.asarray(tr), np.asarray(vis)
 
         if memo is not None and frame_keys is not None:

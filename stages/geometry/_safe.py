@@ -253,13 +253,21 @@ def joint_pose(cfg, p: dict, place, camera, landmarks, log, memo=None):
                 kw.update(pitch_deg=tilt, pitch_conf=w, sigma_pitch_deg=cfg.sigma_pitch_deg)
     if lm is not None:
         init = landmark_init(K, init, flag, lm, cal)
+    for v, c in _TERMS:
+        if v in kw:   # an observation of confidence 0 goes in as none (the solver drops it
+            on = np.asarray(kw[c]) > 0      # either way), so its value is not in the memo key
+            on = on.reshape(on.shape + (1,) * (np.ndim(kw[v]) - on.ndim))
+            kw[v] = np.where(on, np.asarray(kw[v], np.float64), np.nan)
 
     def solve(init):
-        vis = p["visible"] & np.isfinite(p["tracks"]).all(2)
-        return estimate_poses(K, init, ref_frame=f0, ref_pose=P1, anchors_obj=p["X"],
-                              tracks=p["tracks"], visible=vis, sigma_px=cfg.sigma_px,
-                              sigma_acc_m=cfg.sigma_acc_m, sigma_acc_deg=cfg.sigma_acc_deg,
-                              **kw)
+        args = dict(ref_frame=f0, ref_pose=P1, anchors_obj=p["X"], tracks=p["tracks"],
+                    visible=p["visible"] & np.isfinite(p["tracks"]).all(2),
+                    sigma_px=cfg.sigma_px, sigma_acc_m=cfg.sigma_acc_m,
+                    sigma_acc_deg=cfg.sigma_acc_deg, **kw)
+        if memo is None:
+            return estimate_poses(K, init, **args)
+        return _unpacked(memo(["joint-solve", K, np.asarray(init, np.float64), args],
+                              lambda: _packed(estimate_poses(K, init, **args))))
 
     out = solve(init)
     added = 0
@@ -283,6 +291,28 @@ def joint_pose(cfg, p: dict, place, camera, landmarks, log, memo=None):
              "joint": {"cost": float(out.get("cost", np.nan)), "nfev": int(out.get("nfev", 0)),
                        "message": str(out.get("message", ""))}}
     return poses, conf, why, attrs
+
+
+# the joint estimate's (observation, its confidence) pairs
+_TERMS = (("wrist_px", "wrist_conf"), ("axis_px", "axis_conf"), ("width_px", "width_conf"),
+          ("palm_normal", "palm_conf"), ("pitch_deg", "pitch_conf"))
+
+
+def _packed(out: dict) -> tuple:
+    """estimate_poses's result as arrays for a memo (its run time left out)."""
+    pf = out["per_frame"]
+    names = sorted(pf)
+    return (np.asarray(out["poses"], np.float64), np.array(names, dtype=str),
+            np.stack([np.asarray(pf[k], np.float64) for k in names]),
+            np.array([out["cost"], out["nfev"], out["sigma_px"]], np.float64),
+            np.array(str(out["message"]), dtype=str))
+
+
+def _unpacked(v) -> dict:
+    poses, names, per, nums, msg = v
+    return {"poses": poses, "per_frame": {str(k): per[i] for i, k in enumerate(names)},
+            "cost": float(nums[0]), "nfev": int(nums[1]), "sigma_px": float(nums[2]),
+            "message": str(msg)}
 
 
 def _score(cfg, out, lm, cal, K, W, H, landmarks, frames=None, memo=None, keys=None):
@@ -360,7 +390,9 @@ def _add_anchors(cfg, p, out, conf, place, camera, landmarks, K, memo=None,
                           # a new anchor must follow the first estimate within a fifth of a
                           # wrist width (at least 4 px): that estimate rests on the landmarks
                           verify_px=max(4.0, 0.2 * width_px) if width_px else 4.0,
-                          memo=memo, frame_keys=frame_keys(camera) if memo else None)
+                          memo=memo, frame_keys=frame_keys(camera) if memo else None,
+                          mask_keys=(frame_keys(landmarks, "mask")
+                                     if memo and landmarks is not None else None))
     if len(X) == 0:
         return 0
     p["tracks"] = np.concatenate([p["tracks"], tr], 1)

@@ -33,34 +33,47 @@ def _palm_poly(hand) -> np.ndarray | None:
     return poly if np.isfinite(poly).all() else None
 
 
-def model(frames, hands, max_frames: int = 40, max_samples: int = 2000):
-    """(mean f64[2], inverse covariance f64[2,2]) of the skin's (Cr, Cb), or None.
-
-    frames: a sequence of u8[H,W,3] RGB. hands: [(t, landmarks f[21,2] px), ...] confident hands
-    (any number per frame); up to max_frames frames, evenly spread, are read."""
-    import cv2
-
+def _picked(hands, max_frames: int) -> tuple[dict, list]:
+    """({t: palm polygons}, the frames read: up to max_frames of them, evenly spread)."""
     by_t: dict[int, list] = {}
     for t, L in hands:
         poly = _palm_poly(L)
         if poly is not None:
             by_t.setdefault(int(t), []).append(poly)
     ts = sorted(by_t)
+    if ts:
+        ts = [ts[i] for i in np.linspace(0, len(ts) - 1, min(max_frames, len(ts))).astype(int)]
+    return by_t, list(dict.fromkeys(ts))
+
+
+def _samples(img, polys, max_samples: int) -> np.ndarray:
+    """u8[n,2]: the (Cr, Cb) of up to max_samples pixels inside one frame's palm polygons."""
+    import cv2
+
+    img = np.ascontiguousarray(img)
+    m = np.zeros(img.shape[:2], np.uint8)
+    for poly in polys:
+        cv2.fillConvexPoly(m, np.round(poly).astype(np.int32), 1)
+    ycc = cv2.cvtColor(img, cv2.COLOR_RGB2YCrCb)
+    px = ycc[m > 0][:, 1:]
+    if len(px) > max_samples:
+        px = px[:: len(px) // max_samples]
+    return np.ascontiguousarray(px)
+
+
+def model(frames, hands, max_frames: int = 40, max_samples: int = 2000, *, sample=None):
+    """(mean f64[2], inverse covariance f64[2,2]) of the skin's (Cr, Cb), or None.
+
+    frames: a sequence of u8[H,W,3] RGB. hands: [(t, landmarks f[21,2] px), ...] confident hands
+    (any number per frame); up to max_frames frames, evenly spread, are read. sample: t ->
+    frame t's samples (model_memo's way to them; default: read the frame)."""
+    by_t, ts = _picked(hands, max_frames)
     if not ts:
         return None
-    ts = [ts[i] for i in np.linspace(0, len(ts) - 1, min(max_frames, len(ts))).astype(int)]
-    samples = []
-    for t in dict.fromkeys(ts):
-        img = np.ascontiguousarray(frames[t])
-        m = np.zeros(img.shape[:2], np.uint8)
-        for poly in by_t[t]:
-            cv2.fillConvexPoly(m, np.round(poly).astype(np.int32), 1)
-        ycc = cv2.cvtColor(img, cv2.COLOR_RGB2YCrCb)
-        px = ycc[m > 0][:, 1:].astype(np.float64)
-        if len(px) > max_samples:
-            px = px[:: len(px) // max_samples]
-        if len(px):
-            samples.append(px)
+    if sample is None:
+        def sample(t):
+            return _samples(frames[t], by_t[t], max_samples)
+    samples = [px.astype(np.float64) for px in (sample(t) for t in ts) if len(px)]
     if not samples:
         return None
     x = np.concatenate(samples)
@@ -80,20 +93,28 @@ def model(frames, hands, max_frames: int = 40, max_samples: int = 2000):
     return mu, np.linalg.inv(cov + np.eye(2) * MIN_SPREAD)
 
 
-def model_memo(frames, hands, max_frames: int = 40, *, memo=None, keys=None):
-    """model(frames, hands, max_frames) through a stage's memo (store/memo.py), keyed by the
-    hands' frames' content keys `keys` and the hands: a rerun takes it where they are the
-    previous run's. Without a memo or keys, model() itself."""
+def model_memo(frames, hands, max_frames: int = 40, *, memo=None, keys=None,
+               max_samples: int = 2000):
+    """model(frames, hands, max_frames) through a stage's memo (store/memo.py) and the frames'
+    content keys `keys`: the model is taken from it where the hands and their frames are the
+    previous run's, else each frame's samples are (a changed frame is read again, the others
+    not). Without a memo or keys, model() itself."""
     if memo is None or keys is None:
-        return model(frames, hands, max_frames=max_frames)
+        return model(frames, hands, max_frames=max_frames, max_samples=max_samples)
     hands = [(int(t), np.asarray(L)) for t, L in hands]
+    by_t, _ = _picked(hands, max_frames)
+
+    def sample(t):
+        return memo(["skin-samples", keys[t], by_t[t], int(max_samples)],
+                    lambda: _samples(frames[t], by_t[t], max_samples))
 
     def fit():
-        m = model(frames, hands, max_frames=max_frames)
+        m = model(frames, hands, max_frames=max_frames, max_samples=max_samples,
+                  sample=sample)
         return (np.zeros(0), np.zeros(0)) if m is None else tuple(np.asarray(x) for x in m)
 
     mu, ic = memo(["skin-model", [keys[t] for t, _ in hands], [L for _, L in hands],
-                   int(max_frames)], fit)
+                   int(max_frames), int(max_samples)], fit)
     return None if mu.size == 0 else (mu, ic)
 
 

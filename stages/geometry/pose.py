@@ -116,8 +116,21 @@ def _pnp(cfg: PnpCfg, track, place, camera, log, progress, lenient: bool = False
 
             a = place["anchors"][:]
             d0 = X @ P1[2, :3] + P1[2, 3]
-            d, _ = refine_depths(K, P1, a, d0, tracks, visible & res["inlier_mask"],
-                                 res["poses"], f0, sigma_d=cfg.bundle_sigma, log=log)
+            use = visible & res["inlier_mask"]
+
+            def bundle():
+                said: list[str] = []
+                d, _ = refine_depths(K, P1, a, d0, tracks, use, res["poses"], f0,
+                                     sigma_d=cfg.bundle_sigma, log=said.append)
+                return d, np.array(said, dtype=str)
+
+            if memo is None:
+                d, said = bundle()
+            else:
+                d, said = memo(["bundle", K, P1, a, d0, tracks, use, res["poses"], f0,
+                                cfg.bundle_sigma], bundle)
+            for line in said:
+                log(str(line))
             X = lift(a, d, K, P1)
             res = solve(tracks, visible, X)
     return {"tracks": tracks, "visible": visible, "X": X, "res": res}
