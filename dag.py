@@ -108,6 +108,7 @@ class StageImpl:
     settle: dict[str, float] = field(default_factory=dict)  # output (or "attrs") -> tolerance
     spread: Callable[[Any], tuple[str, int]] = lambda _c: ("all", 0)  # whole-clip: dry runs
     predict: Callable | None = None  # (cfg, previous artifact) -> changed frames | None
+    reads: dict[str, tuple[str, ...]] | None = None  # per-frame: role -> outputs read (values)
 
     @property
     def per_frame(self) -> bool:
@@ -184,7 +185,8 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
           nokey: tuple[str, ...] = (), version: int = 1, default: bool = False,
           auto: bool = True, available: Callable | None = None, aliases: tuple[str, ...] = (),
           window: int | Callable | None = None, delta: dict[str, str] | None = None,
-          settle: dict[str, float] | None = None, spread=None, predict: Callable | None = None):
+          settle: dict[str, float] | None = None, spread=None, predict: Callable | None = None,
+          reads: dict[str, tuple[str, ...] | list[str]] | None = None):
     """Register `fn` as implementation `impl` of stage `name`.
 
     kind: "per_frame" (mapped over frame chunks, resumable chunk by chunk: the function gets
@@ -236,6 +238,12 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
     an int W (W frames either side), or a function of the config giving one of these.
     predict: for a stage without inputs, (cfg, previous artifact) -> the set of frames whose
     source changed since it (None: unknown, all), e.g. the edited images of a frames folder.
+    reads: for a per-frame stage, {role: (output, ...)}: the only outputs of that input whose
+    values it reads; the others give their shape, dtype and attrs (reading their values raises
+    an error naming the declaration). A chunk's signature then holds only those outputs'
+    hashes (and the others' shapes): the camera's intrinsics K, say, for a stage that draws
+    the bracelet at the camera's size, which need not run again where only pixels changed.
+    Roles not named are read whole.
     """
     if kind not in KINDS:
         raise StageError(f"stage {name}/{impl}: kind must be one of {', '.join(KINDS)}, got {kind!r}")
@@ -267,6 +275,13 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
                          "streaming)")
     if settle and kind == "streaming" and "attrs" in settle:
         raise StageError(f"stage {name}/{impl}: a streaming stage's attrs cannot settle")
+    if reads is not None and kind != "per_frame":
+        raise StageError(f"stage {name}/{impl}: reads is for per-frame stages")
+    if reads is not None and not all(isinstance(r, str) and not isinstance(v, str)
+                                     and all(isinstance(n, str) for n in v)
+                                     for r, v in reads.items()):
+        raise StageError(f"stage {name}/{impl}: reads must be {{role: (output, ...)}}, "
+                         f"got {reads!r}")
 
     def deco(fn):
         inp = inputs if callable(inputs) else _const(dict(inputs or {}))
@@ -278,7 +293,8 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
                        available=available or _const(None), aliases=tuple(aliases),
                        module=fn.__module__, window=window, delta=deltas,
                        settle={k: float(v) for k, v in (settle or {}).items()},
-                       spread=lambda c: _spread_of(name, impl, spread_fn(c)), predict=predict)
+                       spread=lambda c: _spread_of(name, impl, spread_fn(c)), predict=predict,
+                       reads=None if reads is None else {r: tuple(v) for r, v in reads.items()})
         with _REG_LOCK:
             sd = REGISTRY.get(name)
             if sd is None:

@@ -31,12 +31,15 @@ MEMO = "memo"        # an artifact's folder of memoised sub-computations (store/
 
 
 class Inputs:
-    """A read view of one upstream artifact: `view["frames"]` is a lazy zarr array."""
+    """A read view of one upstream artifact: `view["frames"]` is a lazy zarr array. reads:
+    the outputs whose values may be read (None: all); the others come as `Described`."""
 
-    def __init__(self, store: Store, stage_name: str, key: str):
+    def __init__(self, store: Store, stage_name: str, key: str,
+                 reads: tuple[str, ...] | None = None, reader: str = ""):
         self.stage, self.key = stage_name, key
         self.artifact = store.artifact(stage_name, key)
         self._group = None
+        self.reads, self.reader = reads, reader
 
     @property
     def group(self):
@@ -45,7 +48,12 @@ class Inputs:
         return self._group
 
     def __getitem__(self, name: str):
-        return self.group[name]
+        arr = self.group[name]
+        if self.reads is not None and name not in self.reads:
+            return Described(arr, f"{self.reader}: reads {self.stage}.{name}'s values but "
+                                  f"declares reads {{{self.stage!r}: {self.reads!r}}} for "
+                                  f"that input; name it there")
+        return arr
 
     def __contains__(self, name: str) -> bool:
         return name in self.artifact.done_info().get("outputs", [])
@@ -59,8 +67,27 @@ class Inputs:
         return self.artifact.file_path(name)
 
 
-def _open_inputs(store: Store, input_keys: dict[str, tuple[str, str]]) -> dict[str, Inputs]:
-    return {role: Inputs(store, s, k) for role, (s, k) in input_keys.items()}
+class Described:
+    """An input array a per-frame stage declared it does not read (`reads`): its shape, dtype,
+    chunks and attrs, and an error for its values (they are not in the chunk signatures)."""
+
+    def __init__(self, arr, why: str):
+        self.shape, self.dtype, self.chunks = tuple(arr.shape), arr.dtype, arr.chunks
+        self.ndim, self.attrs, self._why = len(self.shape), arr.attrs, why
+
+    def __getitem__(self, _sel):
+        raise FlowError(self._why)
+
+    def __array__(self, *_a, **_k):
+        raise FlowError(self._why)
+
+
+def _open_inputs(store: Store, input_keys: dict[str, tuple[str, str]],
+                 si: StageImpl | None = None) -> dict[str, Inputs]:
+    reads = (si.reads if si is not None and si.per_frame else None) or {}
+    who = f"stage {si.stage}/{si.impl}" if si is not None else ""
+    return {role: Inputs(store, s, k, reads.get(role), who)
+            for role, (s, k) in input_keys.items()}
 
 
 def _bind_dims(views: dict[str, Inputs]) -> dict[str, int]:
@@ -164,7 +191,7 @@ def _run_chunk(payload: dict) -> int:
     cfg = si.config.model_validate(payload["cfg"])
     store = Store(payload["store"])
     art = store.artifact(payload["stage"], payload["key"])
-    views = _open_inputs(store, payload["inputs"])
+    views = _open_inputs(store, payload["inputs"], si)
     t0, t1, idx = payload["t0"], payload["t1"], payload["index"]
     start = time.perf_counter()
     extra, wants = {}, _wants(si.fn)
@@ -215,6 +242,7 @@ def chunk_signatures(p: Plan, node: Node, bounds, prepared: dict | None = None
     if reach is None or not node.impl.per_frame:
         return None
     before, after = reach
+    reads = node.impl.reads or {}
     ins = []
     for role, up in sorted(node.inputs.items()):
         art = p.store.artifact(up, p.nodes[up].key)
@@ -222,11 +250,15 @@ def chunk_signatures(p: Plan, node: Node, bounds, prepared: dict | None = None
             return None
         markers = art.chunks_done()
         tables = art.part_hashes(markers)
+        arrays = (art.plan_info() or {"arrays": []})["arrays"]
+        whole = {}
+        if role in reads:      # only what it reads; the others' shapes (its outputs' sizes)
+            tables = {n: v for n, v in tables.items() if n in reads[role]}
+            whole["(shapes)"] = [[a[0], a[1], a[2]] for a in arrays if a[0] not in reads[role]]
         if any(ps is None for _c, ps in tables.values()):
             return None                            # no per-chunk hashes: no reuse
-        whole = {}
-        for name, _dt, _shape, dims, _u, _ct in (art.plan_info() or {"arrays": []})["arrays"]:
-            if dims[:1] != ["T"]:
+        for name, _dt, _shape, dims, _u, _ct in arrays:
+            if dims[:1] != ["T"] and (role not in reads or name in reads[role]):
                 whole[name] = next((m["hashes"][name] for m in markers.values()
                                     if name in m.get("hashes", {})), None)
         ins.append((role, tables, sorted(whole.items()), _stage_attrs(art)))
@@ -360,7 +392,7 @@ def dry_run(p: Plan, force: str | None = None) -> list[list[str]]:
                 prepared = None
                 if si.prepare is not None and si.window is not None:
                     views = _open_inputs(p.store, {r: (up, p.nodes[up].key)
-                                                   for r, up in node.inputs.items()})
+                                                   for r, up in node.inputs.items()}, si)
                     prepared = _prepare(si, node.cfg, views).get("attrs")
                 sigs = chunk_signatures(p, node, bounds, prepared)
                 if sigs and donor is not None:
@@ -395,8 +427,9 @@ def _predict(p: Plan, node: Node, donor, change: dict, T: int | None):
         return (got, True, "changed source frames" if got is not None else "its source changed",
                 None)
     read = donor[0].attrs().get("inputs") or {}      # the input keys the previous one read
-    ups = [(_changed_between(p, up, read.get(role), p.nodes[up].key), True)
-           if change.get(up, "cached") == "cached" else change[up]
+    ups = [_read_part(p, si, role, up,
+                      (_changed_between(p, up, read.get(role), p.nodes[up].key), True)
+                      if change.get(up, "cached") == "cached" else change[up])
            for role, up in node.inputs.items()]
     exact = all(e for _f, e in ups)
     if any(f is None for f, _e in ups):
@@ -426,6 +459,23 @@ def _predict(p: Plan, node: Node, donor, change: dict, T: int | None):
         return (set(range(max(0, min(changed) - reach), T)), exact, "declared spread: causal",
                 None)
     return None, exact, "declared spread: all frames", None
+
+
+def _read_part(p: Plan, si: StageImpl, role: str, up: str, got: tuple) -> tuple:
+    """An input's predicted change (frames, exact) as the stage sees it: a role whose `reads`
+    names none of the input's T outputs sees only its other outputs (a per-frame input
+    writes them with its first chunk), so changed frames past that chunk change nothing."""
+    frames, exact = got
+    names = (si.reads or {}).get(role)
+    if names is None or frames is None:
+        return got
+    up_si = p.nodes[up].impl
+    if any(up_si.outputs[n].per_t for n in names if n in up_si.outputs):
+        return got
+    first = p.config.chunk if up_si.per_frame else None
+    if first is None or any(t < first for t in frames):
+        return (None, exact) if frames else got
+    return set(), exact
 
 
 def _changed_between(p: Plan, stage: str, old_key: str | None, key: str) -> set[int] | None:
@@ -592,8 +642,8 @@ class _Run:
             t_start = time.perf_counter()
             self.line(node.name, "started")
             input_keys = {role: (up, p.nodes[up].key) for role, up in node.inputs.items()}
-            views = _open_inputs(p.store, input_keys)
             si = node.impl
+            views = _open_inputs(p.store, input_keys, si)
             attrs = {"stage": node.name, "impl": si.impl, "key": node.key,
                      "identity": node.identity,
                      "params": node.cfg.model_dump(mode="json"), "inputs": base["inputs"],

@@ -34,38 +34,70 @@ def _atomic_json(path: Path, obj, sync: bool = True) -> None:
     os.replace(tmp, path)
 
 
-def _link_tree(src: Path, dst: Path) -> None:
-    """Hard-link every file under src to the same place under dst (a copy where a link
-    fails: another file system). zarr replaces a chunk file by renaming a new one over it, so
-    a link is never written through. src may be one file (the chunk of a 1-D array)."""
-    if src.is_file():
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        dst.unlink(missing_ok=True)
+def _link_file(src: str, dst: str) -> None:
+    try:
+        os.link(src, dst)
+    except FileExistsError:
+        os.unlink(dst)
         try:
             os.link(src, dst)
         except OSError:
             shutil.copy2(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
+
+
+def _link_tree(src: Path, dst: Path) -> None:
+    """Hard-link every file under src to the same place under dst (a copy where a link
+    fails: another file system). zarr replaces a chunk file by renaming a new one over it, so
+    a link is never written through. src may be one file (the chunk of a 1-D array). Plain
+    os calls on strings: a chunk's reuse links thousands of these small trees."""
+    s, d = os.fspath(src), os.fspath(dst)
+    try:
+        with os.scandir(s) as it:
+            entries = list(it)
+    except NotADirectoryError:
+        os.makedirs(os.path.dirname(d), exist_ok=True)
+        _link_file(s, d)
         return
-    for root, _dirs, files in os.walk(src):
-        out = dst / Path(root).relative_to(src)
-        out.mkdir(parents=True, exist_ok=True)
-        for f in files:
-            (out / f).unlink(missing_ok=True)
-            try:
-                os.link(Path(root) / f, out / f)
-            except OSError:
-                shutil.copy2(Path(root) / f, out / f)
+    except FileNotFoundError:
+        return
+    stack = [(d, entries)]
+    while stack:
+        out, entries = stack.pop()
+        try:
+            os.mkdir(out)
+        except FileExistsError:
+            pass
+        except FileNotFoundError:
+            os.makedirs(out, exist_ok=True)
+        for e in entries:
+            target = os.path.join(out, e.name)
+            if e.is_dir(follow_symlinks=False):
+                with os.scandir(e.path) as it:
+                    stack.append((target, list(it)))
+            else:
+                _link_file(e.path, target)
 
 
 def _dir_size(p: Path, own: bool = False) -> int:
     total = 0
-    for root, _dirs, files in os.walk(p):
-        for f in files:
-            try:
-                st = os.lstat(os.path.join(root, f))
-            except OSError:
-                continue
-            total += st.st_size // max(1, st.st_nlink) if own else st.st_size
+    stack = [os.fspath(p)]
+    while stack:
+        try:
+            it = os.scandir(stack.pop())
+        except OSError:
+            continue
+        with it:
+            for e in it:
+                try:
+                    if e.is_dir(follow_symlinks=False):
+                        stack.append(e.path)
+                        continue
+                    st = e.stat(follow_symlinks=False)
+                except OSError:
+                    continue
+                total += st.st_size // max(1, st.st_nlink) if own else st.st_size
     return total
 
 

@@ -169,6 +169,25 @@ def t_warmc(camera, *, cfg, t):
     return {"img": run[t.start - lo:].astype(np.float32)}
 
 
+@stage("t_size", impl="np", config=MapCfg, kind="per_frame", auto=False,
+       inputs={"camera": "camera"}, outputs={"v": "f32[T] a.u."}, window=0,
+       reads={"camera": ("K",)}, dims_from="camera")
+def t_size(camera, *, cfg, t):
+    """What a renderer reads of the camera: its intrinsics and its frames' size, no pixel."""
+    _logged("t_size", t)
+    _T, H, W, _ = camera["frames"].shape
+    K = np.asarray(camera["K"][:])
+    return {"v": (K[0, 0] * cfg.gain + H + W + np.arange(t.start, t.stop)).astype(np.float32)}
+
+
+@stage("t_peek", impl="np", config=MapCfg, kind="per_frame", auto=False,
+       inputs={"camera": "camera"}, outputs={"v": "f32[T] a.u."}, window=0,
+       reads={"camera": ("K",)}, dims_from="camera")
+def t_peek(camera, *, cfg, t):
+    """Declares it reads the camera's K only, then reads its pixels."""
+    return {"v": np.asarray(camera["frames"][t], np.float32).mean(axis=(1, 2, 3))}
+
+
 @stage("t_any", impl="np", config=MapCfg, kind="per_frame", auto=False,
        inputs={"src": "t_loc"}, outputs={"img": "f32[T,H,W] a.u."})
 def t_any(src, *, cfg, t):

@@ -14,6 +14,7 @@ from click.testing import CliRunner
 
 import dag
 import executor
+from dag import FlowError, StageError, stage
 
 TESTS = Path(__file__).resolve().parent
 
@@ -80,8 +81,8 @@ def _run(tmp_path, until, log, monkeypatch, **kw):
     return r, p, ran
 
 
-def _arr(p, stage):
-    return np.asarray(p.store.artifact(stage, p.nodes[stage].key).group()["img"][...])
+def _arr(p, stage, name="img"):
+    return np.asarray(p.store.artifact(stage, p.nodes[stage].key).group()[name][...])
 
 
 def test_one_changed_frame_reruns_only_its_chunk_and_its_window(tmp_path, monkeypatch):
@@ -141,6 +142,33 @@ def test_a_one_sided_window_reruns_the_chunks_it_reaches_forward_only(tmp_path, 
     executor.run(p, quiet=True)
     assert sorted(int(ln.split()[1]) for ln in log.read_text().split("\n")
                   if ln.startswith("t_warmc")) == [8, 12]
+
+
+def test_a_stage_that_reads_only_the_camera_intrinsics_keeps_every_chunk_after_a_pixel_edit(
+        tmp_path, monkeypatch):
+    """reads={"camera": ("K",)}: an edited PNG changes the camera's frames in chunk 2, not its
+    K nor its frames' size, so none of the stage's chunks runs again (the dry run says so
+    too) and the artifact is a fresh run's; reading the undeclared pixels is an error."""
+    log = tmp_path / "log.txt"
+    _, values = _run_then_edit(tmp_path, "t_size")
+    p = dag.plan(dag.load_config(values=values), until="t_size")
+    rows = {r[0]: r[2] for r in executor.dry_run(p)}
+    assert "1 of 6 chunks" in rows["camera"], rows["camera"]
+    assert "0 of 6 chunks" in rows["t_size"], rows["t_size"]
+    monkeypatch.setenv("FLOWTEST_LOG", str(log))
+    log.write_text("")
+    r = executor.run(p, quiet=True)
+    assert "t_size" not in log.read_text()
+    assert r.manifest["stages"]["t_size"]["chunks_reused"] == 6
+    q = dag.plan(dag.load_config(values={**values, "store": str(tmp_path / "clean")}),
+                 until="t_size")
+    executor.run(q, quiet=True)
+    np.testing.assert_array_equal(_arr(p, "t_size", "v"), _arr(q, "t_size", "v"))
+    with pytest.raises(FlowError, match=r"t_peek/np: reads camera.frames's values but "
+                                        r"declares reads"):
+        executor.run(dag.plan(dag.load_config(values=values), until="t_peek"), quiet=True)
+    with pytest.raises(StageError, match="reads is for per-frame stages"):
+        stage("t_reads_whole", impl="np", reads={"camera": ("K",)})(lambda camera, *, cfg: {})
 
 
 def test_a_changed_parameter_reuses_nothing(tmp_path, monkeypatch):

@@ -259,12 +259,13 @@ def test_the_skin_part_through_a_memo_gives_the_same_observation(tmp_path):
     for k in ("wrist", "axis", "width_px", "mask", "conf"):
         np.testing.assert_array_equal(got[k], ref[k])
     n = first.misses
-    assert n >= 3 and first.hits == 0                  # the model and the frames' regions
+    assert n >= 3 and first.hits == 0     # the model, the frames' samples and regions
     again = Memo(tmp_path / "b", tmp_path / "a")
     keys[3] = "k3-edited"
     got = _observe.observe(frames, memo=again, frame_keys=keys)
-    # the model reads frame 3 too (it samples every confident palm): it and frame 3's region
-    assert again.misses == 2 and again.hits == n - 2
+    # the model reads frame 3 too (it samples every confident palm): the model, frame 3's
+    # samples and frame 3's region are computed again, the other frames' samples are taken
+    assert again.misses == 3 and again.hits == n - 3
     for k in ("wrist", "axis", "width_px", "mask", "conf"):
         np.testing.assert_array_equal(got[k], ref[k])
 

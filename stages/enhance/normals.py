@@ -66,7 +66,7 @@ class DepthNormalsCfg(StageConfig):
 @stage("normals", impl="depth", config=DepthNormalsCfg, kind="per_frame", window=0,
        outputs={"normals": "f16[T,H,W,3] unit camera-frame, facing the camera (0 = unknown)"},
        inputs={"depth": "depth", "camera": "camera", "regions": "regions"}, dims_from="camera",
-       default=True, version=2)
+       reads={"camera": ("K",)}, default=True, version=2)
 def normals_depth(depth, camera, regions, *, cfg: DepthNormalsCfg, t: slice) -> dict:
     """Scene normals from the depth stage (kornia.geometry.depth.depth_to_normals), in the box
     around the bracelet's region (0 = unknown outside)."""

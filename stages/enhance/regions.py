@@ -59,7 +59,7 @@ class RegionsCfg(StageConfig):
 @stage("regions", impl="box", config=RegionsCfg, kind="per_frame", window=0,
        outputs={"bracelet": "f16[T,H,W] mask M", "surround": "f16[T,H,W] mask M_surr = 1 - M_bg - M",
                 "background": "u8[T,H,W] mask M_bg, outside the expanded box"},
-       inputs={"occlude": "occlude", "camera": "camera"},
+       inputs={"occlude": "occlude", "camera": "camera"}, reads={"camera": ()},
        dims_from="camera", default=True, version=1)
 def regions(occlude, camera, *, cfg: RegionsCfg, t: slice) -> dict:
     """The paper's three regions: bracelet M, background M_bg, surrounding M_surr."""

@@ -78,7 +78,7 @@ def soft_mask(alpha, br_depth, scene_depth, sigma: float, margin: float = 0.0):
                 "visible": "u8[T,H,W] 1 = bracelet seen (alpha >= 0.5, in front)",
                 "scale": "f32[T] depth scale s_t (NaN = too few anchors, then 1 or the chunk's)"},
        inputs={"render": "render", "depth": "depth", "pose": "pose", "camera": "camera"},
-       dims_from="camera",
+       reads={"camera": ()}, dims_from="camera",
        default=True, version=1)
 def occlude(render, depth, pose, camera, *, cfg: OccludeCfg, t: slice) -> dict:
     """Depth-scale alignment and the soft occlusion mask of the bracelet."""

@@ -22,6 +22,7 @@ RENDER = {"rgb": "f16[T,H,W,3] sRGB 0..1, not premultiplied",
           "normals": "f16[T,H,W,3] unit camera-frame (0 = none)",
           "box": "i32[T,4] x0 y0 x1 y1 px rendered box (-1 = none)"}
 INPUTS = {"splat": "splat", "pose": "pose", "place": "place", "camera": "camera"}
+READS = {"camera": ("K",)}     # the camera's intrinsics and size, not its pixels
 
 
 def _frames(splat, pose, place, camera, t: slice, draw) -> dict:
@@ -66,7 +67,7 @@ class TorchCfg(StageConfig):
 
 
 @stage("render", impl="torch", config=TorchCfg, outputs=RENDER, kind="per_frame", inputs=INPUTS,
-       window=0,
+       window=0, reads=READS,
        dims_from="camera", nokey=("backend",),
        default=True, version=2)
 def render_torch(splat, pose, place, camera, *, cfg: TorchCfg, t: slice) -> dict:
@@ -98,7 +99,7 @@ class GsplatCfg(StageConfig):
 
 
 @stage("render", impl="gsplat", config=GsplatCfg, outputs=RENDER, kind="per_frame", inputs=INPUTS,
-       window=0,
+       window=0, reads=READS,
        dims_from="camera", nokey=("device",),
        available=_gsplat_missing, version=1)
 def render_gsplat(splat, pose, place, camera, *, cfg: GsplatCfg, t: slice) -> dict:
