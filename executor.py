@@ -282,21 +282,24 @@ _ENGINE_ATTRS = {"stage", "impl", "key", "identity", "params", "inputs", "extern
 
 def _within(a, b, tol: float) -> bool:
     """a and b (same shape and dtype) agree within tol: the same NaNs and infinities,
-    |a - b| <= tol elsewhere (integers and booleans: equal, or within tol)."""
+    |a - b| <= tol elsewhere (integers and booleans: equal, or within tol). One comparison
+    pass over the arrays; only the elements that differ are looked at further."""
     import numpy as np
 
+    ne = np.not_equal(a, b)                 # NaN != NaN: a NaN pair is looked at below
+    if not ne.any():
+        return True
+    x, y = a[ne], b[ne]
     if a.dtype.kind in "fc":
-        if np.array_equal(a, b, equal_nan=True):
-            return True
         # at float32 at least (a difference of close floats is exact there: Sterbenz)
         wide = np.promote_types(a.dtype, np.float32)
-        x, y = a.astype(wide, copy=False), b.astype(wide, copy=False)
+        x, y = x.astype(wide, copy=False), y.astype(wide, copy=False)
         with np.errstate(invalid="ignore", over="ignore"):
-            ok = (np.abs(x - y) <= tol) | (x == y) | (np.isnan(x) & np.isnan(y))
+            ok = (np.abs(x - y) <= tol) | (np.isnan(x) & np.isnan(y))
         return bool(ok.all())
     if a.dtype.kind in "iub":
-        return bool(np.all(np.abs(a.astype(np.int64) - b.astype(np.int64)) <= tol))
-    return bool(np.array_equal(a, b))
+        return bool(np.all(np.abs(x.astype(np.int64) - y.astype(np.int64)) <= tol))
+    return False
 
 
 def _attrs_within(a, b, rtol: float) -> bool:

@@ -430,6 +430,13 @@ def test_within_agrees_with_a_plain_reference():
                 b[9] = np.nan
             tol = 2e-3
             assert _within(a, b, tol) == reference(a, b, tol), (dtype, trial)
+    for dtype in (np.uint8, np.int16, np.bool_):
+        for trial in range(12):
+            a = rng.integers(0, 2 if dtype is np.bool_ else 200, 50).astype(dtype)
+            b = a.copy()
+            b[trial % 50] = (not a[trial % 50]) if dtype is np.bool_ else a[trial % 50] + trial % 3
+            for tol in (0, 1):
+                assert _within(a, b, tol) == reference(a, b, tol), (dtype, trial, tol)
 
 
 def test_a_whole_clip_stage_takes_its_memoised_parts_from_its_previous_artifact(tmp_path,

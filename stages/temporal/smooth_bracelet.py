@@ -21,8 +21,10 @@ RGB_SETTLE = 0.5 / 255
 # colour by RGB_SETTLE, Adam's moments within RESUME_TOL of their scale (see _close); it takes
 # that run's chunks from there.
 RESUME_TOL = 1e-2
-# The checkpoints may take this share of the clip's raw frames (u8 RGB) at most
-CHECKPOINT_SHARE = 0.05
+# The checkpoints may take this share of the clip's raw frames (u8 RGB) at most: a checkpoint
+# at every chunk for the real clips' degree-0 bracelets at 640 px (7 %), none for the demo's
+# degree-3 splat (11.5 MB each)
+CHECKPOINT_SHARE = 0.10
 
 
 class ShWindowCfg(StageConfig):
