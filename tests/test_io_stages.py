@@ -136,11 +136,15 @@ def test_decode_says_when_end_is_past_the_clip(tmp_path):
 
 
 def test_encode_reencodes_only_the_segments_an_edit_touched(tmp_path):
-    """40 frames in chunks of 8: two segments (0..31, 32..39). An edited PNG in frame 35
-    re-encodes the second; the first is the previous artifact's file (a hard link), so the
-    new video's frames 0..31 decode exactly as before; the joined video has every frame at
-    the source rate and shows the edit."""
+    """40 frames in chunks of 8: segments of SEGMENT (16: 0..15, 16..31, 32..39). An edited
+    PNG in frame 35 re-encodes the last; the others are the previous artifact's files (hard
+    links), so the new video's frames before it decode exactly as before; the joined video
+    has every frame at the source rate and shows the edit."""
     import cv2
+
+    from stages.io.encode import SEGMENT
+
+    k = 35 // SEGMENT                              # the edited frame's segment
 
     folder = tmp_path / "frames"
     folder.mkdir()
@@ -154,7 +158,7 @@ def test_encode_reencodes_only_the_segments_an_edit_touched(tmp_path):
     _, p = _run(tmp_path, "encode", **sections)
     art0 = p.store.artifact("encode", p.nodes["encode"].key)
     segs0 = sorted(f for f in art0.done_info()["files"] if f.startswith("seg-video-"))
-    assert len(segs0) == 2
+    assert len(segs0) == -(-40 // SEGMENT) and 40 % SEGMENT >= SEGMENT // 2
     img = np.roll(base, 35, axis=1)
     img[10:30, 10:40] = 255
     cv2.imwrite(str(folder / "f035.png"), img)
@@ -162,10 +166,11 @@ def test_encode_reencodes_only_the_segments_an_edit_touched(tmp_path):
     _, q = _run(tmp_path, "encode", **sections)
     art1 = q.store.artifact("encode", q.nodes["encode"].key)
     segs1 = sorted(f for f in art1.done_info()["files"] if f.startswith("seg-video-"))
-    assert segs1[0] == segs0[0] and segs1[1] != segs0[1]
-    assert (art1.file_path(segs1[0]).stat().st_ino == art0.file_path(segs0[0]).stat().st_ino)
+    assert segs1[:k] == segs0[:k] and segs1[k] != segs0[k] and k > 0
+    assert all(art1.file_path(x).stat().st_ino == art0.file_path(y).stat().st_ino
+               for x, y in zip(segs1[:k], segs0[:k]))
     a, b = (list(_video.iter_frames(_video.probe(tmp_path / n))) for n in ("a.mp4", "b.mp4"))
     assert len(a) == len(b) == 40 and abs(_video.probe(tmp_path / "b.mp4").src_fps - 30) < 0.01
-    assert all(np.array_equal(x, y) for x, y in zip(a[:32], b[:32]))
+    assert all(np.array_equal(x, y) for x, y in zip(a[:k * SEGMENT], b[:k * SEGMENT]))
     assert np.abs(b[35].astype(int) - a[35].astype(int)).max() > 100      # the edit shows
     assert b[35][14:26, 14:36].mean() > 240                                 # (lossy edges)

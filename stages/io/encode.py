@@ -30,7 +30,11 @@ def _encode_inputs(c: EncodeCfg) -> dict:
             **{f"side{i}": name for i, name in enumerate(c.sides)}}
 
 
-SEGMENT = 32   # frames per segment the videos are encoded in (each from a key frame)
+# frames per segment the videos are encoded in (each from a key frame): what an edit of one
+# frame re-encodes. Measured (x264 crf 18, 96 frames): against 32-frame segments 16 cost
+# +5 % (backpack, 368x480, camera moving) and +12 % (cam1, 640x640, static) in file size
+# and re-encode a segment in 0.3-0.5 s instead of 0.6-0.9 s; 8 cost +12 % and +39 %.
+SEGMENT = 16
 
 
 @stage("encode", impl="ffmpeg", config=EncodeCfg, inputs=_encode_inputs,
@@ -100,8 +104,10 @@ def _segments(what, views, T, read, out_dir, previous, old, crf, fps, preset, ti
     # per input: frames per zarr chunk and each zarr chunk's content hash (its markers')
     tables = [v.artifact.part_hashes().get("frames", (1, None)) for v in views]
     out = []
-    for t0 in range(0, T, SEGMENT):
-        t1 = min(T, t0 + SEGMENT)
+    starts = list(range(0, T, SEGMENT))
+    if len(starts) > 1 and T - starts[-1] < SEGMENT // 2:
+        starts.pop()        # a last segment of 1-2 frames breaks the joined video's timing
+    for t0, t1 in zip(starts, starts[1:] + [T]):
         name = None
         if all(h is not None for _c, h in tables):
             d = xxhash.xxh3_128(repr((what, (crf, preset, fps, *labels), t0, t1)).encode())
