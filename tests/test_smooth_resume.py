@@ -128,9 +128,11 @@ def test_checkpoints_thin_out_to_their_share_of_the_frames_and_the_rerun_resumes
     resumes at the checkpoint before frame 8 (frame 0) and may stop at chunk starts 16, 32."""
     from stages.temporal import smooth_bracelet as sb
 
-    # 120 frames of 720 x 720: 9.3 MB for checkpoints, 14 chunk ends to put them at
-    assert sb.checkpoint_every(120, 720, 720, 100_000, 8) == 1    # 400 KB each: 23 fit
-    assert sb.checkpoint_every(120, 720, 720, 800_000, 8) == 7    # 3.2 MB: 2 fit
+    # 120 frames of 720 x 720 (CHECKPOINT_SHARE 10 %): 18.7 MB for checkpoints, 14 chunk
+    # ends to put them at
+    assert sb.CHECKPOINT_SHARE == 0.10
+    assert sb.checkpoint_every(120, 720, 720, 100_000, 8) == 1    # 400 KB each: 46 fit
+    assert sb.checkpoint_every(120, 720, 720, 800_000, 8) == 3    # 3.2 MB: 5 fit
     assert sb.checkpoint_every(96, 480, 640, 2_880_002, 8) == 0   # the demo's degree-3 splat
     assert sb.checkpoint_every(8, 720, 720, 100_000, 8) == 0      # one chunk: no chunk end
     per = 3 * 150 * 16 * 3 + 2                # this scene's state
