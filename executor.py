@@ -470,14 +470,13 @@ def _read_part(p: Plan, si: StageImpl, role: str, up: str, got: tuple) -> tuple:
     writes them with its first chunk), so changed frames past that chunk change nothing."""
     frames, exact = got
     names = (si.reads or {}).get(role)
-    if names is None or frames is None:
+    if names is None or not frames:
         return got
     up_si = p.nodes[up].impl
     if any(up_si.outputs[n].per_t for n in names if n in up_si.outputs):
         return got
-    first = p.config.chunk if up_si.per_frame else None
-    if first is None or any(t < first for t in frames):
-        return (None, exact) if frames else got
+    if not up_si.per_frame or min(frames) < p.config.chunk:
+        return None, exact
     return set(), exact
 
 

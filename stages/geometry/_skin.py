@@ -65,15 +65,16 @@ def model(frames, hands, max_frames: int = 40, max_samples: int = 2000, *, sampl
     """(mean f64[2], inverse covariance f64[2,2]) of the skin's (Cr, Cb), or None.
 
     frames: a sequence of u8[H,W,3] RGB. hands: [(t, landmarks f[21,2] px), ...] confident hands
-    (any number per frame); up to max_frames frames, evenly spread, are read. sample: t ->
-    frame t's samples (model_memo's way to them; default: read the frame)."""
+    (any number per frame); up to max_frames frames, evenly spread, are read. sample: (t,
+    frame t's palm polygons) -> its samples (model_memo's way to them; default: read the
+    frame)."""
     by_t, ts = _picked(hands, max_frames)
     if not ts:
         return None
     if sample is None:
-        def sample(t):
-            return _samples(frames[t], by_t[t], max_samples)
-    samples = [px.astype(np.float64) for px in (sample(t) for t in ts) if len(px)]
+        def sample(t, polys):
+            return _samples(frames[t], polys, max_samples)
+    samples = [px.astype(np.float64) for px in (sample(t, by_t[t]) for t in ts) if len(px)]
     if not samples:
         return None
     x = np.concatenate(samples)
@@ -102,11 +103,10 @@ def model_memo(frames, hands, max_frames: int = 40, *, memo=None, keys=None,
     if memo is None or keys is None:
         return model(frames, hands, max_frames=max_frames, max_samples=max_samples)
     hands = [(int(t), np.asarray(L)) for t, L in hands]
-    by_t, _ = _picked(hands, max_frames)
 
-    def sample(t):
-        return memo(["skin-samples", keys[t], by_t[t], int(max_samples)],
-                    lambda: _samples(frames[t], by_t[t], max_samples))
+    def sample(t, polys):
+        return memo(["skin-samples", keys[t], polys, int(max_samples)],
+                    lambda: _samples(frames[t], polys, max_samples))
 
     def fit():
         m = model(frames, hands, max_frames=max_frames, max_samples=max_samples,
