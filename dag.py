@@ -109,6 +109,7 @@ class StageImpl:
     spread: Callable[[Any], tuple[str, int]] = lambda _c: ("all", 0)  # whole-clip: dry runs
     predict: Callable | None = None  # (cfg, previous artifact) -> changed frames | None
     reads: dict[str, tuple[str, ...]] | None = None  # per-frame: role -> outputs read (values)
+    footprint: Callable | None = None  # per-frame: (cfg, t0, t1, T) -> input frames [lo, hi)
 
     @property
     def per_frame(self) -> bool:
@@ -127,6 +128,27 @@ class StageImpl:
         if before < 0 or after < 0:
             raise StageError(f"stage {self.stage}/{self.impl}: window {w!r} must be frames >= 0")
         return before, after
+
+    def span_of(self, cfg, t0: int, t1: int, T: int) -> tuple[int, int] | None:
+        """The input frames [lo, hi) that the outputs of frames [t0, t1) depend on: the
+        declared footprint, else the window around them (clipped to the clip); None without
+        a window."""
+        reach = self.reach_of(cfg)
+        if reach is None:
+            return None
+        lo, hi = max(0, t0 - reach[0]), min(T, t1 + reach[1])
+        if self.footprint is None:
+            return lo, hi
+        got = self.footprint(cfg, t0, t1, T)
+        try:
+            a, b = int(got[0]), int(got[1])
+        except (TypeError, ValueError, IndexError):
+            a, b = -1, -1
+        if not lo <= a <= b <= hi:
+            raise StageError(f"stage {self.stage}/{self.impl}: footprint of frames "
+                             f"[{t0}, {t1}) is {got!r}, not frames [lo, hi) within its "
+                             f"window [{lo}, {hi})")
+        return a, b
 
     @property
     def streaming(self) -> bool:
@@ -186,7 +208,8 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
           auto: bool = True, available: Callable | None = None, aliases: tuple[str, ...] = (),
           window: int | Callable | None = None, delta: dict[str, str] | None = None,
           settle: dict[str, float] | None = None, spread=None, predict: Callable | None = None,
-          reads: dict[str, tuple[str, ...] | list[str]] | None = None):
+          reads: dict[str, tuple[str, ...] | list[str]] | None = None,
+          footprint: Callable | None = None):
     """Register `fn` as implementation `impl` of stage `name`.
 
     kind: "per_frame" (mapped over frame chunks, resumable chunk by chunk: the function gets
@@ -244,6 +267,11 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
     hashes (and the others' shapes): the camera's intrinsics K, say, for a stage that draws
     the bracelet at the camera's size, which need not run again where only pixels changed.
     Roles not named are read whole.
+    footprint: for a per-frame stage with a window whose chunks read less than the window
+    around them, (cfg, t0, t1, T) -> (lo, hi): the input frames [lo, hi) the outputs of
+    frames [t0, t1) depend on, within the window (smooth-shadow: its own frames and the
+    keyframes on either side, not every frame up to the keyframe spacing). Chunk signatures
+    and `flow run -n` then look at those frames only; one outside the window is an error.
     """
     if kind not in KINDS:
         raise StageError(f"stage {name}/{impl}: kind must be one of {', '.join(KINDS)}, got {kind!r}")
@@ -277,6 +305,10 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
         raise StageError(f"stage {name}/{impl}: a streaming stage's attrs cannot settle")
     if reads is not None and kind != "per_frame":
         raise StageError(f"stage {name}/{impl}: reads is for per-frame stages")
+    if footprint is not None and (kind != "per_frame" or window is None
+                                  or not callable(footprint)):
+        raise StageError(f"stage {name}/{impl}: footprint is a function (cfg, t0, t1, T) -> "
+                         f"(lo, hi) for per-frame stages with a window")
     if reads is not None and not all(isinstance(r, str) and not isinstance(v, str)
                                      and all(isinstance(n, str) for n in v)
                                      for r, v in reads.items()):
@@ -294,7 +326,8 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
                        module=fn.__module__, window=window, delta=deltas,
                        settle={k: float(v) for k, v in (settle or {}).items()},
                        spread=lambda c: _spread_of(name, impl, spread_fn(c)), predict=predict,
-                       reads=None if reads is None else {r: tuple(v) for r, v in reads.items()})
+                       reads=None if reads is None else {r: tuple(v) for r, v in reads.items()},
+                       footprint=footprint)
         with _REG_LOCK:
             sd = REGISTRY.get(name)
             if sd is None:

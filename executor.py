@@ -238,10 +238,8 @@ def chunk_signatures(p: Plan, node: Node, bounds, prepared: dict | None = None
     they were kept)."""
     from store import tokenize
 
-    reach = node.impl.reach_of(node.cfg)
-    if reach is None or not node.impl.per_frame:
+    if node.impl.reach_of(node.cfg) is None or not node.impl.per_frame:
         return None
-    before, after = reach
     reads = node.impl.reads or {}
     ins = []
     for role, up in sorted(node.inputs.items()):
@@ -267,8 +265,9 @@ def chunk_signatures(p: Plan, node: Node, bounds, prepared: dict | None = None
     if node.external_hashes:            # the contents of the files the stage reads itself
         ins.append(("(external)", {}, sorted(node.external_hashes.items()), ""))
     out = {}
+    T = max((t1 for _i, _t0, t1 in bounds), default=0)
     for i, t0, t1 in bounds:
-        lo, hi = max(0, t0 - before), t1 + after
+        lo, hi = node.impl.span_of(node.cfg, t0, t1, T)
         out[i] = tokenize([[role, {n: ps[lo // c:-(-hi // c)] for n, (c, ps) in tables.items()},
                             whole, attrs] for role, tables, whole, attrs in ins])
     return out
@@ -447,13 +446,22 @@ def _predict(p: Plan, node: Node, donor, change: dict, T: int | None):
         # its window reaches an input chunk holding one (chunk signatures see chunks)
         c, (wb, wa) = p.config.chunk, si.reach_of(node.cfg)
         held = {f // c for f in changed}
-        run = {i for i in range(-(-T // c))
-               if any(j in held for j in range(max(0, i * c - wb) // c,
-                                               (min(T, i * c + c + wa) - 1) // c + 1))}
-        # frame t reads frames t - wb .. t + wa: a change at f reaches f - wa .. f + wb
-        out = {t for f in changed for t in range(max(0, f - wa), min(T, f + wb + 1))}
-        return out, exact, f"window {wb}" if wb == wa else f"window {wb} before, {wa} after", \
-            run
+
+        def reaches(t0, t1):     # do frames [t0, t1) read a changed frame (chunk: held one)?
+            lo, hi = si.span_of(node.cfg, t0, t1, T)
+            return lo < hi and any(j in held for j in range(lo // c, (hi - 1) // c + 1))
+        run = {i for i in range(-(-T // c)) if reaches(i * c, min(T, i * c + c))}
+        if si.footprint is None:
+            # frame t reads frames t - wb .. t + wa: a change at f reaches f - wa .. f + wb
+            out = {t for f in changed for t in range(max(0, f - wa), min(T, f + wb + 1))}
+        else:                    # frame t changes where its own footprint holds a change
+            out = set()
+            for t in range(T):
+                lo, hi = si.span_of(node.cfg, t, t + 1, T)
+                if any(lo <= f < hi for f in changed):
+                    out.add(t)
+        how = f"window {wb}" if wb == wa else f"window {wb} before, {wa} after"
+        return out, exact, how + (", footprint" if si.footprint is not None else ""), run
     kind, reach = si.spread(node.cfg)
     if kind == "window":
         return ({t for c in changed for t in range(max(0, c - reach), min(T, c + reach + 1))},

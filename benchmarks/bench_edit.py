@@ -6,6 +6,7 @@ PNG folder and run with configs/video.yaml's placement and calibration. Then an 
 of one PNG (away from the arm) is inverted and the flow runs again.
 
     python benchmarks/bench_edit.py [--frames 120] [--edit 60] [--workers 2] [--rounds 3]
+                                    [--set landmarks.track_span=32]
 
 --rounds N repeats the pair (a full run into a fresh store, then the edit and the rerun) N
 times and prints each pair and the median of their ratios: on a shared machine the same full
@@ -69,6 +70,8 @@ def main() -> None:
     ap.add_argument("--edit", type=int, default=60, help="which frame gets the patch")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=1, help="full run + rerun pairs (median)")
+    ap.add_argument("--set", dest="sets", action="append", default=[],
+                    help="a config override for both runs, e.g. landmarks.track_span=32")
     a = ap.parse_args()
     import cv2
 
@@ -91,7 +94,8 @@ def main() -> None:
                     "decode.start=0", "decode.end=null", "decode.max_side=null",
                     "camera.size=[720,720]", f"encode.output={tmp / 'v.mp4'}",
                     f"encode.contact_sheet={tmp / 'c.png'}",
-                    f"encode.side_by_side={tmp / 's.mp4'}", f"metrics.output={tmp / 'm.json'}"]
+                    f"encode.side_by_side={tmp / 's.mp4'}", f"metrics.output={tmp / 'm.json'}",
+                    *a.sets]
 
             def run(sets=sets):
                 p = dag.plan(dag.load_config(cfg_path, sets))
@@ -116,7 +120,7 @@ def main() -> None:
             pairs.append((full, edit))
             shutil.rmtree(store)
     print(f"handpose3d cam1, {a.frames} frames 640x640, frame {a.edit} edited (8x8 patch), "
-          f"workers={a.workers}")
+          f"workers={a.workers}" + "".join(f", {s}" for s in a.sets))
     for k, (f, e) in enumerate(pairs):
         print(f"round {k + 1}: full run {f:.1f} s; rerun after the edit {e:.1f} s "
               f"({e / f:.2f}x)")

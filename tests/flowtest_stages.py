@@ -169,6 +169,52 @@ def t_warmc(camera, *, cfg, t):
     return {"img": run[t.start - lo:].astype(np.float32)}
 
 
+def _keys(T: int) -> list[int]:
+    return list(range(0, T, 4)) + ([T - 1] if (T - 1) % 4 else [])
+
+
+def _key_footprint(cfg, t0, t1, T):
+    ks = _keys(T)
+    return max(k for k in ks if k <= t0), min(k for k in ks if k >= t1 - 1) + 1
+
+
+@stage("t_key", impl="np", config=MapCfg, kind="per_frame", auto=False,
+       inputs={"src": "t_loc"}, outputs={"img": "f32[T,H,W] a.u."}, window=4,
+       footprint=_key_footprint)
+def t_key(src, *, cfg, t):
+    """As smooth-shadow: frame t is its input plus the mean of the keyframes (every 4th and
+    the last) on either side of it (its own alone at a keyframe); window 4, but a chunk reads
+    only its frames and the keyframes around them."""
+    _logged("t_key", t)
+    T = src["img"].shape[0]
+    ks = _keys(T)
+    out = []
+    for i in range(t.start, t.stop):
+        x = np.asarray(src["img"][i])
+        if i not in ks:
+            n = int(np.searchsorted(ks, i))
+            x = x + 0.5 * (np.asarray(src["img"][ks[n - 1]]) + np.asarray(src["img"][ks[n]]))
+        out.append(x)
+    return {"img": np.stack(out).astype(np.float32)}
+
+
+@stage("t_keyc", impl="np", config=MapCfg, kind="per_frame", auto=False,
+       inputs={"camera": "camera"}, outputs={"img": "f32[T,H,W] a.u."}, window=4,
+       footprint=_key_footprint, dims_from="camera")
+def t_keyc(camera, *, cfg, t):
+    """t_key over camera's frames (their mean over colours)."""
+    _logged("t_keyc", t)
+    T = camera["frames"].shape[0]
+    ks = _keys(T)
+
+    def f(i):
+        return np.asarray(camera["frames"][i], np.float32).mean(axis=2)
+    out = [f(i) if i in ks else
+           f(i) + 0.5 * (f(ks[int(np.searchsorted(ks, i)) - 1]) + f(ks[int(np.searchsorted(ks, i))]))
+           for i in range(t.start, t.stop)]
+    return {"img": np.stack(out).astype(np.float32)}
+
+
 @stage("t_size", impl="np", config=MapCfg, kind="per_frame", auto=False,
        inputs={"camera": "camera"}, outputs={"v": "f32[T] a.u."}, window=0,
        reads={"camera": ("K",)}, dims_from="camera")

@@ -119,6 +119,47 @@ def test_one_changed_frame_reruns_only_its_chunk_and_its_window(tmp_path, monkey
     assert ran["t_any"] == set(range(10))
 
 
+def test_a_footprint_reruns_the_chunks_whose_keyframes_changed_not_the_whole_window(
+        tmp_path, monkeypatch):
+    """t_key (window 4, keyframes every 4 frames and the last, chunks of 4): frame 17 (chunk
+    4, frames 16..19) changes keyframe 16, read by chunk 3 (frames 13..15 lie between 12 and
+    16) and chunk 4; chunk 5 starts at keyframe 20 and reads 20..24: it is kept, where the
+    window alone would rerun it. The result is a full recomputation's; the dry run counts 2
+    of 10 chunks; a footprint outside the window is an error."""
+    log = tmp_path / "log.txt"
+    _run(tmp_path, "t_key", log, monkeypatch)
+    r, p, ran = _run(tmp_path, "t_key", log, monkeypatch, edit=17)
+    assert ran["t_key"] == {3, 4}
+    assert r.manifest["stages"]["t_key"]["chunks_reused"] == 8
+    q = dag.plan(dag.load_config(values={**_cfg(tmp_path, edit=17).values,
+                                         "store": str(tmp_path / "clean")}), until="t_key")
+    executor.run(q, quiet=True, workers=2)
+    np.testing.assert_array_equal(_arr(p, "t_key"), _arr(q, "t_key"))
+    # against the last run, frame 17 returns to its value and frame 2 (chunk 0) changes:
+    # chunk 1 starts at keyframe 4 and reads 4..8, so chunks 0, 3 and 4 run
+    _, _, ran = _run(tmp_path, "t_key", log, monkeypatch, edit=2)
+    assert ran["t_key"] == {0, 3, 4}
+    # the dry run predicts it from an edited PNG: frame 10 (chunk 2, frames 8..11; keyframe
+    # 8) reaches chunks 1 (frames 5..7 read 8) and 2, not 3 (12..15 read 12..16)
+    _, values = _run_then_edit(tmp_path, "t_keyc")
+    p = dag.plan(dag.load_config(values=values), until="t_keyc")
+    rows = {r[0]: r[2] for r in executor.dry_run(p)}
+    assert "2 of 6 chunks (window 4, footprint" in rows["t_keyc"], rows["t_keyc"]
+    monkeypatch.setenv("FLOWTEST_LOG", str(log))
+    log.write_text("")
+    executor.run(p, quiet=True)
+    assert {int(x.split()[1]) // 4 for x in log.read_text().split("\n")
+            if x.startswith("t_keyc")} == {1, 2}
+    si = dag.REGISTRY["t_key"].impls["np"]
+    assert si.span_of(si.config(), 12, 16, 40) == (12, 17)
+    assert si.span_of(si.config(), 36, 40, 40) == (36, 40)
+    bad = dag.StageImpl(**{**si.__dict__, "footprint": lambda c, t0, t1, T: (0, T)})
+    with pytest.raises(StageError, match="footprint"):
+        bad.span_of(si.config(), 12, 16, 40)
+    with pytest.raises(StageError, match="footprint"):
+        stage("t_badfoot", kind="whole", footprint=lambda c, a, b, T: (a, b))(lambda: {})
+
+
 def test_a_one_sided_window_reruns_the_chunks_it_reaches_forward_only(tmp_path, monkeypatch):
     """window=(3, 0) (a warm-up before each chunk, nothing after): frame 17 (chunk 4, frames
     16..19) reaches chunk 5 (which reads from frame 17), not chunk 3 (nor chunk 6, from 21);

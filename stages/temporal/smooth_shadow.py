@@ -73,8 +73,20 @@ def carried_frame(src, enh, bg, m, r_carried, r_own, cfg: FlowCfg):
     return frame
 
 
+def _footprint(cfg, t0: int, t1: int, T: int) -> tuple[int, int]:
+    """The frames chunk [t0, t1) reads: its own and the keyframes on either side of them
+    (the keyframe at or before t0 to the one at or after t1 - 1), not the whole window: a
+    changed chunk of keyframe spacing leaves the chunk after it alone when a keyframe
+    starts that one."""
+    from stages.temporal._smooth import keyframes
+
+    ks = keyframes(T, cfg.every)
+    return (max(k for k in ks if k <= t0), min(k for k in ks if k >= t1 - 1) + 1)
+
+
 @stage("smooth-shadow", impl="flow", config=FlowCfg, kind="per_frame",
        window=lambda c: c.every,          # a frame reads the keyframes on either side of it
+       footprint=_footprint,
        outputs={"frames": "u8[T,H,W,3] sRGB, I_interp"},
        inputs={"srgb": "srgb", "preview": "preview", "regions": "regions"},
        dims_from="preview", delta={"frames": "srgb.frames"}, default=True, version=3)
