@@ -129,10 +129,11 @@ class StageImpl:
             raise StageError(f"stage {self.stage}/{self.impl}: window {w!r} must be frames >= 0")
         return before, after
 
-    def span_of(self, cfg, t0: int, t1: int, T: int) -> tuple[int, int] | None:
-        """The input frames [lo, hi) that the outputs of frames [t0, t1) depend on: the
-        declared footprint, else the window around them (clipped to the clip); None without
-        a window."""
+    def span_of(self, cfg, t0: int, t1: int, T: int, role: str | None = None
+                ) -> tuple[int, int] | None:
+        """The frames [lo, hi) of input `role` that the outputs of frames [t0, t1) depend on:
+        the declared footprint (its entry for the role, when it gives one per role), else
+        the window around them (clipped to the clip); None without a window."""
         reach = self.reach_of(cfg)
         if reach is None:
             return None
@@ -140,14 +141,18 @@ class StageImpl:
         if self.footprint is None:
             return lo, hi
         got = self.footprint(cfg, t0, t1, T)
+        if isinstance(got, dict):
+            if role not in got:
+                return lo, hi
+            got = got[role]
         try:
             a, b = int(got[0]), int(got[1])
         except (TypeError, ValueError, IndexError):
             a, b = -1, -1
         if not lo <= a <= b <= hi:
             raise StageError(f"stage {self.stage}/{self.impl}: footprint of frames "
-                             f"[{t0}, {t1}) is {got!r}, not frames [lo, hi) within its "
-                             f"window [{lo}, {hi})")
+                             f"[{t0}, {t1}){f' for {role}' if role else ''} is {got!r}, not "
+                             f"frames [lo, hi) within its window [{lo}, {hi})")
         return a, b
 
     @property
@@ -270,8 +275,10 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
     footprint: for a per-frame stage with a window whose chunks read less than the window
     around them, (cfg, t0, t1, T) -> (lo, hi): the input frames [lo, hi) the outputs of
     frames [t0, t1) depend on, within the window (smooth-shadow: its own frames and the
-    keyframes on either side, not every frame up to the keyframe spacing). Chunk signatures
-    and `flow run -n` then look at those frames only; one outside the window is an error.
+    keyframes on either side, not every frame up to the keyframe spacing); or {role: (lo,
+    hi)} for the roles that read less than the window (scores: the next frame of the videos,
+    only its own frames of the landmarks). Chunk signatures and `flow run -n` then look at
+    those frames only; one outside the window is an error.
     """
     if kind not in KINDS:
         raise StageError(f"stage {name}/{impl}: kind must be one of {', '.join(KINDS)}, got {kind!r}")

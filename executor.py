@@ -266,10 +266,15 @@ def chunk_signatures(p: Plan, node: Node, bounds, prepared: dict | None = None
         ins.append(("(external)", {}, sorted(node.external_hashes.items()), ""))
     out = {}
     T = max((t1 for _i, _t0, t1 in bounds), default=0)
+    si = node.impl
     for i, t0, t1 in bounds:
-        lo, hi = node.impl.span_of(node.cfg, t0, t1, T)
-        out[i] = tokenize([[role, {n: ps[lo // c:-(-hi // c)] for n, (c, ps) in tables.items()},
-                            whole, attrs] for role, tables, whole, attrs in ins])
+        sig = []
+        for role, tables, whole, attrs in ins:
+            span = si.span_of(node.cfg, t0, t1, T, role) if role in node.inputs else (0, 0)
+            lo, hi = span
+            sig.append([role, {n: ps[lo // c:-(-hi // c)] for n, (c, ps) in tables.items()},
+                        whole, attrs])
+        out[i] = tokenize(sig)
     return out
 
 
@@ -445,11 +450,16 @@ def _predict(p: Plan, node: Node, donor, change: dict, T: int | None):
         # its outputs change within the window of a changed frame; but a chunk reruns where
         # its window reaches an input chunk holding one (chunk signatures see chunks)
         c, (wb, wa) = p.config.chunk, si.reach_of(node.cfg)
-        held = {f // c for f in changed}
+        # per role: its changed frames, and the chunks holding them
+        by_role = [(role, f, {x // c for x in f}) for role, (f, _e) in zip(node.inputs, ups)
+                   if f]
 
         def reaches(t0, t1):     # do frames [t0, t1) read a changed frame (chunk: held one)?
-            lo, hi = si.span_of(node.cfg, t0, t1, T)
-            return lo < hi and any(j in held for j in range(lo // c, (hi - 1) // c + 1))
+            for role, _f, held in by_role:
+                lo, hi = si.span_of(node.cfg, t0, t1, T, role)
+                if lo < hi and any(j in held for j in range(lo // c, (hi - 1) // c + 1)):
+                    return True
+            return False
         run = {i for i in range(-(-T // c)) if reaches(i * c, min(T, i * c + c))}
         if si.footprint is None:
             # frame t reads frames t - wb .. t + wa: a change at f reaches f - wa .. f + wb
@@ -457,9 +467,11 @@ def _predict(p: Plan, node: Node, donor, change: dict, T: int | None):
         else:                    # frame t changes where its own footprint holds a change
             out = set()
             for t in range(T):
-                lo, hi = si.span_of(node.cfg, t, t + 1, T)
-                if any(lo <= f < hi for f in changed):
-                    out.add(t)
+                for role, f, _held in by_role:
+                    lo, hi = si.span_of(node.cfg, t, t + 1, T, role)
+                    if any(lo <= x < hi for x in f):
+                        out.add(t)
+                        break
         how = f"window {wb}" if wb == wa else f"window {wb} before, {wa} after"
         return out, exact, how + (", footprint" if si.footprint is not None else ""), run
     kind, reach = si.spread(node.cfg)

@@ -215,6 +215,19 @@ def t_keyc(camera, *, cfg, t):
     return {"img": np.stack(out).astype(np.float32)}
 
 
+@stage("t_pair", impl="np", config=MapCfg, kind="per_frame", auto=False,
+       inputs={"a": "t_src", "b": "t_loc"}, outputs={"img": "f32[T,H,W] a.u."},
+       prepare=lambda c, a, b: {"dims": dict(zip("THW", b["img"].shape))},
+       window=(0, 1), footprint=lambda c, t0, t1, T: {"b": (t0, t1)})
+def t_pair(a, b, *, cfg, t):
+    """As scores: frame t reads role a at t and t + 1 (a pair), role b at t only."""
+    _logged("t_pair", t)
+    T = a["img"].shape[0]
+    nxt = np.asarray(a["img"][t.start + 1:min(T, t.stop + 1)]).mean(axis=(1, 2))
+    nxt = np.concatenate([nxt, np.zeros(t.stop - t.start - len(nxt), np.float32)])
+    return {"img": (np.asarray(b["img"][t]) + nxt[:, None, None]).astype(np.float32)}
+
+
 @stage("t_size", impl="np", config=MapCfg, kind="per_frame", auto=False,
        inputs={"camera": "camera"}, outputs={"v": "f32[T] a.u."}, window=0,
        reads={"camera": ("K",)}, dims_from="camera")

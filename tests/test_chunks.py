@@ -160,6 +160,25 @@ def test_a_footprint_reruns_the_chunks_whose_keyframes_changed_not_the_whole_win
         stage("t_badfoot", kind="whole", footprint=lambda c, a, b, T: (a, b))(lambda: {})
 
 
+def test_a_footprint_per_role_narrows_only_that_role(tmp_path, monkeypatch):
+    """t_pair (window (0, 1)) reads role a one frame past its chunk, role b (t_loc) on its
+    own frames ({"b": (t0, t1)}): frame 16 of t_loc (chunk 4's first) reruns chunk 4 only,
+    where the window alone would rerun chunk 3 too; equal to a fresh run."""
+    log = tmp_path / "log.txt"
+    _run(tmp_path, "t_pair", log, monkeypatch)
+    r, p, ran = _run(tmp_path, "t_pair", log, monkeypatch, edit=16)
+    assert ran["t_pair"] == {4}
+    assert r.manifest["stages"]["t_pair"]["chunks_reused"] == 9
+    q = dag.plan(dag.load_config(values={**_cfg(tmp_path, edit=16).values,
+                                         "store": str(tmp_path / "clean")}), until="t_pair")
+    executor.run(q, quiet=True, workers=2)
+    np.testing.assert_array_equal(_arr(p, "t_pair"), _arr(q, "t_pair"))
+    si = dag.REGISTRY["t_pair"].impls["np"]
+    assert si.span_of(si.config(), 12, 16, 40, "a") == (12, 17)
+    assert si.span_of(si.config(), 12, 16, 40, "b") == (12, 16)
+    assert si.span_of(si.config(), 36, 40, 40, "a") == (36, 40)
+
+
 def test_a_one_sided_window_reruns_the_chunks_it_reaches_forward_only(tmp_path, monkeypatch):
     """window=(3, 0) (a warm-up before each chunk, nothing after): frame 17 (chunk 4, frames
     16..19) reaches chunk 5 (which reads from frame 17), not chunk 3 (nor chunk 6, from 21);

@@ -54,8 +54,15 @@ def _prepare(cfg, camera, regions, landmarks=None, **_views) -> dict:
             "attrs": {"arm": arm, "widths": widths, "median_width_px": width}}
 
 
+def _footprint(cfg, t0: int, t1: int, T: int) -> dict:
+    """The landmarks (the ring's arm mask and widths) are read on the chunk's own frames;
+    the videos and regions one frame further (the window)."""
+    return {"landmarks": (t0, t1)}
+
+
 # a frame's pairs read the next frame: the window is nothing before a chunk, one frame after
 @stage("scores", impl="default", config=ScoresCfg, kind="per_frame", window=(0, 1),
+       footprint=_footprint,
        inputs={"camera": "camera", "preview": "preview", "srgb": "srgb", "blend": "blend",
                "regions": "regions", "landmarks": "landmarks"},
        outputs=SCORES, prepare=_prepare, default=True, version=1)
