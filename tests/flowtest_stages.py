@@ -209,9 +209,10 @@ def t_keyc(camera, *, cfg, t):
 
     def f(i):
         return np.asarray(camera["frames"][i], np.float32).mean(axis=2)
-    out = [f(i) if i in ks else
-           f(i) + 0.5 * (f(ks[int(np.searchsorted(ks, i)) - 1]) + f(ks[int(np.searchsorted(ks, i))]))
-           for i in range(t.start, t.stop)]
+    out = []
+    for i in range(t.start, t.stop):
+        n = int(np.searchsorted(ks, i))
+        out.append(f(i) if i in ks else f(i) + 0.5 * (f(ks[n - 1]) + f(ks[n])))
     return {"img": np.stack(out).astype(np.float32)}
 
 
