@@ -230,9 +230,11 @@ def _run_chunk(payload: dict) -> int:
 # ---------------------------------------------------------------------------------------------
 def chunk_signatures(p: Plan, node: Node, bounds, prepared: dict | None = None
                      ) -> dict[int, str] | None:
-    """Per chunk i of `bounds` [(i, t0, t1)], a digest of everything the chunk's outputs may
-    depend on: for each input, the content hashes of its T outputs' zarr chunks that overlap
-    [t0 - window, t1 + window), of its other outputs, and of the attrs its stage wrote; and
+    """Per chunk i of `bounds` [(i, t0, t1)] (every chunk of the clip: the last one ends at
+    T, which footprints read), a digest of everything the chunk's outputs may depend on: for
+    each input, the content hashes of its T outputs' zarr chunks that overlap [t0 - window,
+    t1 + window) (or the stage's footprint for it), of its other outputs, and of the attrs
+    its stage wrote; and
     the attrs the stage's own prepare() gave (clip-level facts its chunks read). None when
     the stage declares no window or an input lacks per-chunk hashes (not done, or from before
     they were kept)."""

@@ -6,7 +6,10 @@ PNG folder and run with configs/video.yaml's placement and calibration. Then an 
 of one PNG (away from the arm) is inverted and the flow runs again.
 
     python benchmarks/bench_edit.py [--frames 120] [--edit 60] [--workers 2] [--rounds 3]
-                                    [--set landmarks.track_span=32]
+                                    [--set settle=false --exact]
+
+--exact runs the edited clip once more, fresh, in another store and lists every array of
+every stage that differs from the rerun's (with settle=false none should).
 
 --rounds N repeats the pair (a full run into a fresh store, then the edit and the rerun) N
 times and prints each pair and the median of their ratios: on a shared machine the same full
@@ -71,7 +74,12 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=1, help="full run + rerun pairs (median)")
     ap.add_argument("--set", dest="sets", action="append", default=[],
-                    help="a config override for both runs, e.g. landmarks.track_span=32")
+                    help="a config override for both runs, e.g. settle=false")
+    ap.add_argument("--exact", action="store_true",
+                    help="after the last rerun, run the edited clip fresh in another store "
+                         "and compare every array of every stage (use with --set "
+                         "settle=false: settled values differ from fresh ones within their "
+                         "tolerances)")
     a = ap.parse_args()
     import cv2
 
@@ -118,6 +126,8 @@ def main() -> None:
             grew = {name: _new_bytes(store / "artifacts" / name / st["key"], before)
                     for name, st in r.manifest["stages"].items()}
             pairs.append((full, edit))
+            if a.exact and k == a.rounds - 1:
+                differ = _compare(r, cfg_path, sets, tmp / "fresh", a.workers)
             shutil.rmtree(store)
     print(f"handpose3d cam1, {a.frames} frames 640x640, frame {a.edit} edited (8x8 patch), "
           f"workers={a.workers}" + "".join(f", {s}" for s in a.sets))
@@ -136,7 +146,29 @@ def main() -> None:
         print(f"{name:>16} {st['status']:>8} {str(st.get('chunks_run', '')):>11} "
               f"{str(st.get('chunks_reused', '')):>7} {st['seconds']:7.2f} "
               f"{grew[name] / 2**20:8.2f}")
+    if a.exact:
+        print(f"\nfresh run of the edited clip against the rerun: "
+              f"{len(differ)} array(s) differ" + "".join(f"\n  {d}" for d in differ))
     print("\nflow run -n before the rerun said:\n" + dry)
+
+
+def _compare(r, cfg_path, sets, store: Path, workers: int) -> list[str]:
+    """The stage.output names whose arrays differ between the rerun r and a fresh run of
+    the same config in `store` (NaN equal to NaN)."""
+    import numpy as np
+
+    q = dag.plan(dag.load_config(cfg_path, [*sets, f"store={store}"]))
+    executor.run(q, quiet=True, workers=workers)
+    p = dag.plan(dag.load_config(cfg_path, sets))
+    differ = []
+    for name, node in q.nodes.items():
+        fresh = q.store.artifact(name, node.key).group("r")
+        rerun = p.store.artifact(name, r.manifest["stages"][name]["key"]).group("r")
+        for k in sorted(fresh.array_keys()):
+            x, y = np.asarray(fresh[k][...]), np.asarray(rerun[k][...])
+            if x.shape != y.shape or not np.array_equal(x, y, equal_nan=x.dtype.kind in "fc"):
+                differ.append(f"{name}.{k}")
+    return differ
 
 
 if __name__ == "__main__":
