@@ -234,8 +234,8 @@ def chunk_signatures(p: Plan, node: Node, bounds, prepared: dict | None = None
     T, which footprints read), a digest of everything the chunk's outputs may depend on: for
     each input, the content hashes of its T outputs' zarr chunks that overlap [t0 - window,
     t1 + window) (or the stage's footprint for it), of its other outputs, and of the attrs
-    its stage wrote; and
-    the attrs the stage's own prepare() gave (clip-level facts its chunks read). None when
+    its stage wrote; and the attrs the stage's own prepare() gave (clip-level facts its
+    chunks read). None when
     the stage declares no window or an input lacks per-chunk hashes (not done, or from before
     they were kept)."""
     from store import tokenize
@@ -272,8 +272,7 @@ def chunk_signatures(p: Plan, node: Node, bounds, prepared: dict | None = None
     for i, t0, t1 in bounds:
         sig = []
         for role, tables, whole, attrs in ins:
-            span = si.span_of(node.cfg, t0, t1, T, role) if role in node.inputs else (0, 0)
-            lo, hi = span
+            lo, hi = si.span_of(node.cfg, t0, t1, T, role) if role in node.inputs else (0, 0)
             sig.append([role, {n: ps[lo // c:-(-hi // c)] for n, (c, ps) in tables.items()},
                         whole, attrs])
         out[i] = tokenize(sig)

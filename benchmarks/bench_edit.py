@@ -109,10 +109,10 @@ def main() -> None:
                 p = dag.plan(dag.load_config(cfg_path, sets))
                 t = time.perf_counter()
                 r = executor.run(p, quiet=True, workers=a.workers)
-                return time.perf_counter() - t, r
+                return time.perf_counter() - t, r, p
 
             edited.write_bytes(original)
-            full, _ = run()
+            full, _, _ = run()
             size0 = _du(store)
             before = _inodes(store)
             img = cv2.imread(str(edited))
@@ -121,13 +121,13 @@ def main() -> None:
             dry = subprocess.run([sys.executable, "-m", "cli", "run", str(cfg_path), "-n",
                                   *sum((["--set", s] for s in sets), [])], cwd=ROOT,
                                  capture_output=True, text=True).stdout
-            edit, r = run()
+            edit, r, rerun = run()
             size1 = _du(store)
             grew = {name: _new_bytes(store / "artifacts" / name / st["key"], before)
                     for name, st in r.manifest["stages"].items()}
             pairs.append((full, edit))
             if a.exact and k == a.rounds - 1:
-                differ = _compare(r, cfg_path, sets, tmp / "fresh", a.workers)
+                differ = _compare(rerun, r, cfg_path, sets, tmp / "fresh", a.workers)
             shutil.rmtree(store)
     print(f"handpose3d cam1, {a.frames} frames 640x640, frame {a.edit} edited (8x8 patch), "
           f"workers={a.workers}" + "".join(f", {s}" for s in a.sets))
@@ -152,14 +152,13 @@ def main() -> None:
     print("\nflow run -n before the rerun said:\n" + dry)
 
 
-def _compare(r, cfg_path, sets, store: Path, workers: int) -> list[str]:
-    """The stage.output names whose arrays differ between the rerun r and a fresh run of
-    the same config in `store` (NaN equal to NaN)."""
+def _compare(p, r, cfg_path, sets, store: Path, workers: int) -> list[str]:
+    """The stage.output names whose arrays differ between the rerun (its plan p, its result
+    r) and a fresh run of the same config in `store` (NaN equal to NaN)."""
     import numpy as np
 
     q = dag.plan(dag.load_config(cfg_path, [*sets, f"store={store}"]))
     executor.run(q, quiet=True, workers=workers)
-    p = dag.plan(dag.load_config(cfg_path, sets))
     differ = []
     for name, node in q.nodes.items():
         fresh = q.store.artifact(name, node.key).group("r")

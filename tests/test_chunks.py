@@ -81,6 +81,15 @@ def _run(tmp_path, until, log, monkeypatch, **kw):
     return r, p, ran
 
 
+def _fresh(tmp_path, until, edit):
+    """The plan of a full recomputation up to `until` with frame `edit` edited, run in a
+    clean store (what a rerun must equal)."""
+    q = dag.plan(dag.load_config(values={**_cfg(tmp_path, edit=edit).values,
+                                         "store": str(tmp_path / "clean")}), until=until)
+    executor.run(q, quiet=True, workers=2)
+    return q
+
+
 def _arr(p, stage, name="img"):
     return np.asarray(p.store.artifact(stage, p.nodes[stage].key).group()[name][...])
 
@@ -98,9 +107,7 @@ def test_one_changed_frame_reruns_only_its_chunk_and_its_window(tmp_path, monkey
     rec = r.manifest["stages"]
     assert rec["t_loc"]["chunks_reused"] == 9 and rec["t_win"]["chunks_reused"] == 7
     # the result is exactly a full recomputation's
-    q = dag.plan(dag.load_config(values={**_cfg(tmp_path, edit=17).values,
-                                         "store": str(tmp_path / "clean")}), until="t_win")
-    executor.run(q, quiet=True, workers=2)
+    q = _fresh(tmp_path, "t_win", 17)
     np.testing.assert_array_equal(_arr(p, "t_loc"), _arr(q, "t_loc"))
     np.testing.assert_array_equal(_arr(p, "t_win"), _arr(q, "t_win"))
     # the store holds the reused chunks once (hard links): the new t_loc adds ~1/10 of one
@@ -131,9 +138,7 @@ def test_a_footprint_reruns_the_chunks_whose_keyframes_changed_not_the_whole_win
     r, p, ran = _run(tmp_path, "t_key", log, monkeypatch, edit=17)
     assert ran["t_key"] == {3, 4}
     assert r.manifest["stages"]["t_key"]["chunks_reused"] == 8
-    q = dag.plan(dag.load_config(values={**_cfg(tmp_path, edit=17).values,
-                                         "store": str(tmp_path / "clean")}), until="t_key")
-    executor.run(q, quiet=True, workers=2)
+    q = _fresh(tmp_path, "t_key", 17)
     np.testing.assert_array_equal(_arr(p, "t_key"), _arr(q, "t_key"))
     # against the last run, frame 17 returns to its value and frame 2 (chunk 0) changes:
     # chunk 1 starts at keyframe 4 and reads 4..8, so chunks 0, 3 and 4 run
@@ -169,9 +174,7 @@ def test_a_footprint_per_role_narrows_only_that_role(tmp_path, monkeypatch):
     r, p, ran = _run(tmp_path, "t_pair", log, monkeypatch, edit=16)
     assert ran["t_pair"] == {4}
     assert r.manifest["stages"]["t_pair"]["chunks_reused"] == 9
-    q = dag.plan(dag.load_config(values={**_cfg(tmp_path, edit=16).values,
-                                         "store": str(tmp_path / "clean")}), until="t_pair")
-    executor.run(q, quiet=True, workers=2)
+    q = _fresh(tmp_path, "t_pair", 16)
     np.testing.assert_array_equal(_arr(p, "t_pair"), _arr(q, "t_pair"))
     si = dag.REGISTRY["t_pair"].impls["np"]
     assert si.span_of(si.config(), 12, 16, 40, "a") == (12, 17)
@@ -188,9 +191,7 @@ def test_a_one_sided_window_reruns_the_chunks_it_reaches_forward_only(tmp_path, 
     _run(tmp_path, "t_warm", log, monkeypatch)
     r, p, ran = _run(tmp_path, "t_warm", log, monkeypatch, edit=17)
     assert ran["t_warm"] == {4, 5}
-    q = dag.plan(dag.load_config(values={**_cfg(tmp_path, edit=17).values,
-                                         "store": str(tmp_path / "clean")}), until="t_warm")
-    executor.run(q, quiet=True, workers=2)
+    q = _fresh(tmp_path, "t_warm", 17)
     np.testing.assert_allclose(_arr(p, "t_warm"), _arr(q, "t_warm"), rtol=0, atol=1e-6)
     # frame 10 of a frames folder (chunk 2, frames 8..11) reaches chunk 3 (reads from 9)
     _, values = _run_then_edit(tmp_path, "t_warmc")

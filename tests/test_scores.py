@@ -66,24 +66,12 @@ def test_scores_by_chunk_equal_the_whole_clip_reference(tmp_path):
     assert abs(m["final_vs_plain_render_in_M"]["psnr_db"] - np.nanmean(fid[:, 0])) < 1e-9
 
 
-class _Reads:
-    """An array that records which frames (first index) are read, under its role's name."""
-
-    def __init__(self, a, seen: dict, role: str):
-        self.a, self.seen, self.role, self.shape, self.dtype = a, seen, role, a.shape, a.dtype
-
-    def __getitem__(self, k):
-        idx = k[0] if isinstance(k, tuple) else k
-        got = range(len(self.a))[idx] if isinstance(idx, slice) else [int(idx)]
-        self.seen.setdefault(self.role, set()).update(got)
-        return self.a[k]
-
-
 def test_each_chunk_reads_within_its_footprint_and_the_landmarks_on_its_own_frames():
     """scores declares that its chunk [t0, t1) reads the videos and regions to t1 (pairs)
     and the landmarks on [t0, t1) only: run on recorded inputs (an arm mask and widths on),
     every role's reads lie within its footprint, which they fill."""
     from dag import REGISTRY
+    from recording import Reads
 
     si = REGISTRY["scores"].impls["default"]
     rng = np.random.default_rng(5)
@@ -101,12 +89,12 @@ def test_each_chunk_reads_within_its_footprint_and_the_landmarks_on_its_own_fram
     for t0 in range(0, T, 4):
         t1 = min(T, t0 + 4)
         seen: dict = {}
-        si.fn(*[{"frames": _Reads(vid[k], seen, k)} for k in ("camera", "preview", "srgb",
+        si.fn(*[{"frames": Reads(vid[k], seen, k)} for k in ("camera", "preview", "srgb",
                                                              "blend")],
-              {"bracelet": _Reads(soft, seen, "regions"),
-               "background": _Reads(bg, seen, "regions")},
-              {"mask": _Reads(arm, seen, "landmarks"),
-               "width_px": _Reads(width, seen, "landmarks")},
+              {"bracelet": Reads(soft, seen, "regions"),
+               "background": Reads(bg, seen, "regions")},
+              {"mask": Reads(arm, seen, "landmarks"),
+               "width_px": Reads(width, seen, "landmarks")},
               cfg=cfg, t=slice(t0, t1),
               attrs={"arm": True, "widths": True, "median_width_px": None})
         assert set(seen) == {"camera", "preview", "srgb", "blend", "regions", "landmarks"}

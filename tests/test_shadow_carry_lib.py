@@ -208,24 +208,13 @@ def test_box_fade_ends_the_shadow_smoothly_inside_the_frame_only():
     assert np.all(box_fade(ys, xs, box, (100, 100), 0) == 1.0)
 
 
-class _Reads:
-    """An array that records which frames (first index) are read."""
-
-    def __init__(self, a, seen: set):
-        self.a, self.seen, self.shape, self.dtype = a, seen, a.shape, a.dtype
-
-    def __getitem__(self, k):
-        idx = k[0] if isinstance(k, tuple) else k
-        self.seen.update(range(len(self.a))[idx] if isinstance(idx, slice) else [int(idx)])
-        return self.a[k]
-
-
 def test_the_footprint_holds_every_frame_a_chunk_reads():
     """smooth-shadow declares the frames a chunk reads (its own and the keyframes on either
     side): run on recorded inputs, every chunk reads within its footprint, and reads its
     first and last frame (the footprint is no wider than it needs). The reference: the
     frames the stage function asked its inputs for."""
     from dag import REGISTRY
+    from recording import Reads
 
     si = REGISTRY["smooth-shadow"].impls["flow"]
     H = W = 24
@@ -239,10 +228,11 @@ def test_the_footprint_holds_every_frame_a_chunk_reads():
         cfg = FlowCfg(every=every)
         for t0 in range(0, T, chunk):
             t1 = min(T, t0 + chunk)
-            seen: set = set()
-            si.fn({"frames": _Reads(enh, seen)}, {"frames": _Reads(src, seen)},
-                  {"background": _Reads(bg, seen), "bracelet": _Reads(m, seen)},
+            by_role: dict = {}
+            si.fn({"frames": Reads(enh, by_role)}, {"frames": Reads(src, by_role)},
+                  {"background": Reads(bg, by_role), "bracelet": Reads(m, by_role)},
                   cfg=cfg, t=slice(t0, t1))
+            seen = by_role[""]
             lo, hi = si.span_of(cfg, t0, t1, T)
             assert lo <= min(seen) and max(seen) < hi, (T, every, t0, sorted(seen), (lo, hi))
             assert min(seen) == lo and max(seen) == hi - 1, (T, every, t0, sorted(seen))
