@@ -11,6 +11,12 @@ of one PNG (away from the arm) is inverted and the flow runs again.
 --exact runs the edited clip once more, fresh, in another store and lists every array of
 every stage that differs from the rerun's (with settle=false none should).
 
+Each run is a whole `flow run` process, as a user runs it after editing a frame: its time
+includes starting Python and importing what the stages that run need (MediaPipe, torch,
+numba), which a rerun pays as much as a full run does. --in-process times executor.run in
+this one process instead (the rerun then finds everything imported by the full run: the
+numbers of the stops before 2026-12-21, which flattered the rerun by ~8 s).
+
 --rounds N repeats the pair (a full run into a fresh store, then the edit and the rerun) N
 times and prints each pair and the median of their ratios: on a shared machine the same full
 run has taken 83 to 135 s within an hour. The per-stage table is the last round's.
@@ -73,6 +79,8 @@ def main() -> None:
     ap.add_argument("--edit", type=int, default=60, help="which frame gets the patch")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=1, help="full run + rerun pairs (median)")
+    ap.add_argument("--in-process", action="store_true",
+                    help="time executor.run in this process (warm imports for the rerun)")
     ap.add_argument("--set", dest="sets", action="append", default=[],
                     help="a config override for both runs, e.g. settle=false")
     ap.add_argument("--exact", action="store_true",
@@ -108,8 +116,17 @@ def main() -> None:
             def run(sets=sets):
                 p = dag.plan(dag.load_config(cfg_path, sets))
                 t = time.perf_counter()
-                r = executor.run(p, quiet=True, workers=a.workers)
-                return time.perf_counter() - t, r, p
+                if a.in_process:
+                    r = executor.run(p, quiet=True, workers=a.workers)
+                    return time.perf_counter() - t, r, p
+                cmd = [sys.executable, "-m", "cli", "run", str(cfg_path), "--quiet",
+                       "--workers", str(a.workers), *sum((["--set", s] for s in sets), [])]
+                done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+                wall = time.perf_counter() - t
+                if done.returncode != 0:
+                    sys.exit(f"flow run failed ({done.returncode}):\n{done.stderr[-3000:]}")
+                m = p.store.manifests()[-1]          # oldest first: the last is the run just made
+                return wall, executor.RunResult(m, [], [], None), p
 
             edited.write_bytes(original)
             full, _, _ = run()
