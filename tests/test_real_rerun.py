@@ -1,6 +1,6 @@
-"""An edited frame of a real clip (issue 16): the rerun of landmarks, track and pose takes what
-their memos hold from the previous run and gives, output for output, what a fresh run of the
-edited clip gives."""
+"""An edited frame of a real clip (issue 16): the rerun of place, landmarks, track and pose takes
+what their memos hold from the previous run and gives, output for output, what a fresh run of
+the edited clip gives."""
 
 from __future__ import annotations
 
@@ -45,7 +45,7 @@ def test_an_edited_frame_reruns_from_the_memos_and_equals_a_fresh_run(tmp_path):
     cv2.imwrite(str(edited), img)
     pa, ra = run(tmp_path / "a")
     pb, rb = run(tmp_path / "b")
-    for stage in ("landmarks", "track", "pose"):
+    for stage in ("place", "landmarks", "track", "pose"):
         assert ra.manifest["stages"][stage]["status"] == "ran"
         ga = pa.store.artifact(stage, pa.nodes[stage].key).group()
         gb = pb.store.artifact(stage, pb.nodes[stage].key).group()
@@ -53,6 +53,9 @@ def test_an_edited_frame_reruns_from_the_memos_and_equals_a_fresh_run(tmp_path):
         # more than half of each stage's parts come from the previous run's memo (track and
         # pose recompute from frame 17 on: the edit moves the dense flow a little there)
         assert memo.get("taken", 0) > memo.get("computed", 0), (stage, memo)
+        if stage == "place":        # frame 0's anchors: the edit of frame 17 leaves them
+            assert memo == {"taken": 1, "computed": 0}, memo
+            assert dict(ga.attrs).get("box") == dict(gb.attrs).get("box")
         for k in sorted(gb.array_keys()):
             x, y = np.asarray(ga[k][...]), np.asarray(gb[k][...])
             assert x.shape == y.shape and np.array_equal(

@@ -131,8 +131,52 @@ def _frame_of(cfg, camera):
     return camera["frames"][cfg.frame]
 
 
-def _finish(cfg, P1, camera, splat, depth, min_ok: int | None = None) -> dict:
-    """Anchors, their lift, and the outputs shared by both implementations."""
+def _finish(cfg, P1, camera, splat, depth, min_ok: int | None = None, memo=None) -> dict:
+    """Anchors, their lift, and the outputs shared by every implementation; through the
+    stage's memo when it has one, keyed on all that this reads (the placement frame's content
+    key, K, P1, the splat's artifact, the depth frame's key where the lift reads depth, the
+    settings): a rerun after a frame elsewhere in the clip changed takes it, and renders
+    nothing (nor starts numba)."""
+    import json
+
+    import numpy as np
+
+    what = _finish_key(cfg, P1, camera, splat, depth, min_ok) if memo is not None else None
+    if what is None:
+        return _anchors(cfg, P1, camera, splat, depth, min_ok)
+
+    def compute():
+        out = _anchors(cfg, P1, camera, splat, depth, min_ok)
+        attrs = json.dumps(out["attrs"], sort_keys=True, default=lambda o: o.item())
+        return (out["pose"], out["anchors"], out["anchors_obj"],
+                np.frombuffer(attrs.encode(), np.uint8))
+
+    pose, anchors, obj, attrs = memo(what, compute)
+    return {"pose": pose, "anchors": anchors, "anchors_obj": obj,
+            "attrs": json.loads(np.asarray(attrs, np.uint8).tobytes().decode())}
+
+
+def _finish_key(cfg, P1, camera, splat, depth, min_ok):
+    """What _anchors reads, as a memo key; None where a content key is unknown."""
+    import numpy as np
+
+    from stages.common.frames import frame_keys
+
+    keys = frame_keys(camera)
+    splat_key = getattr(splat, "key", None)
+    if keys is None or splat_key is None or not 0 <= cfg.frame < len(keys):
+        return None
+    depth_key = None
+    if cfg.lift == "depth":
+        dk = frame_keys(depth, "depth") if depth is not None else None
+        if dk is None or cfg.frame >= len(dk):
+            return None
+        depth_key = dk[cfg.frame]
+    return ["place-anchors", keys[cfg.frame], np.asarray(camera["K"][:], np.float64),
+            np.asarray(P1, np.float64), splat_key, depth_key, min_ok, cfg]
+
+
+def _anchors(cfg, P1, camera, splat, depth, min_ok: int | None = None) -> dict:
     import numpy as np
 
     from stages.common.proxy import cylinder_hits
@@ -193,7 +237,8 @@ def _finish(cfg, P1, camera, splat, depth, min_ok: int | None = None) -> dict:
                       "dropped_anchors": int((~good).sum())}}
 
 
-def _manual(cfg: ManualCfg, camera, splat, depth, min_ok: int | None = None) -> dict:
+def _manual(cfg: ManualCfg, camera, splat, depth, min_ok: int | None = None,
+            memo=None) -> dict:
     import numpy as np
 
     from stages.geometry import _place
@@ -218,14 +263,14 @@ def _manual(cfg: ManualCfg, camera, splat, depth, min_ok: int | None = None) -> 
                                         roll_deg=cfg.roll_deg, pitch_deg=cfg.pitch_deg)
     except _place.PlaceError as e:
         raise ValueError(str(e)) from None
-    return _finish(cfg, P1, camera, splat, depth, min_ok)
+    return _finish(cfg, P1, camera, splat, depth, min_ok, memo)
 
 
 @stage("place", impl="manual", config=ManualCfg, outputs=PLACE, inputs=_inputs_manual,
        version=1)
-def place_manual(camera, splat, depth=None, *, cfg: ManualCfg) -> dict:
+def place_manual(camera, splat, depth=None, *, cfg: ManualCfg, memo=None) -> dict:
     """Initial pose from the wrist centre, two forearm points, depth, roll, pitch and scale."""
-    return _manual(cfg, camera, splat, depth)
+    return _manual(cfg, camera, splat, depth, memo=memo)
 
 
 def _mediapipe_missing() -> str | None:
@@ -236,7 +281,7 @@ def _mediapipe_missing() -> str | None:
 
 @stage("place", impl="hand", config=HandCfg, outputs=PLACE, inputs=_inputs_manual,
        available=_mediapipe_missing, version=1)
-def place_hand(camera, splat, depth=None, *, cfg: HandCfg) -> dict:
+def place_hand(camera, splat, depth=None, *, cfg: HandCfg, memo=None) -> dict:
     """`manual` with the centre, forearm points and wrist width from MediaPipe's hand landmarks
     on the placement frame; attrs["placement"] holds them (and the hand's score, handedness)."""
     import numpy as np
@@ -259,21 +304,22 @@ def place_hand(camera, splat, depth=None, *, cfg: HandCfg) -> dict:
         pl["width_px"] = cfg.width_px
     kept = cfg.model_dump(include=set(_Common.model_fields) | set(_Pose.model_fields))
     man = ManualCfg(**{**kept, **pl})        # pl's centre, forearm points and width_px win
-    out = _manual(man, camera, splat, depth)
+    out = _manual(man, camera, splat, depth, memo=memo)
     out["attrs"]["placement"] = {**pl, "score": h.score, "handedness": h.handedness}
     return out
 
 
 @stage("place", impl="scene", config=ScenePlaceCfg, outputs=PLACE, inputs=_inputs_scene,
        version=1)
-def place_scene(camera, splat, scene, decode, depth=None, *, cfg: ScenePlaceCfg) -> dict:
+def place_scene(camera, splat, scene, decode, depth=None, *, cfg: ScenePlaceCfg,
+                memo=None) -> dict:
     """The demo scene's true bracelet pose at the placement frame."""
     import numpy as np
 
     _frame_of(cfg, camera)
     src = decode.attrs.get("indices") or list(range(camera["frames"].shape[0]))
     P1 = np.asarray(scene["bracelet_pose"][int(src[cfg.frame])], dtype=np.float64)
-    return _finish(cfg, P1, camera, splat, depth)
+    return _finish(cfg, P1, camera, splat, depth, memo=memo)
 
 
 def best_frame(landmarks, W: int, H: int) -> int | None:
@@ -338,7 +384,7 @@ def hand_pitch(landmarks, f: int, span: int = 10, min_frames: int = 3) -> float 
 
 @stage("place", impl="auto", config=AutoCfg, outputs=PLACE, inputs=_inputs_auto,
        default=True, version=1)
-def place_auto(camera, splat, landmarks, depth=None, *, cfg: AutoCfg, log) -> dict:
+def place_auto(camera, splat, landmarks, depth=None, *, cfg: AutoCfg, log, memo=None) -> dict:
     """The placement from the landmark stage on the frame that shows the arm best."""
     import numpy as np
 
@@ -377,7 +423,8 @@ def place_auto(camera, splat, landmarks, depth=None, *, cfg: AutoCfg, log) -> di
         try:
             # the last try takes any anchor at all: the pose stage's landmark terms carry the
             # frames the anchors cannot
-            out = _manual(man, camera, splat, depth, min_ok=1 if i == len(tries) - 1 else None)
+            out = _manual(man, camera, splat, depth, min_ok=1 if i == len(tries) - 1 else None,
+                          memo=memo)
         except ValueError as e:
             err = e
             continue
