@@ -85,6 +85,22 @@ class _LazyGroup(click.Group):
         return super().get_command(ctx, name)
 
 
+_EXIT_FREEZE = []
+
+
+def _skip_the_last_collection() -> None:
+    """At exit, leave every object out of the interpreter's last full garbage collection
+    (gc.freeze in an atexit handler, which runs before it): after a run that loaded torch,
+    numba and MediaPipe that pass took 1.2-1.5 s of a 25 s rerun (measured, 2 cores), for
+    memory the process gives back anyway. Files are closed and artifacts durable by then."""
+    if not _EXIT_FREEZE:
+        import atexit
+        import gc
+
+        atexit.register(gc.freeze)
+        _EXIT_FREEZE.append(True)
+
+
 @click.group(cls=_LazyGroup, context_settings={"help_option_names": ["-h", "--help"],
                                                "auto_envvar_prefix": "FLOW"})
 @click.version_option(package_name="wristflow")
@@ -102,6 +118,7 @@ def main():
       flow status my.yaml               # what is done, partial, missing
       flow show my.yaml scene.depth --frame 10 -o depth.png
     """
+    _skip_the_last_collection()
 
 
 @main.command()
