@@ -105,6 +105,15 @@ def _pnp(cfg: PnpCfg, track, place, camera, log, progress, lenient: bool = False
         except PoseError as e:
             raise ValueError(f"pose: {e}") from None
 
+    if memo is not None:        # three solves of the clip, ~0.3 s each: one memo entry each
+        plain, names = solve, ("poses", "inliers", "inlier_mask", "reproj_px", "flag", "usable")
+
+        def solve(tracks, visible, X):
+            what = ["solve-poses", X, tracks, visible, K, f0, P1, cfg.ransac_px,
+                    cfg.min_inliers, cfg.confidence, cfg.iters]
+            got = memo(what, lambda: tuple(plain(tracks, visible, X)[k] for k in names))
+            return dict(zip(names, got))
+
     res = solve(tracks, visible, X)
     if cfg.refine:
         tracks, visible = _refined(cfg, camera, place, K, X, P1, f0, res["poses"], progress,
