@@ -1,12 +1,13 @@
 """One edited frame of a real clip: what a rerun recomputes, how long it takes next to the full
 run, and how much the store grows (issue 16, chunk-level invalidation). Prints a table.
 
-The clip is handpose3d cam1 (shared data), frames START..START+N exported at 640x640 as a
-PNG folder and run with configs/video.yaml's placement and calibration. Then an 8 x 8 patch
-of one PNG (away from the arm) is inverted and the flow runs again.
+The clip is handpose3d cam1 (shared data), frames START..START+N (--start, --frames)
+exported at 640x640 as a PNG folder and run with configs/video.yaml's placement and
+calibration. Then an 8 x 8 patch of one PNG (away from the arm) is inverted and the flow runs
+again.
 
-    python benchmarks/bench_edit.py [--frames 120] [--edit 60] [--workers 2] [--rounds 3]
-                                    [--set settle=false --exact]
+    python benchmarks/bench_edit.py [--frames 120] [--start 230] [--edit 60] [--workers 2]
+                                    [--rounds 3] [--set settle=false --exact] [--in-process]
 
 --exact runs the edited clip once more, fresh, in another store and lists every array of
 every stage that differs from the rerun's (with settle=false none should).
@@ -76,6 +77,9 @@ def _du(path: Path) -> int:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=120)
+    ap.add_argument("--start", type=int, default=START,
+                    help=f"first frame of the clip to export (default {START}; the clip has 378, "
+                         f"so 300 frames need --start 78 or less)")
     ap.add_argument("--edit", type=int, default=60, help="which frame gets the patch")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=1, help="full run + rerun pairs (median)")
@@ -97,7 +101,7 @@ def main() -> None:
         tmp = Path(tmp)
         folder = tmp / "frames"
         folder.mkdir()
-        info = _video.probe(CLIP, start=START, end=START + a.frames, max_side=640)
+        info = _video.probe(CLIP, start=a.start, end=a.start + a.frames, max_side=640)
         for i, fr in enumerate(_video.iter_frames(info)):
             cv2.imwrite(str(folder / f"f{i:04d}.png"), cv2.cvtColor(fr, cv2.COLOR_RGB2BGR))
         cfg_path = ROOT / "configs" / "video.yaml"
@@ -146,8 +150,10 @@ def main() -> None:
             if a.exact and k == a.rounds - 1:
                 differ = _compare(rerun, r, cfg_path, sets, tmp / "fresh", a.workers)
             shutil.rmtree(store)
-    print(f"handpose3d cam1, {a.frames} frames 640x640, frame {a.edit} edited (8x8 patch), "
-          f"workers={a.workers}" + "".join(f", {s}" for s in a.sets))
+    how = "in one process" if a.in_process else "each run a whole flow run process"
+    print(f"handpose3d cam1, frames {a.start}..{a.start + a.frames - 1} ({a.frames} frames) at "
+          f"640x640, frame {a.edit} edited (8x8 patch), workers={a.workers}, {how}"
+          + "".join(f", {s}" for s in a.sets))
     for k, (f, e) in enumerate(pairs):
         print(f"round {k + 1}: full run {f:.1f} s; rerun after the edit {e:.1f} s "
               f"({e / f:.2f}x)")
