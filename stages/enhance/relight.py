@@ -179,7 +179,8 @@ def _prepare(cfg, camera, splat, **_):
        inputs={"decompose": "decompose", "normals": "normals", "render": "render",
                "regions": "regions", "pose": "pose", "place": "place", "camera": "camera",
                "splat": "splat"},
-       prepare=_prepare, delta={"shading": "decompose.shading"}, default=True, version=3)
+       reads={"pose": ("poses",)}, prepare=_prepare, delta={"shading": "decompose.shading"},
+       default=True, version=3)
 def relight_physical(decompose, normals, render, regions, pose, place, camera, splat, *,
                      cfg: RelightCfg, t: slice) -> dict:
     """SH irradiance fitted to the shading of the forearm around the bracelet (outside M, where

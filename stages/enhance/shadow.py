@@ -218,7 +218,8 @@ def contact_strength(shading_luma: np.ndarray, lo: float, hi: float) -> float:
        inputs={"relight": "relight", "regions": "regions", "depth": "depth",
                "normals": "normals", "occlude": "occlude", "pose": "pose", "splat": "splat",
                "place": "place", "camera": "camera", "landmarks": "landmarks"},
-       dims_from="camera", delta={"shading": "relight.shading"}, default=True, version=3)
+       reads={"pose": ("poses",)}, dims_from="camera", delta={"shading": "relight.shading"},
+       default=True, version=3)
 def shadow_physical(relight, regions, depth, normals, occlude, pose, splat, place, camera,
                     landmarks, *,
                     cfg: ShadowCfg, t: slice) -> dict:

@@ -25,7 +25,8 @@ class ProxyCfg(StageConfig):
 
 @stage("depth", impl="proxy", config=ProxyCfg, outputs=DEPTH, kind="per_frame", window=0,
        inputs={"camera": "camera", "pose": "pose", "place": "place"},
-       reads={"camera": ("K",)}, dims_from="camera", default=True, version=1)
+       reads={"camera": ("K",), "pose": ("poses",)}, dims_from="camera", default=True,
+       version=1)
 def depth_proxy(camera, pose, place, *, cfg: ProxyCfg, t: slice) -> dict:
     """Forearm proxy: a cylinder of the bracelet's inner radius along its axis, per frame."""
     import numpy as np

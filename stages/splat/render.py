@@ -22,7 +22,9 @@ RENDER = {"rgb": "f16[T,H,W,3] sRGB 0..1, not premultiplied",
           "normals": "f16[T,H,W,3] unit camera-frame (0 = none)",
           "box": "i32[T,4] x0 y0 x1 y1 px rendered box (-1 = none)"}
 INPUTS = {"splat": "splat", "pose": "pose", "place": "place", "camera": "camera"}
-READS = {"camera": ("K",)}     # the camera's intrinsics and size, not its pixels
+# the camera's intrinsics and size, not its pixels; the per-frame poses and opacity, not the
+# pose stage's whole-clip outputs (anchors_obj), so a rerun renders only the frames whose pose moved
+READS = {"camera": ("K",), "pose": ("poses", "shown")}
 
 
 def _frames(splat, pose, place, camera, t: slice, draw) -> dict:
