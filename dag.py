@@ -267,11 +267,14 @@ def stage(name: str, *, impl: str = "default", config: type | None = None,
     predict: for a stage without inputs, (cfg, previous artifact) -> the set of frames whose
     source changed since it (None: unknown, all), e.g. the edited images of a frames folder.
     reads: for a per-frame stage, {role: (output, ...)}: the only outputs of that input whose
-    values it reads; the others give their shape, dtype and attrs (reading their values raises
+    values it reads, and "@name" for each of its attrs it reads; the others give their shape,
+    dtype and array attrs (reading their values, or an undeclared attr of the input, raises
     an error naming the declaration). A chunk's signature then holds only those outputs'
-    hashes (and the others' shapes): the camera's intrinsics K, say, for a stage that draws
-    the bracelet at the camera's size, which need not run again where only pixels changed.
-    Roles not named are read whole.
+    hashes (and the others' shapes) and those attrs: the camera's intrinsics K, say, for a
+    stage that draws the bracelet at the camera's size, which need not run again where only
+    pixels changed; or the per-frame poses without the pose stage's clip-wide summaries
+    (median reprojection error, ...), which move with any frame. Roles not named are read
+    whole.
     footprint: for a per-frame stage with a window whose chunks read less than the window
     around them, (cfg, t0, t1, T) -> (lo, hi): the input frames [lo, hi) the outputs of
     frames [t0, t1) depend on, within the window (smooth-shadow: its own frames and the

@@ -60,11 +60,43 @@ class Inputs:
 
     @property
     def attrs(self) -> dict:
-        return dict(self.group.attrs)
+        a = dict(self.group.attrs)
+        if self.reads is None:
+            return a
+        said = {n[1:] for n in self.reads if n.startswith("@")}
+        return _DeclaredAttrs({k: v for k, v in a.items() if k in said}, set(a) - said,
+                              f"{self.reader}: reads {self.stage}'s attr {{}} but declares "
+                              f"reads {{{{{self.stage!r}: {self.reads!r}}}}} for that input; "
+                              f"name it there as '@{{}}'")
 
     def file(self, name: str) -> Path:
         """A local path of the file output `name` (downloaded from a remote store)."""
         return self.artifact.file_path(name)
+
+
+class _DeclaredAttrs(dict):
+    """An input's attrs as a stage that declared `reads` for it sees them: the declared ones;
+    asking for another that the input has raises (it is not in the chunk signatures)."""
+
+    def __init__(self, declared: dict, others: set, why: str):
+        super().__init__(declared)
+        self._others, self._why = others, why
+
+    def _check(self, k):
+        if k in self._others:
+            raise FlowError(self._why.format(repr(k), k))
+
+    def __getitem__(self, k):
+        self._check(k)
+        return super().__getitem__(k)
+
+    def get(self, k, default=None):
+        self._check(k)
+        return super().get(k, default)
+
+    def __contains__(self, k):
+        self._check(k)
+        return super().__contains__(k)
 
 
 class Described:
@@ -261,7 +293,8 @@ def chunk_signatures(p: Plan, node: Node, bounds, prepared: dict | None = None
             if dims[:1] != ["T"] and (role not in reads or name in reads[role]):
                 whole[name] = next((m["hashes"][name] for m in markers.values()
                                     if name in m.get("hashes", {})), None)
-        ins.append((role, tables, sorted(whole.items()), _stage_attrs(art)))
+        only = ({n[1:] for n in reads[role] if n.startswith("@")} if role in reads else None)
+        ins.append((role, tables, sorted(whole.items()), _stage_attrs(art, only)))
     if prepared:
         ins.append(("(prepared)", {}, [], tokenize(prepared)))
     if node.external_hashes:            # the contents of the files the stage reads itself
@@ -326,13 +359,15 @@ def _attrs_within(a, b, rtol: float) -> bool:
     return a == b
 
 
-def _stage_attrs(art) -> str:
+def _stage_attrs(art, only: set | None = None) -> str:
     """The attrs a stage wrote that stages downstream may read (not the engine's, not those
-    whose names start with "_": a stage's own bookkeeping, such as decode's source digests)."""
+    whose names start with "_": a stage's own bookkeeping, such as decode's source digests);
+    `only`: those a reader declared (reads "@name"), where it declared reads for the input."""
     from store import tokenize
 
     return tokenize({k: v for k, v in sorted(art.attrs().items())
-                     if k not in _ENGINE_ATTRS and not k.startswith("_")})
+                     if k not in _ENGINE_ATTRS and not k.startswith("_")
+                     and (only is None or k in only)})
 
 
 def _layout(plan: dict | None) -> dict | None:

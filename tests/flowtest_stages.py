@@ -434,3 +434,31 @@ def t_ema(src, *, cfg, chunk=8):
         out.append(e)
     for t0 in range(0, T, chunk):
         yield t0, min(T, t0 + chunk), {"e": np.array(out[t0:t0 + chunk])}
+
+
+@stage("t_summary", impl="np", config=NoCfg, auto=False, inputs={"src": "t_edit"},
+       outputs={"v": "f32[T] a.u."})
+def t_summary(src, *, cfg):
+    """A whole-clip stage like pose: a value per frame and a clip-wide summary in its attrs
+    (which any edited frame moves)."""
+    v = np.asarray(src["img"][...], np.float32).mean(axis=(1, 2))
+    return {"v": v, "attrs": {"total": float(v.sum()), "frames": int(len(v))}}
+
+
+def _summary_reader(name, reads):
+    @stage(name, impl="np", config=MapCfg, kind="per_frame", auto=False,
+           inputs={"src": "t_summary"}, outputs={"w": "f32[T] a.u."}, window=0,
+           reads=reads)
+    def read(src, *, cfg, t):
+        _logged(name, t)
+        w = np.asarray(src["v"][t], np.float32) * cfg.gain
+        if name in ("t_by_total", "t_total_peek"):     # the clip-wide attr, declared or not
+            w = w + np.float32(src.attrs["total"])
+        return {"w": w}
+    return read
+
+
+_summary_reader("t_by_frame", None)                          # reads the input whole
+_summary_reader("t_by_frame_only", {"src": ("v",)})          # the per-frame values only
+_summary_reader("t_by_total", {"src": ("v", "@total")})      # ... and the summary attr
+_summary_reader("t_total_peek", {"src": ("v",)})             # reads the attr undeclared

@@ -573,3 +573,25 @@ def test_decode_of_a_folder_decodes_only_the_chunks_of_edited_images(tmp_path,
     assert art.key != first.key and read == [(8, 12)]
     np.testing.assert_array_equal(np.asarray(art.array("frames")[...]),
                                   np.asarray(run("fresh").array("frames")[...]))
+
+
+def test_a_reader_that_declares_no_attrs_of_its_input_skips_its_clip_wide_summary(
+        tmp_path, monkeypatch):
+    """reads={"src": ("v",)}: the input's attrs (a whole-clip stage's summary of every frame,
+    like pose's median reprojection error) are not in the chunk signatures, so an edit of frame
+    17 reruns the chunk holding it only; a reader that names the attr ("@total"), or declares
+    no reads, reruns every chunk; reading an undeclared attr is an error naming the fix."""
+    log = tmp_path / "log.txt"
+    for until in ("t_by_frame", "t_by_frame_only", "t_by_total"):
+        _run(tmp_path, until, log, monkeypatch)
+    ran = {}
+    for until in ("t_by_frame", "t_by_frame_only", "t_by_total"):
+        r, p, got = _run(tmp_path, until, log, monkeypatch, edit=17)
+        ran[until] = got.get(until, set())
+        fresh = _fresh(tmp_path, until, 17)
+        np.testing.assert_array_equal(_arr(p, until, "w"), _arr(fresh, until, "w"))
+    assert ran["t_by_frame_only"] == {17 // 4}
+    assert ran["t_by_frame"] == ran["t_by_total"] == set(range(10))
+    with pytest.raises(FlowError, match=r"t_total_peek/np: reads t_summary's attr 'total' "
+                                        r"but declares reads .* name it there as '@total'"):
+        executor.run(dag.plan(_cfg(tmp_path, edit=17), until="t_total_peek"), quiet=True)
