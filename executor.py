@@ -63,28 +63,33 @@ class Inputs:
         a = dict(self.group.attrs)
         if self.reads is None:
             return a
-        said = {n[1:] for n in self.reads if n.startswith("@")}
-        return _DeclaredAttrs({k: v for k, v in a.items() if k in said}, set(a) - said,
-                              f"{self.reader}: reads {self.stage}'s attr {{}} but declares "
-                              f"reads {{{{{self.stage!r}: {self.reads!r}}}}} for that input; "
-                              f"name it there as '@{{}}'")
+        said = attr_names(self.reads)
+        return _DeclaredAttrs({k: v for k, v in a.items() if k in said}, set(a) - said, self)
 
     def file(self, name: str) -> Path:
         """A local path of the file output `name` (downloaded from a remote store)."""
         return self.artifact.file_path(name)
 
 
+def attr_names(reads: tuple[str, ...]) -> set[str]:
+    """The attrs a `reads` entry of one role names ("@name")."""
+    return {n[1:] for n in reads if n.startswith("@")}
+
+
 class _DeclaredAttrs(dict):
     """An input's attrs as a stage that declared `reads` for it sees them: the declared ones;
     asking for another that the input has raises (it is not in the chunk signatures)."""
 
-    def __init__(self, declared: dict, others: set, why: str):
+    def __init__(self, declared: dict, others: set, view: "Inputs"):
         super().__init__(declared)
-        self._others, self._why = others, why
+        self._others, self._view = others, view
 
     def _check(self, k):
         if k in self._others:
-            raise FlowError(self._why.format(repr(k), k))
+            v = self._view
+            raise FlowError(f"{v.reader}: reads {v.stage}'s attr {k!r} but declares reads "
+                            f"{{{v.stage!r}: {v.reads!r}}} for that input; name it there as "
+                            f"'@{k}'")
 
     def __getitem__(self, k):
         self._check(k)
@@ -293,7 +298,7 @@ def chunk_signatures(p: Plan, node: Node, bounds, prepared: dict | None = None
             if dims[:1] != ["T"] and (role not in reads or name in reads[role]):
                 whole[name] = next((m["hashes"][name] for m in markers.values()
                                     if name in m.get("hashes", {})), None)
-        only = ({n[1:] for n in reads[role] if n.startswith("@")} if role in reads else None)
+        only = attr_names(reads[role]) if role in reads else None
         ins.append((role, tables, sorted(whole.items()), _stage_attrs(art, only)))
     if prepared:
         ins.append(("(prepared)", {}, [], tokenize(prepared)))

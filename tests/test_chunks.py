@@ -61,6 +61,20 @@ def _run_then_edit(tmp_path, until: str, toy: bool = True):
     return folder, values
 
 
+def _dry_then_run(tmp_path, until: str, log, monkeypatch):
+    """After _run_then_edit(until): (the dry run's why per stage, the plan, the run's result,
+    the start frames of `until`'s chunks that ran, the config values)."""
+    _, values = _run_then_edit(tmp_path, until)
+    p = dag.plan(dag.load_config(values=values), until=until)
+    rows = {row[0]: row[2] for row in executor.dry_run(p)}
+    monkeypatch.setenv("FLOWTEST_LOG", str(log))
+    log.write_text("")
+    r = executor.run(p, quiet=True)
+    starts = sorted(int(ln.split()[1]) for ln in log.read_text().split("\n")
+                    if ln.split()[:1] == [until])
+    return rows, p, r, starts, values
+
+
 def _cfg(tmp_path, edit=-1, gain=2.0):
     return dag.load_config(values={"modules": ["flowtest_stages"], "chunk": 4,
                                    "store": str(tmp_path / "store"),
@@ -146,15 +160,9 @@ def test_a_footprint_reruns_the_chunks_whose_keyframes_changed_not_the_whole_win
     assert ran["t_key"] == {0, 3, 4}
     # the dry run predicts it from an edited PNG: frame 10 (chunk 2, frames 8..11; keyframe
     # 8) reaches chunks 1 (frames 5..7 read 8) and 2, not 3 (12..15 read 12..16)
-    _, values = _run_then_edit(tmp_path, "t_keyc")
-    p = dag.plan(dag.load_config(values=values), until="t_keyc")
-    rows = {r[0]: r[2] for r in executor.dry_run(p)}
+    rows, _, _, starts, _ = _dry_then_run(tmp_path, "t_keyc", log, monkeypatch)
     assert "2 of 6 chunks (window 4, footprint" in rows["t_keyc"], rows["t_keyc"]
-    monkeypatch.setenv("FLOWTEST_LOG", str(log))
-    log.write_text("")
-    executor.run(p, quiet=True)
-    assert {int(x.split()[1]) // 4 for x in log.read_text().split("\n")
-            if x.startswith("t_keyc")} == {1, 2}
+    assert {t0 // 4 for t0 in starts} == {1, 2}
     si = dag.REGISTRY["t_key"].impls["np"]
     assert si.span_of(si.config(), 12, 16, 40) == (12, 17)
     assert si.span_of(si.config(), 36, 40, 40) == (36, 40)
@@ -194,15 +202,9 @@ def test_a_one_sided_window_reruns_the_chunks_it_reaches_forward_only(tmp_path, 
     q = _fresh(tmp_path, "t_warm", 17)
     np.testing.assert_allclose(_arr(p, "t_warm"), _arr(q, "t_warm"), rtol=0, atol=1e-6)
     # frame 10 of a frames folder (chunk 2, frames 8..11) reaches chunk 3 (reads from 9)
-    _, values = _run_then_edit(tmp_path, "t_warmc")
-    p = dag.plan(dag.load_config(values=values), until="t_warmc")
-    rows = {r[0]: r[2] for r in executor.dry_run(p)}
+    rows, _, _, starts, _ = _dry_then_run(tmp_path, "t_warmc", log, monkeypatch)
     assert "2 of 6 chunks (window 3 before, 0 after" in rows["t_warmc"], rows["t_warmc"]
-    monkeypatch.setenv("FLOWTEST_LOG", str(log))
-    log.write_text("")
-    executor.run(p, quiet=True)
-    assert sorted(int(ln.split()[1]) for ln in log.read_text().split("\n")
-                  if ln.startswith("t_warmc")) == [8, 12]
+    assert starts == [8, 12]
 
 
 def test_a_stage_that_reads_only_the_camera_intrinsics_keeps_every_chunk_after_a_pixel_edit(
@@ -211,14 +213,9 @@ def test_a_stage_that_reads_only_the_camera_intrinsics_keeps_every_chunk_after_a
     K nor its frames' size, so none of the stage's chunks runs again (the dry run says so
     too) and the artifact is a fresh run's; reading the undeclared pixels is an error."""
     log = tmp_path / "log.txt"
-    _, values = _run_then_edit(tmp_path, "t_size")
-    p = dag.plan(dag.load_config(values=values), until="t_size")
-    rows = {r[0]: r[2] for r in executor.dry_run(p)}
+    rows, p, r, _, values = _dry_then_run(tmp_path, "t_size", log, monkeypatch)
     assert "1 of 6 chunks" in rows["camera"], rows["camera"]
     assert "0 of 6 chunks" in rows["t_size"], rows["t_size"]
-    monkeypatch.setenv("FLOWTEST_LOG", str(log))
-    log.write_text("")
-    r = executor.run(p, quiet=True)
     assert "t_size" not in log.read_text()
     assert r.manifest["stages"]["t_size"]["chunks_reused"] == 6
     q = dag.plan(dag.load_config(values={**values, "store": str(tmp_path / "clean")}),
